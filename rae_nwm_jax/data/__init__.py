@@ -1,1 +1,7 @@
+"""Navigation data in the NWM / NoMaD processed format (REFERENCE.md section 7).
 
+``nwm_format`` reads trajectories and preprocesses frames, ``actions`` turns poses into the model's
+actions, ``pipeline`` samples training/evaluation batches with grain, ``token_cache`` stores encoder
+tokens so training never decodes JPEGs, ``miniworld`` collects simulated trajectories, and
+``errors`` holds the bad-input policy ("error" or counted "skip").
+"""

@@ -1,0 +1,211 @@
+"""Encode every frame once; train and evaluate from stored tokens, never JPEGs.
+
+Layout::
+
+    <cache>/index.json                  encoder identity, image size, dtype, token shape [L, D],
+                                        and {dataset: {trajectory: number of frames}} done so far
+    <cache>/<dataset>/<traj>.npy        [T, L, D] tokens of frames 0..T-1 (memory-mapped on read)
+    <cache>/<dataset>/<traj>.done       completion marker, written after the .npy is complete
+
+Dtypes: ``bfloat16`` (stored as its uint16 bit pattern, since ``.npy`` cannot name it; read back
+as ``ml_dtypes.bfloat16``), ``float16`` or ``float32``. Caching is resumable: a trajectory with a
+marker is not encoded again, one without is redone from scratch. Frames reach ``encode_fn`` exactly
+as in the image pipeline (``nwm_format.load_frame`` -> ``[-1, 1]`` -> ``x * 0.5 + 0.5``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Callable, Sequence
+
+import ml_dtypes
+import numpy as np
+from tqdm import tqdm
+
+from rae_nwm_jax.data import nwm_format
+from rae_nwm_jax.data.errors import BadInputLog, DataError
+
+INDEX = "index.json"
+DTYPES = {"bfloat16": np.uint16, "float16": np.float16, "float32": np.float32}
+
+
+def encoder_identity(encoder_dir, stats=None) -> dict:
+    """Identity of an encoder for the index: folder path, sha256 of its config.json and of its stats.
+
+    ``stats``: the RAE latent statistics file used (default: the folder's ``stats.npz``, if any).
+    """
+    d = Path(encoder_dir)
+
+    def digest(path):
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path and Path(path).is_file() else None
+
+    stats = stats if stats is not None else d / "stats.npz"
+    return {"path": str(d.resolve()), "config_sha256": digest(d / "config.json"), "stats_sha256": digest(stats)}
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def _to_storage(tokens: np.ndarray, dtype: str) -> np.ndarray:
+    if dtype == "bfloat16":
+        return np.asarray(tokens, np.float32).astype(ml_dtypes.bfloat16).view(np.uint16)
+    return np.asarray(tokens).astype(DTYPES[dtype])
+
+
+def _from_storage(stored: np.ndarray, dtype: str) -> np.ndarray:
+    return stored.view(ml_dtypes.bfloat16) if dtype == "bfloat16" else stored
+
+
+def _datasets_under(data_root: Path) -> list[str]:
+    return sorted(p.name for p in data_root.iterdir()
+                  if p.is_dir() and p.name != nwm_format.SPLITS_DIR and nwm_format.list_trajectories(data_root, p.name))
+
+
+def cache_tokens(
+    data_root,
+    out,
+    encode_fn: Callable[[np.ndarray], np.ndarray],
+    *,
+    encoder_id: dict,
+    datasets: Sequence[str] | None = None,
+    image_size: int = nwm_format.IMAGE_SIZE,
+    dtype: str = "bfloat16",
+    batch_size: int = 32,
+    policy: str = "error",
+    progress: bool = True,
+) -> BadInputLog:
+    """Encode every frame of every trajectory under ``data_root`` into the cache at ``out``.
+
+    Args:
+      encode_fn: ``images float32 [B, S, S, 3] in [0, 1] -> tokens [B, L, D]``; always called
+        with ``B = batch_size`` (the last batch is padded) so a jitted encoder compiles once.
+      encoder_id: JSON-able identity of the encoder (``encoder_identity``); resuming into a cache
+        built with another encoder, image size or dtype is refused.
+      datasets: dataset folders to cache (default: every folder holding trajectories).
+      policy: "error" or "skip" for defective trajectories (``errors``); skipped ones are left out
+        of the cache and counted in the returned log.
+    Returns: the ``BadInputLog`` of what was skipped.
+    """
+    if dtype not in DTYPES:
+        raise ValueError(f"token dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+    data_root, out = Path(data_root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = BadInputLog(policy)
+    meta = {"encoder": encoder_id, "image_size": image_size, "dtype": dtype}
+    index_path = out / INDEX
+    index = json.loads(index_path.read_text()) if index_path.is_file() else {**meta, "datasets": {}}
+    for key, want in meta.items():
+        if index.get(key) != want:
+            raise ValueError(
+                f"{index_path} was built with {key}={index.get(key)!r}, not {want!r}; "
+                "use a new --out directory or delete this cache"
+            )
+    names = list(datasets) if datasets is not None else _datasets_under(data_root)
+    todo = []
+    for ds in names:
+        for name in nwm_format.list_trajectories(data_root, ds):
+            if not (out / ds / f"{name}.done").is_file():
+                try:
+                    todo.append(nwm_format.load_trajectory(data_root, ds, name))
+                except DataError as e:
+                    log.handle(e)
+    bar = tqdm(total=sum(len(tr) for tr in todo), unit="frame", desc="cache-tokens", disable=not progress)
+    for traj in todo:
+        try:
+            n = _cache_trajectory(traj, out, encode_fn, index, image_size, dtype, batch_size, bar)
+        except DataError as e:
+            log.handle(e)
+            continue
+        index["datasets"].setdefault(traj.dataset, {})[traj.name] = n
+        _write_json(index_path, index)
+    bar.close()
+    _write_json(index_path, index)
+    return log
+
+
+def _cache_trajectory(traj, out, encode_fn, index, image_size, dtype, batch_size, bar) -> int:
+    """Encode one trajectory to ``<out>/<dataset>/<traj>.npy`` then mark it done; returns T."""
+    d = out / traj.dataset
+    d.mkdir(exist_ok=True)
+    partial = d / f"{traj.name}.npy.partial"
+    arr = None
+    try:
+        for start in range(0, len(traj), batch_size):
+            times = range(start, min(start + batch_size, len(traj)))
+            frames = np.stack([nwm_format.load_frame(traj.frame_path(t), image_size) for t in times])
+            images = nwm_format.to_encoder_range(nwm_format.to_model_range(frames))
+            pad = batch_size - len(images)
+            if pad:
+                images = np.concatenate([images, np.zeros((pad, *images.shape[1:]), images.dtype)])
+            tokens = np.asarray(encode_fn(images))[: len(times)]
+            if tokens.ndim != 3:
+                raise ValueError(f"encode_fn must return tokens [B, L, D], got shape {tokens.shape}")
+            shape = list(tokens.shape[1:])
+            if index.setdefault("token_shape", shape) != shape:
+                raise ValueError(f"encode_fn returned tokens [B, {shape}] but the cache holds {index['token_shape']}")
+            if arr is None:
+                arr = np.lib.format.open_memmap(partial, mode="w+", dtype=DTYPES[dtype], shape=(len(traj), *shape))
+            arr[start:start + len(times)] = _to_storage(tokens, dtype)
+            bar.update(len(times))
+        arr.flush()
+        del arr
+        os.replace(partial, d / f"{traj.name}.npy")
+        (d / f"{traj.name}.done").write_text(f"{len(traj)}\n")
+    finally:
+        if partial.exists():  # interrupted or failed: nothing half-written survives
+            partial.unlink()
+    return len(traj)
+
+
+class TokenCache:
+    """Reads a finished (or partial) cache; a ``pipeline.FrameStore`` of ``[n, L, D]`` tokens.
+
+    ``out_dtype``: the dtype ``frames`` returns (default float32; None keeps the stored dtype).
+    Memory maps open lazily per process, so the object pickles cheaply into grain workers.
+    """
+
+    def __init__(self, root, out_dtype=np.float32):
+        self.root = Path(root)
+        index_path = self.root / INDEX
+        if not index_path.is_file():
+            raise FileNotFoundError(f"{index_path} is missing: build the cache with `rae-nwm cache-tokens`")
+        self.index = json.loads(index_path.read_text())
+        self.dtype = self.index["dtype"]
+        self.out_dtype = out_dtype
+        self._maps: dict[tuple[str, str], np.ndarray] = {}
+
+    def __getstate__(self):
+        return {**self.__dict__, "_maps": {}}
+
+    @property
+    def token_shape(self) -> tuple[int, int]:
+        return tuple(self.index["token_shape"])
+
+    def check(self, traj: nwm_format.Trajectory) -> None:
+        """Raise ``DataError("missing_tokens")`` unless ``traj`` is fully cached with matching length."""
+        n = self.index["datasets"].get(traj.dataset, {}).get(traj.name)
+        path = self.root / traj.dataset / f"{traj.name}.npy"
+        if n is None or not (self.root / traj.dataset / f"{traj.name}.done").is_file():
+            raise DataError("missing_tokens", path, "trajectory is not in the token cache; run cache-tokens again")
+        if n != len(traj):
+            raise DataError("missing_tokens", path, f"cache holds {n} frames but the trajectory has {len(traj)}")
+
+    def tokens(self, dataset: str, name: str) -> np.ndarray:
+        """All tokens ``[T, L, D]`` of one trajectory (memory-mapped, stored dtype)."""
+        key = (dataset, name)
+        if key not in self._maps:
+            path = self.root / dataset / f"{name}.npy"
+            if not path.is_file():
+                raise DataError("missing_tokens", path, "token file is missing; run cache-tokens again")
+            self._maps[key] = _from_storage(np.load(path, mmap_mode="r"), self.dtype)
+        return self._maps[key]
+
+    def frames(self, traj, times) -> np.ndarray:
+        out = np.asarray(self.tokens(traj.dataset, traj.name)[np.asarray(times)])
+        return out if self.out_dtype is None else out.astype(self.out_dtype)
