@@ -1,0 +1,116 @@
+"""RAE latent normalization statistics (REFERENCE.md section 1).
+
+The authors ship ``stat.pt = {"mean": [D, h, w], "var": [D, h, w]}`` (channels-first, ``mean`` may be
+absent and then means 0). Files in this module keep that on-disk layout; ``to_token_layout`` turns a
+statistic into the channels-last token layout ``[L, D]`` (``L = h*w`` row-major) or ``[1, D]`` for a
+per-channel statistic, so it broadcasts against tokens ``[B, L, D]``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import einops
+import jax.numpy as jnp
+import numpy as np
+
+RAE_EPS = 1e-5
+
+
+def load_stats(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read ``(mean, var)`` in the authors' layout from a ``stat.pt``-style torch file or an ``.npz``.
+
+    A missing ``mean`` is returned as zeros shaped like ``var``. Leading singleton axes (``[1, D, h, w]``)
+    are dropped.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"latent statistics file {path} does not exist")
+    if path.suffix == ".npz":
+        with np.load(path) as f:
+            stats = {k: np.asarray(f[k]) for k in f.files}
+    else:
+        stats = _load_torch_stats(path)
+    if "var" not in stats:
+        raise ValueError(f"latent statistics file {path} has no 'var' entry (found: {sorted(stats)})")
+    var = _squeeze_leading(np.asarray(stats["var"], np.float32))
+    mean = stats.get("mean")
+    mean = np.zeros_like(var) if mean is None else _squeeze_leading(np.asarray(mean, np.float32))
+    if mean.shape != var.shape:
+        raise ValueError(f"latent statistics file {path}: mean {mean.shape} and var {var.shape} differ in shape")
+    if np.any(var < 0) or not np.all(np.isfinite(var)):
+        raise ValueError(f"latent statistics file {path}: var must be finite and non-negative")
+    return mean, var
+
+
+def save_stats(path: str | Path, mean: np.ndarray, var: np.ndarray) -> None:
+    """Write ``(mean, var)`` (authors' layout, e.g. ``[D, h, w]``) to an ``.npz`` that ``load_stats`` reads."""
+    np.savez(Path(path), mean=np.asarray(mean, np.float32), var=np.asarray(var, np.float32))
+
+
+def to_token_layout(stat: np.ndarray, grid: tuple[int, int], dim: int) -> np.ndarray:
+    """Authors' layout ``[D, h, w]`` (or per-channel ``[D]`` / ``[D, 1, 1]``) -> ``[L, D]`` (or ``[1, D]``)."""
+    h, w = grid
+    if stat.shape in ((dim,), (dim, 1, 1)):
+        return stat.reshape(1, dim)
+    if stat.shape != (dim, h, w):
+        raise ValueError(
+            f"latent statistics have shape {stat.shape}, but the encoder gives a {h}x{w} grid of {dim} channels: "
+            f"expected ({dim}, {h}, {w}) or ({dim},). Encode at the image size the statistics were computed at, "
+            "or recompute them with compute_stats."
+        )
+    return einops.rearrange(stat, "d h w -> (h w) d")
+
+
+def normalize(z: jnp.ndarray, mean: jnp.ndarray, var: jnp.ndarray, eps: float = RAE_EPS) -> jnp.ndarray:
+    """RAE latent normalization ``z' = (z - mean) / sqrt(var + eps)``; z ``[B, L, D]``, mean/var ``[L|1, D]``."""
+    return (z - mean) / jnp.sqrt(var + eps)
+
+
+def denormalize(z: jnp.ndarray, mean: jnp.ndarray, var: jnp.ndarray, eps: float = RAE_EPS) -> jnp.ndarray:
+    """Inverse of ``normalize``: ``z = z' * sqrt(var + eps) + mean``."""
+    return z * jnp.sqrt(var + eps) + mean
+
+
+def compute_stats(token_batches, grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-element mean and (population) variance of tokens, returned in the authors' ``[D, h, w]`` layout.
+
+    ``token_batches`` yields un-normalized tokens ``[B, L, D]`` with ``L = h*w``; sums are kept in
+    float64 so the result does not depend on how the data was batched.
+    """
+    count, total, total_sq = 0, None, None
+    for z in token_batches:
+        z = np.asarray(z, np.float64)
+        if z.ndim != 3 or z.shape[1] != grid[0] * grid[1]:
+            raise ValueError(f"compute_stats: expected tokens [B, {grid[0] * grid[1]}, D], got {z.shape}")
+        total = z.sum(0) if total is None else total + z.sum(0)
+        total_sq = (z * z).sum(0) if total_sq is None else total_sq + (z * z).sum(0)
+        count += z.shape[0]
+    if count == 0:
+        raise ValueError("compute_stats: no tokens were given")
+    mean = total / count
+    var = np.maximum(total_sq / count - mean * mean, 0.0)
+    as_authors = lambda a: einops.rearrange(a, "(h w) d -> d h w", h=grid[0], w=grid[1]).astype(np.float32)
+    return as_authors(mean), as_authors(var)
+
+
+def _squeeze_leading(a: np.ndarray) -> np.ndarray:
+    while a.ndim > 1 and a.shape[0] == 1:
+        a = a[0]
+    return a
+
+
+def _load_torch_stats(path: Path) -> dict:
+    try:
+        import torch
+    except ImportError as e:
+        raise ValueError(
+            f"reading {path} needs torch (pip install torch), or save the statistics as .npz with keys mean, var"
+        ) from e
+    try:
+        stats = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for a corrupt or non-torch file
+        raise ValueError(f"could not read latent statistics {path} as a torch file: {e}") from e
+    if not isinstance(stats, dict):
+        raise ValueError(f"latent statistics {path} hold a {type(stats).__name__}, expected a dict with mean, var")
+    return {k: v.float().numpy() for k, v in stats.items() if v is not None and hasattr(v, "numpy")}
