@@ -1,0 +1,70 @@
+"""Gate analysis over flow time (supplement D): how strongly dynamics enter the global condition.
+
+For each flow time ``t`` of a grid, ``P_dyn = |g c_dyn| / (|t_emb| + |g c_dyn|)`` and
+``R_dyn = |g c_dyn| / (|t_emb| + eps)`` per sample (``model.conditioning.dynamics_share``),
+summarized as median and inter-quartile range over samples and plotted against ``t``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rae_nwm_jax.model.conditioning import GlobalCondition, dynamics_share
+
+QUANTILES = (25.0, 50.0, 75.0)
+
+
+def world_model_conditioning(model, variables, y, rel_t) -> Callable[[float], GlobalCondition]:
+    """``t -> GlobalCondition`` of a world model for fixed actions ``y [N, 3]`` and ``rel_t [N]``.
+
+    ``model`` is a ``CDiTDH``; its ``condition`` method gives ``(t_emb, c_dyn, g, c)``, each ``[N, D]``.
+    """
+    y, rel_t = jnp.asarray(y, jnp.float32), jnp.asarray(rel_t, jnp.float32)
+    cond = jax.jit(lambda v, t: model.apply(v, jnp.full(y.shape[:1], t, jnp.float32), y, rel_t,
+                                            method="condition"))
+    return lambda t: cond(variables, t)
+
+
+def gate_statistics(conditioning: Callable, ts: Sequence[float], eps: float = 1e-8) -> dict:
+    """Median and IQR of ``P_dyn(t)`` and ``R_dyn(t)`` over samples, for each ``t`` in ``ts``.
+
+    Args:
+      conditioning: ``t -> (t_emb, c_dyn, g, ...)``, each ``[N, D]`` for the same N samples.
+      ts: flow times (1 = noise, 0 = data).
+    Returns:
+      ``{"t": [G], "P_dyn": {"q25", "median", "q75"}: [G] each, "R_dyn": {...}}`` as lists.
+    """
+    per_t = {"P_dyn": [], "R_dyn": []}
+    for t in ts:
+        t_emb, c_dyn, g = tuple(conditioning(float(t)))[:3]
+        p, r = dynamics_share(GlobalCondition(t_emb, c_dyn, g, None), eps)
+        per_t["P_dyn"].append(np.asarray(p))
+        per_t["R_dyn"].append(np.asarray(r))
+    out = {"t": [float(t) for t in ts]}
+    for name, vals in per_t.items():
+        q = np.percentile(np.stack(vals), QUANTILES, axis=1)
+        out[name] = {"q25": q[0].tolist(), "median": q[1].tolist(), "q75": q[2].tolist()}
+    return out
+
+
+def write_gate_report(stats: dict, out_dir, *, label: str = "learned gate") -> dict[str, str]:
+    """``gate_stats.json`` plus ``gate_P_dyn.png`` and ``gate_R_dyn.png`` (median line, IQR band)."""
+    from rae_nwm_jax.eval.plots import plot_curves
+
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {"json": os.path.join(out_dir, "gate_stats.json")}
+    with open(paths["json"], "w") as f:
+        json.dump(stats, f, indent=1)
+    titles = {"P_dyn": "dynamics proportion $P_{dyn}$", "R_dyn": "dynamics-to-time ratio $R_{dyn}$"}
+    for name, title in titles.items():
+        s = stats[name]
+        paths[name] = os.path.join(out_dir, f"gate_{name}.png")
+        plot_curves(paths[name], stats["t"], {label: {"y": s["median"], "lo": s["q25"], "hi": s["q75"]}},
+                    xlabel="flow time t (1 = noise)", ylabel=name, title=title)
+    return paths

@@ -1,0 +1,219 @@
+"""Cross-entropy-method planning in token space (REFERENCE.md section 6), as one jitted program.
+
+For each planning problem (context frames + goal tokens) CEM samples candidates from a Gaussian
+over control points, expands them to per-step actions (``trajectory_samplers``), rolls every
+candidate out with the world model, scores the **final** predicted latent against the goal with
+the DINO distance, and refits the Gaussian to the elites. Problems are ``vmap``ped, the
+optimisation steps run in ``lax.scan``, and :func:`plan_sharded` spreads problems over devices.
+
+The world model enters as a static ``rollout_fn(variables, context [N, C, L, D], actions [N, T, 3],
+frames_per_step: int, key) -> tokens [N, T, L, D]`` (normalized actions; each step predicts
+``frames_per_step`` frames ahead, ``rel_t = frames_per_step / 128``); :class:`WorldModelRollout`
+makes one from a world model's ``apply``. Variables are an argument of the jitted program, never
+closed over. Pass the same (or an equal) ``rollout_fn`` each call: a fresh lambda recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from rae_nwm_jax.flow.rollout import rollout
+from rae_nwm_jax.flow.samplers import SamplerConfig
+from rae_nwm_jax.planning import trajectory_samplers as ts
+from rae_nwm_jax.planning.scores import dino_distance
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelRollout:
+    """A ``rollout_fn`` for :func:`cem_plan` from ``apply_fn(variables, x_t, t, y, x_cond, rel_t)``.
+
+    Sequential rollout (``flow.rollout.rollout``): predictions are fed back as context. Hashable,
+    so equal instances reuse the compiled planner.
+    """
+
+    apply_fn: Callable
+    sampler: SamplerConfig = SamplerConfig()
+
+    def __call__(self, variables, context, actions, frames_per_step, key):
+        return rollout(self.apply_fn, variables, key, context, actions, frames_per_step, self.sampler)
+
+
+@dataclasses.dataclass(frozen=True)
+class CEMConfig:
+    """CEM settings. Defaults are the authors' planning script (120 samples, top-3, 1 step)."""
+
+    num_samples: int = 120
+    horizon: int = 8  # per-step actions; the goal is ``horizon`` frames ahead
+    num_elites: int = 3  # NWM uses 5
+    opt_steps: int = 1  # the authors' script uses 1; the paper sweeps 1..15
+    sampler: str = "curve"  # "curve" (3 control points) or "line" (1)
+    rollout_stride: int = 1  # frames per world-model step; actions are summed per stride
+    num_repeat_eval: int = 1  # rollouts averaged per candidate (the world model is stochastic)
+
+    def __post_init__(self):
+        ts.num_control_points(self.sampler)  # validates the name
+        if not 2 <= self.num_elites <= self.num_samples:
+            raise ValueError(f"CEMConfig: num_elites={self.num_elites} must be in [2, num_samples="
+                             f"{self.num_samples}] (the unbiased std needs two elites)")
+        if self.opt_steps < 1 or self.num_repeat_eval < 1:
+            raise ValueError("CEMConfig: opt_steps and num_repeat_eval must be >= 1")
+        if self.rollout_stride < 1 or self.horizon % self.rollout_stride:
+            raise ValueError(f"CEMConfig: horizon={self.horizon} must be a positive multiple of "
+                             f"rollout_stride={self.rollout_stride}")
+
+    @property
+    def num_control_points(self) -> int:
+        return ts.num_control_points(self.sampler)
+
+    @property
+    def rollout_steps(self) -> int:
+        return self.horizon // self.rollout_stride
+
+
+class CEMResult(NamedTuple):
+    """Planner output for ``N`` problems (``P`` control points, ``H`` steps, ``S`` opt steps)."""
+
+    mu: jax.Array  # [N, P, 3] the plan: final Gaussian mean over (dx, dy, b)
+    sigma: jax.Array  # [N, P, 3] final Gaussian std
+    actions: jax.Array  # [N, H, 3] the plan's per-step actions (normalized dxy, yaw rad)
+    trajectory: jax.Array  # [N, H, 2] cumsum of unnormalized dxy, waypoint-spacing units
+    final_yaw: jax.Array  # [N] sum of per-step yaws, radians
+    score: jax.Array  # [N] DINO distance of the plan's final predicted latent to the goal
+    elite_scores: jax.Array  # [N, S, K] elite scores of each optimisation step, ascending
+
+
+def stride_actions(actions, stride: int):
+    """Sum per-step actions ``[..., H, 3]`` over groups of ``stride`` -> ``[..., H / stride, 3]``.
+
+    Both dxy (min-max with symmetric bounds is linear) and yaw add, as in the reference rollout.
+    """
+    h = actions.shape[-2]
+    return actions.reshape(*actions.shape[:-2], h // stride, stride, 3).sum(axis=-2)
+
+
+def cem_update(samples, scores, num_elites: int):
+    """CEM refit: the ``num_elites`` lowest-score samples give ``mu = mean``, ``sigma = std``.
+
+    Args:
+      samples: ``[M, P, 3]`` candidates; scores: ``[M]`` (lower is better).
+    Returns:
+      ``(mu [P, 3], sigma [P, 3], elite_scores [K])`` with the unbiased (ddof=1) std.
+    """
+    neg_top, idx = jax.lax.top_k(-scores, num_elites)
+    elites = samples[idx]
+    return elites.mean(axis=0), elites.std(axis=0, ddof=1), -neg_top
+
+
+def _score_candidates(variables, context, goal, ctrl, key, rollout_fn, cfg: CEMConfig):
+    """DINO distance ``[M]`` of each candidate ``ctrl [M, P, 3]`` for one problem.
+
+    ``context [C, L, D]``, ``goal [L, D]``; each candidate is rolled out ``num_repeat_eval``
+    times with independent noise and the scores averaged.
+    """
+    m = ctrl.shape[0]
+    actions = jax.vmap(ts.candidate_actions, in_axes=(0, None))(ctrl, cfg.horizon)
+    actions = stride_actions(actions, cfg.rollout_stride)
+    reps = cfg.num_repeat_eval
+    actions = jnp.tile(actions, (reps, 1, 1))
+    ctx = jnp.broadcast_to(context, (reps * m, *context.shape))
+    pred = rollout_fn(variables, ctx, actions, cfg.rollout_stride, key)
+    expected = (reps * m, cfg.rollout_steps, *context.shape[1:])
+    if pred.shape != expected:
+        raise ValueError(f"rollout_fn returned shape {pred.shape}, expected {expected} "
+                         "([N, T, L, D] predicted tokens for every step)")
+    return dino_distance(pred[:, -1], goal).reshape(reps, m).mean(axis=0)
+
+
+def _plan_one(variables, context, goal, mu0, sigma0, key, rollout_fn, cfg: CEMConfig):
+    """CEM for one problem: ``context [C, L, D]``, ``goal [L, D]``, prior ``mu0, sigma0 [P, 3]``."""
+
+    k_eps, k_roll = jax.random.split(key)
+    # All steps' noise in one draw: fewer PRNG instances keeps the CPU compile short.
+    eps = jax.random.normal(k_eps, (cfg.opt_steps, cfg.num_samples, *mu0.shape), mu0.dtype)
+    roll_keys = jax.random.split(k_roll, cfg.opt_steps + 1)
+
+    def step(carry, xs):
+        mu, sigma = carry
+        step_eps, step_key = xs
+        samples = mu + sigma * step_eps
+        scores = _score_candidates(variables, context, goal, samples, step_key, rollout_fn, cfg)
+        mu, sigma, elite_scores = cem_update(samples, scores, cfg.num_elites)
+        return (mu, sigma), elite_scores
+
+    (mu, sigma), elite_scores = jax.lax.scan(step, (mu0, sigma0), (eps, roll_keys[:-1]))
+    score = _score_candidates(variables, context, goal, mu[None], roll_keys[-1], rollout_fn, cfg)[0]
+    actions = ts.candidate_actions(mu, cfg.horizon)
+    return CEMResult(mu=mu, sigma=sigma, actions=actions,
+                     trajectory=ts.predicted_trajectory(actions),
+                     final_yaw=actions[:, 2].sum(), score=score, elite_scores=elite_scores)
+
+
+def _check_inputs(context, goal, mu0, sigma0, cfg: CEMConfig):
+    if context.ndim != 4 or goal.ndim != 3 or context.shape[0] != goal.shape[0] \
+            or context.shape[2:] != goal.shape[1:]:
+        raise ValueError(f"cem_plan: expected context [N, C, L, D] and goal [N, L, D], got "
+                         f"{context.shape} and {goal.shape}")
+    want = (cfg.num_control_points, 3)
+    for name, a in (("mu0", mu0), ("sigma0", sigma0)):
+        if a.shape[-2:] != want or a.ndim not in (2, 3):
+            raise ValueError(f"cem_plan: {name} has shape {a.shape}; the {cfg.sampler!r} sampler "
+                             f"needs [{want[0]}, 3] or [N, {want[0]}, 3] (see Prior.arrays)")
+
+
+@functools.partial(jax.jit, static_argnames=("rollout_fn", "cfg"))
+def cem_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEMConfig) -> CEMResult:
+    """Plan ``N`` problems at once.
+
+    Args:
+      variables: world-model variables, passed to ``rollout_fn`` unchanged.
+      context: ``[N, C, L, D]`` context tokens; goal: ``[N, L, D]`` goal tokens.
+      mu0, sigma0: prior ``[P, 3]`` (shared) or ``[N, P, 3]`` (per problem), normalized units.
+      key: PRNG key; problem ``i`` uses ``fold_in(key, i)``, so results do not depend on ``N``.
+    Returns:
+      :class:`CEMResult` with a leading problem axis.
+    """
+    _check_inputs(context, goal, mu0, sigma0, cfg)
+    n = context.shape[0]
+    mu0 = jnp.broadcast_to(mu0, (n, *mu0.shape[-2:])).astype(jnp.float32)
+    sigma0 = jnp.broadcast_to(sigma0, (n, *sigma0.shape[-2:])).astype(jnp.float32)
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(n))
+    plan_one = functools.partial(_plan_one, rollout_fn=rollout_fn, cfg=cfg)
+    return jax.vmap(plan_one, in_axes=(None, 0, 0, 0, 0, 0))(
+        variables, context, goal, mu0, sigma0, keys)
+
+
+def problem_mesh(devices=None) -> Mesh:
+    """A 1-D mesh with axis ``"problems"`` over ``devices`` (default: all devices)."""
+    devices = jax.devices() if devices is None else devices
+    return Mesh(np.asarray(devices), ("problems",))
+
+
+def plan_sharded(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEMConfig,
+                 mesh: Mesh | None = None) -> CEMResult:
+    """:func:`cem_plan` with problems sharded over a 1-D mesh and variables replicated.
+
+    ``N`` is padded (repeating the last problem) to a multiple of the mesh size; the padding is
+    dropped from the result, which equals the unsharded result for the same ``key``.
+    """
+    mesh = problem_mesh() if mesh is None else mesh
+    n = context.shape[0]
+    pad = -n % mesh.size
+
+    def padded(a):
+        a = jnp.asarray(a)
+        if pad:
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0)
+        return jax.device_put(a, NamedSharding(mesh, PartitionSpec("problems")))
+
+    per_problem = [padded(a) if a.ndim == 3 else a for a in (mu0, sigma0)]
+    variables = jax.device_put(variables, NamedSharding(mesh, PartitionSpec()))
+    result = cem_plan(variables, padded(context), padded(goal), *per_problem, key,
+                      rollout_fn=rollout_fn, cfg=cfg)
+    return jax.tree.map(lambda a: a[:n], result) if pad else result

@@ -1,0 +1,104 @@
+"""CEM candidate parametrisations: the "curve" and "line" samplers (REFERENCE.md section 6).
+
+A candidate is a ``[P, 3]`` array of control points ``(dx, dy, b)``: ``P = 3`` for "curve",
+``P = 1`` for "line". It expands to ``H`` per-step actions ``[H, 3]`` = ``(dx, dy, yaw)`` in the
+training action convention (REFERENCE.md section 7): ``dx, dy`` in waypoint-spacing units
+min-max normalized with min -64 / max 64 (``rae_nwm_jax.data.actions``), ``yaw`` in radians.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from rae_nwm_jax.data.actions import unnormalize_xy
+
+SAMPLER_CONTROL_POINTS = {"curve": 3, "line": 1}
+
+
+@dataclasses.dataclass(frozen=True)
+class Prior:
+    """Initial CEM Gaussian over one control point ``(dx, dy, b)``, normalized units."""
+
+    mu: tuple[float, float, float]
+    sigma: tuple[float, float, float]
+
+    def arrays(self, num_control_points: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(mu, sigma)``, each ``[P, 3]`` float32, the same prior at every control point."""
+        mu = np.tile(np.asarray(self.mu, np.float32), (num_control_points, 1))
+        sigma = np.tile(np.asarray(self.sigma, np.float32), (num_control_points, 1))
+        return mu, sigma
+
+
+# Reference planning priors (authors' data_hyperparams_plan.yaml). "default" is this project's
+# generic prior for other datasets: ~0.6 spacings forward per step, broad lateral/turn spread.
+PRIORS = {
+    "recon": Prior((0.01367, 0.0, 0.0), (0.00117, 0.00625, 0.1)),
+    "scand": Prior((0.015, 0.0, 0.0), (0.005, 0.003, 0.1)),
+    "sacson": Prior((0.005, 0.0, 0.0), (0.01, 0.01, 0.1)),
+    "default": Prior((0.01, 0.0, 0.0), (0.01, 0.01, 0.1)),
+}
+
+
+def get_prior(dataset: str) -> Prior:
+    """The planning prior for ``dataset``; unknown names get an error listing the known ones."""
+    if dataset not in PRIORS:
+        raise KeyError(f"no CEM prior for dataset {dataset!r}; known: {sorted(PRIORS)} "
+                       "(use 'default' or pass a Prior)")
+    return PRIORS[dataset]
+
+
+def num_control_points(sampler: str) -> int:
+    """Control points per candidate for ``sampler`` ("curve" -> 3, "line" -> 1)."""
+    if sampler not in SAMPLER_CONTROL_POINTS:
+        raise ValueError(f"unknown trajectory sampler {sampler!r}; choose one of "
+                         f"{sorted(SAMPLER_CONTROL_POINTS)}")
+    return SAMPLER_CONTROL_POINTS[sampler]
+
+
+def interpolate_align_corners(ctrl, steps: int):
+    """Linear interpolation of ``ctrl [P, C]`` to ``[steps, C]`` with aligned end points.
+
+    Matches ``F.interpolate(mode="linear", align_corners=True)``: output j samples the control
+    polyline at ``j * (P - 1) / (steps - 1)``; a single control point is repeated.
+    """
+    p = ctrl.shape[0]
+    if p == 1 or steps == 1:
+        return jnp.broadcast_to(ctrl[:1], (steps, ctrl.shape[1]))
+    pos = jnp.arange(steps, dtype=jnp.float32) * ((p - 1) / (steps - 1))
+    lo = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, p - 2)
+    w = (pos - lo)[:, None]
+    return ctrl[lo] * (1.0 - w) + ctrl[lo + 1] * w
+
+
+def heading_deltas(dxy):
+    """Per-step yaw ``[H]`` from steps ``dxy [H, 2]`` (waypoint-spacing units).
+
+    ``diff(atan2(dy, dx))`` with a leading 0 heading, so the first step turns to its own heading
+    (REFERENCE.md section 6; not wrapped, as in the reference).
+    """
+    heading = jnp.arctan2(dxy[:, 1], dxy[:, 0])
+    return jnp.diff(heading, prepend=jnp.zeros((1,), heading.dtype))
+
+
+def candidate_actions(ctrl, horizon: int):
+    """Expand one candidate ``ctrl [P, 3]`` of ``(dx, dy, b)`` to actions ``[horizon, 3]``.
+
+    ``(dx, dy)`` are interpolated (normalized units); yaw is :func:`heading_deltas` of the
+    un-normalized steps, plus ``b * pi`` on the last step, applied once (NWM applies it twice).
+    """
+    ndxy = interpolate_align_corners(ctrl[:, :2], horizon)
+    yaw = heading_deltas(unnormalize_xy(ndxy))
+    yaw = yaw.at[-1].add(ctrl[-1, 2] * jnp.pi)
+    return jnp.concatenate([ndxy, yaw[:, None]], axis=-1)
+
+
+def predicted_trajectory(actions):
+    """Positions ``[..., H, 2]`` (waypoint-spacing units) of actions ``[..., H, 3]``.
+
+    ``cumsum(unnormalize(dxy))`` as in the reference evaluation (steps are summed in the start
+    frame, not composed in SE(2)); the final yaw is ``actions[..., 2].sum(-1)``.
+    """
+    return jnp.cumsum(unnormalize_xy(actions[..., :2]), axis=-2)
