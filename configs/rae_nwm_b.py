@@ -1,0 +1,76 @@
+"""RAE-NWM as in the paper: CDiT-B/2 + DDT head (REFERENCE section 3), learned dynamics gate."""
+
+
+def get_config():
+    return {
+        "model": {
+            "in_dim": 768,
+            "grid": 16,
+            "hidden": 768,
+            "depth": 12,
+            "heads": 12,
+            "mlp_ratio": 4.0,
+            "context": 4,
+            "head_hidden": 2048,
+            "head_depth": 2,
+            "head_heads": 16,
+            "head_mlp_ratio": 4.0,
+            "use_ddt_head": True,
+            "conditioning": "learned_gate",
+            "fourier_dim": 256,
+            "rope_theta": 1e4,
+            "dtype": "bfloat16",
+        },
+        # Reference recipe (REFERENCE section 8); `configs/paper_recipe.py` has the paper text's.
+        "train": {
+            "objective": "flow",  # "flow" (Eq. 5) or "dino_reg" (supplement C)
+            "time_sampling": "uniform",  # or "logit_normal" (RAE)
+            "time_shift": None,  # None: sqrt(L * D / 4096)
+            "lr": 1e-4,
+            "end_lr": 1e-6,
+            "warmup_steps": 0,
+            "decay_steps": None,  # None: num_steps
+            "b1": 0.9,
+            "b2": 0.95,
+            "eps": 1e-8,
+            "weight_decay": 0.0,
+            "grad_clip": 1.0,
+            "ema_decay": 0.9999,
+            # Observations per global batch; each has data.goals_per_obs goals (reference: 4 x 4 per GPU).
+            "global_batch": 8,
+            "num_steps": 500_000,
+            "seed": 0,
+            "log_every": 50,
+            "checkpoint_every": 5_000,
+            "keep_checkpoints": 3,
+            "async_checkpointing": True,
+            "eval_every": 10_000,
+            "eval_batches": 8,
+            "progress": True,
+            "tensorboard": True,
+        },
+        # Devices: data x fsdp (-1 fills the rest). Rules: first (regex over param path, action) match.
+        "mesh": {
+            "data": -1,
+            "fsdp": 1,
+            "rules": [(r".*kernel", "fsdp"), (r".*", "replicate")],
+            "fsdp_min_size": 1 << 16,
+        },
+        "data": {
+            "source": "nwm",  # "nwm" (token cache of NWM-format data) or "synthetic"
+            "root": "data",
+            "datasets": ["recon", "scand", "sacson", "tartan_drive", "go_stanford"],
+            "split": "train",
+            "eval_split": "test",
+            "split_root": None,
+            "token_cache": None,
+            "spacings": None,
+            "goals_per_obs": 4,
+            "max_horizon": 64,
+            "seed": 0,
+            "policy": "error",
+            "num_threads": 4,
+            "prefetch": 8,
+            "num_workers": 0,
+        },
+    }

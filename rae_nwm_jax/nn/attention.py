@@ -1,0 +1,94 @@
+"""Attention layers of CDiT-DH (REFERENCE section 3). Tokens are ``[N, L, D]``, heads split D contiguously."""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from rae_nwm_jax.nn.init import linear_init
+from rae_nwm_jax.nn.rope import apply_rope
+
+
+def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """``softmax(q k^T / sqrt(hd)) v`` with q ``[N, Lq, H, hd]``, k, v ``[N, Lk, H, hd]`` -> ``[N, Lq, H, hd]``.
+
+    Logits and softmax are float32 whatever the compute dtype.
+    """
+    logits = jnp.einsum("nqhd,nkhd->nhqk", q, k, preferred_element_type=jnp.float32) * q.shape[-1] ** -0.5
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    return jnp.einsum("nhqk,nkhd->nqhd", probs, v)
+
+
+def split_heads(x: jax.Array, heads: int) -> jax.Array:
+    """``[N, L, D] -> [N, L, H, D/H]`` (heads are contiguous channel blocks, as in torch)."""
+    return x.reshape(*x.shape[:2], heads, x.shape[-1] // heads)
+
+
+class SelfAttention(nn.Module):
+    """Self-attention with a fused ``qkv`` projection (with bias) and 2D RoPE on q and k.
+
+    ``x [N, L, D]``, ``rope = (cos, sin)`` each ``[L, D/heads]`` -> ``[N, L, D]``. Params ``qkv``
+    (D -> 3D, packed q;k;v then heads, as torch's ``reshape(N, L, 3, H, hd)``) and ``proj``.
+    """
+
+    heads: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
+        n, length, dim = x.shape
+        qkv = nn.Dense(3 * dim, dtype=self.dtype, name="qkv", **linear_init())(x)
+        q, k, v = jnp.moveaxis(qkv.reshape(n, length, 3, self.heads, dim // self.heads), 2, 0)
+        q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+        out = scaled_dot_product(q, k, v).reshape(n, length, dim)
+        return nn.Dense(dim, dtype=self.dtype, name="proj", **linear_init())(out)
+
+
+class PackedInProjection(nn.Module):
+    """torch MHA's packed input projection: ``kernel [D, 3D]`` (q;k;v columns), ``bias [3D]``.
+
+    ``x [N, Lq, D]``, ``ctx [N, Lk, D]`` -> ``q [N, Lq, D]``, ``k, v [N, Lk, D]``.
+    """
+
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, ctx: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        dim = x.shape[-1]
+        # torch: xavier_uniform_ over the whole [3D, D] weight (fan_in D, fan_out 3D), zero bias
+        kernel = self.param("kernel", nn.initializers.xavier_uniform(), (dim, 3 * dim), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (3 * dim,), jnp.float32)
+        kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
+        x, ctx = x.astype(self.dtype), ctx.astype(self.dtype)
+        q = x @ kernel[:, :dim] + bias[:dim]
+        k = ctx @ kernel[:, dim : 2 * dim] + bias[dim : 2 * dim]
+        v = ctx @ kernel[:, 2 * dim :] + bias[2 * dim :]
+        return q, k, v
+
+
+class CrossAttention(nn.Module):
+    """``torch.nn.MultiheadAttention(D, heads, bias=True, add_bias_kv=True)`` with its parameter packing.
+
+    ``x [N, Lq, D]`` attends to ``ctx [N, Lk, D]`` plus one learned key/value token appended after the
+    projection (``bias_k``, ``bias_v`` ``[1, 1, D]``), so ``Lk + 1`` keys; no RoPE, no mask.
+    Params: ``in_proj/kernel [D, 3D]`` (= ``in_proj_weight.T``), ``in_proj/bias [3D]``, ``bias_k``,
+    ``bias_v``, ``out_proj``.
+    """
+
+    heads: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, ctx: jax.Array) -> jax.Array:
+        n, lq, dim = x.shape
+        # torch initializes bias_k/bias_v with xavier_normal_ on [1, 1, D]: fan_in = fan_out = D
+        kv_init = nn.initializers.normal(dim**-0.5)
+        bias_k = self.param("bias_k", kv_init, (1, 1, dim), jnp.float32)
+        bias_v = self.param("bias_v", kv_init, (1, 1, dim), jnp.float32)
+        q, k, v = PackedInProjection(dtype=self.dtype, name="in_proj")(x, ctx)
+        k = jnp.concatenate([k, jnp.broadcast_to(bias_k, (n, 1, dim)).astype(k.dtype)], axis=1)
+        v = jnp.concatenate([v, jnp.broadcast_to(bias_v, (n, 1, dim)).astype(v.dtype)], axis=1)
+        q, k, v = (split_heads(a, self.heads) for a in (q, k, v))
+        out = scaled_dot_product(q, k, v).reshape(n, lq, dim)
+        return nn.Dense(dim, dtype=self.dtype, name="out_proj", **linear_init())(out)
