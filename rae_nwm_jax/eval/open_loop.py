@@ -1,0 +1,375 @@
+"""Open-loop evaluation against logged test trajectories (REFERENCE.md sections 6 and 10).
+
+Nothing here acts in an environment: predictions and plans are compared with what the logged
+trajectory did. Two evaluations:
+
+* :func:`evaluate_prediction` -- direct ("time") prediction at horizons 1/2/4/8/16 s and
+  sequential rollouts (16 s, 32 s) at 4 fps, scored by the DINO distance in token space (mean and
+  std per horizon) next to the "copy the last context frame" baseline; optionally the DINO
+  distance of decoded-then-re-encoded predictions and pixel metrics (``pixel_metrics``).
+* :func:`planning_baselines` -- world-model-free planners (a random draw from the CEM prior, the
+  prior mean) scored like ``trajectory_metrics.evaluate_planning``'s CEM plans (ATE / RPE / final
+  position and yaw error against the logged poses), on the same problems.
+
+Tokens are channels-last: a trajectory's tokens are ``[T, L, D]``, contexts ``[N, C, L, D]``.
+Horizons are counted in frames (4 fps: 4 frames = 1 s); one rollout step advances one frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rae_nwm_jax.data import actions as actions_lib
+from rae_nwm_jax.data import nwm_format
+from rae_nwm_jax.eval import frechet, plots, trajectory_metrics
+from rae_nwm_jax.flow.rollout import predict, rel_time, rollout
+from rae_nwm_jax.flow.samplers import SamplerConfig
+from rae_nwm_jax.planning import trajectory_samplers as ts
+from rae_nwm_jax.planning.cem import CEMConfig
+from rae_nwm_jax.planning.scores import dino_distance
+
+FPS = 4
+EncodeFn = Callable[[np.ndarray], np.ndarray]  # images [B, H, W, 3] in [0, 1] -> tokens [B, L, D]
+DecodeFn = Callable[[np.ndarray], np.ndarray]  # tokens [B, L, D] -> images [B, H, W, 3] in [0, 1]
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalTrajectory:
+    """One test trajectory: ``tokens [T, L, D]``, ``positions [T, 2]`` m, ``yaws [T]`` rad.
+
+    ``spacing`` is the dataset's ``metric_waypoint_spacing`` (m); ``frames_dir`` holds the JPEGs
+    ``{t}.jpg`` when known (needed only for pixel metrics against the real frames).
+    """
+
+    name: str
+    tokens: np.ndarray
+    positions: np.ndarray
+    yaws: np.ndarray
+    spacing: float
+    frames_dir: Path | None = None
+
+    def __len__(self) -> int:
+        return len(self.yaws)
+
+
+def load_trajectories(data_root, dataset: str, split: str = "test", *, cache=None,
+                      encode_fn: EncodeFn | None = None, image_size: int = nwm_format.IMAGE_SIZE,
+                      split_root=None, batch_size: int = 16,
+                      max_trajectories: int | None = None) -> list[EvalTrajectory]:
+    """The ``split`` trajectories of ``dataset``, with tokens from ``cache`` or ``encode_fn``.
+
+    Poses always come from ``data_root`` (``traj_data.pkl``); tokens from a token cache
+    directory (``rae-nwm cache-tokens``) when ``cache`` is given, else every frame is encoded
+    with ``encode_fn`` exactly as the cache would (``load_frame`` -> [0, 1]).
+    """
+    from rae_nwm_jax.data.token_cache import TokenCache
+
+    if cache is None and encode_fn is None:
+        raise ValueError("load_trajectories needs a token cache (cache=) or an encoder (encode_fn=)")
+    store = TokenCache(cache) if cache is not None else None
+    spacing = nwm_format.spacing_for(dataset)
+    trajs = nwm_format.load_split(data_root, dataset, split, split_root=split_root)
+    if not trajs:
+        raise ValueError(f"no {split} trajectories for dataset {dataset!r} under {data_root}")
+    out = []
+    for tr in trajs[:max_trajectories]:
+        if store is not None:
+            store.check(tr)
+            tokens = np.asarray(store.tokens(dataset, tr.name), np.float32)
+        else:
+            chunks = []
+            for s in range(0, len(tr), batch_size):
+                frames = np.stack([nwm_format.load_frame(tr.frame_path(t), image_size)
+                                   for t in range(s, min(s + batch_size, len(tr)))])
+                chunks.append(np.asarray(encode_fn(frames.astype(np.float32) / 255.0), np.float32))
+            tokens = np.concatenate(chunks)
+        out.append(EvalTrajectory(tr.name, tokens, tr.positions, tr.yaws, spacing, tr.path))
+    return out
+
+
+def windows(trajs: Sequence[EvalTrajectory], context: int, frames: int, *, stride: int,
+            max_windows: int | None = None) -> list[tuple[int, int]]:
+    """Start points ``(trajectory index, t)``: context ``t-C+1..t`` and ``frames`` future frames.
+
+    ``t`` runs from ``C-1`` to ``T-1-frames`` every ``stride`` frames; with ``max_windows`` an
+    evenly spaced subset is kept (deterministic). Empty when no trajectory is long enough.
+    """
+    out = [(i, t) for i, tr in enumerate(trajs) for t in range(context - 1, len(tr) - frames, stride)]
+    if max_windows is not None and len(out) > max_windows:
+        out = [out[j] for j in np.linspace(0, len(out) - 1, max_windows).round().astype(int)]
+    return out
+
+
+def step_actions_at(tr: EvalTrajectory, t: int, frames: int) -> np.ndarray:
+    """Logged per-step actions ``[frames, 3]`` from frame ``t`` on (normalized, section 7)."""
+    sl = slice(t, t + frames + 1)
+    return np.asarray(actions_lib.step_deltas(tr.positions[sl], tr.yaws[sl], tr.spacing), np.float32)
+
+
+def _gather(trajs, wins, context, frames):
+    """Contexts ``[N, C, L, D]``, futures ``[N, frames, L, D]`` and step actions ``[N, frames, 3]``."""
+    ctx = np.stack([trajs[i].tokens[t - context + 1: t + 1] for i, t in wins])
+    fut = np.stack([trajs[i].tokens[t + 1: t + frames + 1] for i, t in wins])
+    acts = np.stack([step_actions_at(trajs[i], t, frames) for i, t in wins])
+    return ctx, fut, acts
+
+
+def _batches(n: int, batch_size: int):
+    """Index arrays of ``batch_size`` covering ``range(n)``; the last is padded by repetition."""
+    for s in range(0, n, batch_size):
+        idx = np.arange(s, min(s + batch_size, n))
+        yield idx, np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
+
+
+def _mean_std(x) -> dict:
+    x = np.asarray(x, np.float64)
+    return {"mean": float(x.mean()), "std": float(x.std()), "n": int(x.size)}
+
+
+@dataclasses.dataclass(frozen=True)
+class PredictionConfig:
+    """What :func:`evaluate_prediction` measures. Horizons and rollout lengths are in frames (4 fps)."""
+
+    horizons: tuple[int, ...] = (4, 8, 16, 32, 64)  # direct prediction: 1, 2, 4, 8, 16 s
+    rollout_lengths: tuple[int, ...] = (64, 128)  # sequential rollouts: 16 s, 32 s
+    context: int = 4
+    stride: int = 16  # frames between evaluation windows along a trajectory
+    max_windows: int | None = 256  # per horizon
+    batch_size: int = 8
+    sampler: SamplerConfig = SamplerConfig()
+
+
+class _Decoded:
+    """Accumulates the metrics of decoded predictions for one horizon."""
+
+    def __init__(self, decode_fn, encode_fn, image_metrics, feature_fns):
+        self.decode_fn, self.encode_fn = decode_fn, encode_fn
+        self.image_metrics, self.feature_fns = image_metrics or {}, feature_fns or {}
+        self.values: dict[str, list] = {"dino_decoded": []}
+        self.feats: dict[str, tuple[list, list]] = {k: ([], []) for k in self.feature_fns}
+
+    def add(self, pred_tokens, gt_tokens, load_gt_images):
+        """``load_gt_images(size)``: the real frames at the decoder's resolution, or None."""
+        images = np.asarray(self.decode_fn(pred_tokens), np.float32)
+        self.values["dino_decoded"].append(np.asarray(dino_distance(self.encode_fn(images), gt_tokens)))
+        if not (self.image_metrics or self.feature_fns):
+            return
+        gt_images = load_gt_images(images.shape[1])
+        if gt_images is None:
+            return
+        for name, fn in self.image_metrics.items():
+            self.values.setdefault(name, []).append(np.asarray(fn(images, gt_images)))
+        for name, fn in self.feature_fns.items():
+            self.feats[name][0].append(np.asarray(fn(images)))
+            self.feats[name][1].append(np.asarray(fn(gt_images)))
+
+    def summary(self) -> dict:
+        out = {k: _mean_std(np.concatenate(v)) for k, v in self.values.items() if v}
+        for name, (pred, gt) in self.feats.items():
+            if pred:
+                out[name] = {"value": frechet.frechet_distance_from_features(np.concatenate(pred), np.concatenate(gt)),
+                             "n": int(sum(len(p) for p in pred))}
+        return out
+
+
+def _gt_loader(trajs, wins, offset: int):
+    """``size -> frames [N, size, size, 3]`` in [0, 1] at ``t + offset`` per window (None if not on disk)."""
+
+    def load(size):
+        if any(trajs[i].frames_dir is None for i, _ in wins):
+            return None
+        return np.stack([nwm_format.load_frame(trajs[i].frames_dir / f"{t + offset}.jpg", size)
+                         for i, t in wins]).astype(np.float32) / 255.0
+
+    return load
+
+
+def evaluate_prediction(apply_fn, variables, trajs: Sequence[EvalTrajectory], key,
+                        cfg: PredictionConfig = PredictionConfig(), *,
+                        decode_fn: DecodeFn | None = None, encode_fn: EncodeFn | None = None,
+                        image_metrics: Mapping[str, Callable] | None = None,
+                        feature_fns: Mapping[str, Callable] | None = None) -> dict:
+    """Direct prediction and sequential rollouts on ``trajs`` (section 6).
+
+    Direct: for each horizon ``h`` the logged per-step actions are composed in SE(2) into one
+    action and ``rel_t = h / 128``; the prediction is compared with the frame ``h`` ahead.
+    Rollout: one logged action per step fed back through the context; the distance is read at
+    every step and reported at each horizon up to the rollout length. Horizons longer than every
+    trajectory allows are listed under ``"skipped"``.
+
+    Optional decoded metrics (all per horizon): with ``decode_fn`` and ``encode_fn``,
+    ``dino_decoded`` = DINO distance between ``encode_fn(decode_fn(pred))`` and the logged tokens;
+    with the real frames on disk, ``image_metrics`` (``fn(pred, gt) -> [B]``, e.g. LPIPS) and
+    ``feature_fns`` (``fn(images) -> [B, F]``, e.g. FID's Inception features; the Frechet
+    distance is taken over all windows of the horizon).
+
+    Returns a JSON-able dict ``{"direct": {frames: metrics}, "rollout_<R>": {...}, "skipped": [...]}``.
+    """
+    if decode_fn is not None and encode_fn is None:
+        raise ValueError("evaluate_prediction: decode_fn needs encode_fn to re-encode the decoded frames")
+    make_dec = None if decode_fn is None else (lambda: _Decoded(decode_fn, encode_fn, image_metrics, feature_fns))
+    c, bs = cfg.context, cfg.batch_size
+    results: dict = {"direct": {}, "skipped": []}
+    for hi, h in enumerate(cfg.horizons):
+        wins = windows(trajs, c, h, stride=cfg.stride, max_windows=cfg.max_windows)
+        if not wins:
+            results["skipped"].append(f"direct {h} frames: no trajectory has {c + h} frames")
+            continue
+        ctx, fut, acts = _gather(trajs, wins, c, h)
+        direct = np.asarray(actions_lib.compose_deltas(acts), np.float32)
+        gt = fut[:, -1]
+        dists = np.zeros(len(wins), np.float32)
+        dec = make_dec() if make_dec else None
+        for b, (idx, pad) in enumerate(_batches(len(wins), bs)):
+            k = jax.random.fold_in(jax.random.fold_in(key, hi), b)
+            pred = predict(apply_fn, variables, k, jnp.asarray(ctx[pad]), jnp.asarray(direct[pad]),
+                           rel_time(h), cfg.sampler)[: len(idx)]
+            dists[idx] = np.asarray(dino_distance(pred, gt[idx]))
+            if dec is not None:
+                dec.add(np.asarray(pred), gt[idx], _gt_loader(trajs, [wins[j] for j in idx], h))
+        results["direct"][h] = {"seconds": h / FPS, "dino": _mean_std(dists),
+                                "copy_last": _mean_std(dino_distance(ctx[:, -1], gt)),
+                                **(dec.summary() if dec is not None else {})}
+    for ri, r in enumerate(cfg.rollout_lengths):
+        wins = windows(trajs, c, r, stride=cfg.stride, max_windows=cfg.max_windows)
+        if not wins:
+            results["skipped"].append(f"rollout {r} frames: no trajectory has {c + r} frames")
+            continue
+        results[f"rollout_{r}"] = _evaluate_rollout(apply_fn, variables, trajs, wins, r, cfg,
+                                                    jax.random.fold_in(key, 1000 + ri), make_dec)
+    return results
+
+
+def _evaluate_rollout(apply_fn, variables, trajs, wins, r, cfg, key, make_dec):
+    """One sequential rollout of ``r`` steps per window; metrics at every reported horizon."""
+    c, bs = cfg.context, cfg.batch_size
+    ctx, fut, acts = _gather(trajs, wins, c, r)
+    dists = np.zeros((len(wins), r), np.float32)
+    report = sorted({h for h in cfg.horizons if h <= r} | {r})
+    decs = {h: make_dec() if make_dec else None for h in report}
+    for b, (idx, pad) in enumerate(_batches(len(wins), bs)):
+        pred = rollout(apply_fn, variables, jax.random.fold_in(key, b), jnp.asarray(ctx[pad]),
+                       jnp.asarray(acts[pad]), 1, cfg.sampler)[: len(idx)]
+        dists[idx] = np.asarray(dino_distance(pred, fut[idx]))
+        for h, d in decs.items():
+            if d is not None:
+                d.add(np.asarray(pred[:, h - 1]), fut[idx, h - 1], _gt_loader(trajs, [wins[j] for j in idx], h))
+    copy = np.asarray(dino_distance(ctx[:, -1:], fut))  # [N, r]
+    out = {h: {"seconds": h / FPS, "dino": _mean_std(dists[:, h - 1]), "copy_last": _mean_std(copy[:, h - 1]),
+               **(decs[h].summary() if decs[h] is not None else {})} for h in report}
+    out["per_step_dino_mean"] = dists.mean(axis=0).tolist()
+    out["per_step_copy_mean"] = copy.mean(axis=0).tolist()
+    return out
+
+
+def prediction_rows(results: dict) -> dict[str, dict[str, float]]:
+    """Table rows ``"<mode> <seconds>s"`` -> DINO mean and std, the copy baseline, other metrics.
+
+    Per-window metrics give their mean; set metrics (FID-like) their value; NaN where absent.
+    """
+    rows = {}
+    for mode, per_h in results.items():
+        if mode == "skipped":
+            continue
+        for m in per_h.values():
+            if not isinstance(m, dict):
+                continue
+            row = {"dino": m["dino"]["mean"], "dino std": m["dino"]["std"], "copy last": m["copy_last"]["mean"]}
+            row.update({name: v.get("mean", v.get("value")) for name, v in m.items()
+                        if isinstance(v, dict) and name not in ("dino", "copy_last")})
+            rows[f"{mode} {m['seconds']:g}s"] = row
+    cols = list(dict.fromkeys(c for r in rows.values() for c in r))
+    return {k: {c: r.get(c, float("nan")) for c in cols} for k, r in rows.items()}
+
+
+def plot_prediction(results: dict, out_dir) -> list[Path]:
+    """One PNG per metric: value vs horizon (s) for direct, each rollout and the copy baseline."""
+    out_dir = Path(out_dir)
+    metrics = sorted({name for mode, per_h in results.items() if mode != "skipped"
+                      for m in per_h.values() if isinstance(m, dict)
+                      for name, v in m.items() if isinstance(v, dict) and name != "copy_last"})
+    paths = []
+    for metric in metrics:
+        curves = {}
+        for mode, per_h in results.items():
+            if mode == "skipped":
+                continue
+            pts = [(m["seconds"], m[metric].get("mean", m[metric].get("value")))
+                   for m in per_h.values() if isinstance(m, dict) and metric in m]
+            if pts:
+                curves[mode] = {"x": [p[0] for p in pts], "y": [p[1] for p in pts]}
+            if metric == "dino" and mode == "direct":
+                curves["copy last frame"] = {"x": [m["seconds"] for m in per_h.values()],
+                                             "y": [m["copy_last"]["mean"] for m in per_h.values()]}
+        path = out_dir / f"{metric}_vs_horizon.png"
+        _plot_xy(path, curves, xlabel="horizon (s)", ylabel=metric)
+        paths.append(path)
+    for mode, per_h in results.items():
+        if mode.startswith("rollout_"):
+            steps = np.arange(1, len(per_h["per_step_dino_mean"]) + 1) / FPS
+            path = out_dir / f"{mode}_dino_per_step.png"
+            plots.plot_curves(path, steps, {"rollout": {"y": per_h["per_step_dino_mean"]},
+                                            "copy last frame": {"y": per_h["per_step_copy_mean"]}},
+                              xlabel="time (s)", ylabel="dino", title=mode)
+            paths.append(path)
+    return paths
+
+
+def _plot_xy(path, curves, *, xlabel, ylabel):
+    """``plots.plot_curves`` for curves that each have their own x values (resampled on the union)."""
+    xs = sorted({x for c in curves.values() for x in c["x"]})
+    resampled = {name: {"y": [dict(zip(c["x"], c["y"])).get(x, np.nan) for x in xs]} for name, c in curves.items()}
+    plots.plot_curves(path, xs, resampled, xlabel=xlabel, ylabel=ylabel, logx=len(xs) > 1)
+
+
+# ------------------------------------------------------------------------------------ planning
+
+
+@functools.partial(jax.jit, static_argnames=("horizon",))
+def prior_sample_plans(key, mu0, sigma0, *, horizon: int):
+    """One candidate per problem drawn from the CEM prior, expanded like a CEM candidate.
+
+    ``mu0, sigma0 [N, P, 3]`` -> ``(trajectory [N, H, 2], final_yaw [N])`` in the planner's units.
+    With ``sigma0 = 0`` this is the prior's mean candidate.
+    """
+    ctrl = mu0 + sigma0 * jax.random.normal(key, mu0.shape, mu0.dtype)
+    acts = jax.vmap(ts.candidate_actions, in_axes=(0, None))(ctrl, horizon)
+    return ts.predicted_trajectory(acts), acts[..., 2].sum(-1)
+
+
+def planning_baselines(trajectories, spacing: float, cfg: CEMConfig, prior: ts.Prior, key, *,
+                       context: int = 4, every: int = 8,
+                       max_problems: int | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """World-model-free baselines for ``trajectory_metrics.evaluate_planning`` on the same problems.
+
+    "random (prior sample)": one draw from the CEM prior per problem (what CEM starts from);
+    "prior mean": the prior's mean candidate. Both are scored like the planner's plan (ATE, RPE,
+    final position and yaw error against the logged poses). Returns ``{name: {metric: [M]}}``.
+    """
+    starts = trajectory_metrics.planning_starts([len(tr.yaws) for tr in trajectories], cfg.horizon,
+                                                context, every)[:max_problems]
+    _, _, gt, gt_yaw = trajectory_metrics.planning_batch(trajectories, starts, cfg.horizon, context, spacing)
+    mu, sigma = (jnp.broadcast_to(a, (len(starts), *a.shape)) for a in prior.arrays(cfg.num_control_points))
+    out = {}
+    for name, sig in (("random (prior sample)", sigma), ("prior mean", jnp.zeros_like(sigma))):
+        xy, yaw = prior_sample_plans(key, mu, sig, horizon=cfg.horizon)
+        out[name] = trajectory_metrics.trajectory_metrics(xy, gt, yaw, gt_yaw)
+    return out
+
+
+def write_results(results: dict, rows: dict, out_dir, name: str, title: str) -> tuple[Path, Path]:
+    """``<out>/<name>.json`` (everything) and ``<out>/<name>.md`` (the table)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    js, md = out_dir / f"{name}.json", out_dir / f"{name}.md"
+    js.write_text(json.dumps(results, indent=1, default=float))
+    md.write_text(f"# {title}\n\n" + plots.markdown_table(rows, first_col=""))
+    return js, md
