@@ -1,0 +1,129 @@
+"""Orbax checkpoints: train state, per-host data-iterator state and the config, one step per directory.
+
+Layout: ``<workdir>/checkpoints/<step>/{state, data, config}``. ``state`` is the whole TrainState
+(params, constants, optimizer, EMA, step); ``data`` holds one JSON file per process (grain's handler);
+``config`` is the experiment config as JSON. Saves are asynchronous (training continues while the
+arrays are written) and only the last ``keep`` steps are kept.
+
+Restoring takes a target with shardings, so a checkpoint written on one mesh loads onto another.
+A checkpoint that cannot be read (a step directory left partial by a crash or a bad copy) is
+reported, renamed to ``<step>.corrupt`` (nothing is deleted) and the previous step is tried.
+Orbax writes into a temporary directory and renames it on commit, so an interrupted save is never
+listed as a step in the first place.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any
+
+import grain
+import jax
+import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
+
+log = logging.getLogger(__name__)
+
+
+class CheckpointError(RuntimeError):
+    """No readable checkpoint although step directories exist."""
+
+
+class Checkpointer:
+    """Thin wrapper over ``ocp.CheckpointManager`` with fallback-on-corruption restore."""
+
+    def __init__(self, directory: str, keep: int = 3, async_save: bool = True):
+        self.directory = os.path.abspath(directory)
+        self._options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, enable_async_checkpointing=async_save, create=True)
+        self._open()
+
+    def _open(self):
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=self._options, item_names=("state", "data", "config"))
+
+    def all_steps(self) -> list[int]:
+        return sorted(self.manager.all_steps())
+
+    def save(self, step: int, state, data_iterator, config: dict, force: bool = False) -> bool:
+        """Start an async save of ``state`` (a TrainState), ``data_iterator`` (a grain iterator) and ``config``."""
+        args = ocp.args.Composite(
+            state=ocp.args.StandardSave(state),
+            data=grain.checkpoint.CheckpointSave(data_iterator),
+            config=ocp.args.JsonSave(config),
+        )
+        return self.manager.save(step, args=args, force=force)
+
+    def wait(self):
+        """Block until pending async saves are on disk (before exiting or inspecting files)."""
+        self.manager.wait_until_finished()
+
+    def restore(self, abstract_state, data_iterator=None, step: int | None = None) -> tuple[int, Any] | None:
+        """Restore the newest readable checkpoint (or exactly ``step``) onto ``abstract_state``'s shardings.
+
+        ``abstract_state``: TrainState of ``jax.ShapeDtypeStruct`` with ``sharding`` set (the target mesh).
+        ``data_iterator`` (optional) is restored in place; it needs a checkpoint written by the same
+        number of processes. Returns ``(step, state)`` or ``None`` when there is no checkpoint. Raises
+        ``CheckpointError`` when checkpoints exist but none is readable.
+        """
+        steps = self.all_steps()
+        if step is not None:
+            if step not in steps:
+                raise CheckpointError(f"no checkpoint for step {step} in {self.directory}; available: {steps}")
+            steps = [step]
+        failures = []
+        for s in reversed(steps):
+            if data_iterator is not None:
+                self._check_data_topology(s)
+            try:
+                state = self.manager.restore(s, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract_state)))["state"]
+                if int(jax.device_get(state.step)) != s:
+                    raise CheckpointError(f"state.step={int(state.step)} does not match the directory name")
+                if data_iterator is not None:
+                    self.manager.restore(s, args=ocp.args.Composite(
+                        data=grain.checkpoint.CheckpointRestore(data_iterator)))
+                return s, state
+            except Exception as e:  # noqa: BLE001 - any read failure means this step is unusable
+                path = os.path.join(self.directory, str(s))
+                msg = f"checkpoint {path} is unreadable ({type(e).__name__}: {str(e)[:300]})"
+                log.warning("%s; moving it to %s.corrupt and trying the previous step", msg, path)
+                failures.append(msg)
+                self._quarantine(s)
+        if failures:
+            raise CheckpointError("no readable checkpoint in " + self.directory + ":\n  " + "\n  ".join(failures))
+        return None
+
+    def _check_data_topology(self, step: int):
+        """grain keeps one iterator state per process: a different process count cannot resume the data."""
+        data_dir = os.path.join(self.directory, str(step), "data")
+        mine = f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+        found = sorted(f for f in os.listdir(data_dir) if f.startswith("process_")) if os.path.isdir(data_dir) else []
+        if found and mine not in found:
+            raise CheckpointError(
+                f"checkpoint {os.path.dirname(data_dir)} holds data-iterator states {found}, written by a different "
+                f"number of processes than the {jax.process_count()} running now; resume with the same process "
+                "count, or restore the model state alone (Checkpointer.restore without a data iterator)")
+
+    def _quarantine(self, step: int):
+        path = os.path.join(self.directory, str(step))
+        if jax.process_index() == 0 and os.path.exists(path):
+            target, n = path + ".corrupt", 1
+            while os.path.exists(target):
+                target, n = f"{path}.corrupt{n}", n + 1
+            os.replace(path, target)
+        if jax.process_count() > 1:
+            multihost_utils.sync_global_devices(f"rae_nwm_quarantine_{step}")
+        self.manager.close()
+        self._open()
+
+    def close(self):
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,310 @@
+"""The training loop: config in, checkpoints + metrics out; resumable and preemption-safe.
+
+``train(config, workdir)`` builds the mesh, the model, the sharded state and the data iterator,
+restores the newest readable checkpoint in ``<workdir>/checkpoints`` (if any), compiles the step
+ahead of time, then runs to ``train.num_steps``. It stops early, always with a consistent checkpoint
+on disk, when
+  * SIGTERM arrives (cluster preemption): the current step is saved, status ``"preempted"``;
+  * a step's loss or gradient norm is not finite: nothing more is saved, status ``"nonfinite"``
+    (the step leaves the state untouched, so the last checkpoint is the last good state).
+
+Config sections (see ``configs/tiny_cpu.py``): ``model`` (WorldModelConfig fields), ``train``,
+``mesh`` (``sharding.make_mesh`` and the fsdp rules) and ``data``.
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+import logging
+import os
+import signal
+import time
+from typing import Callable, Iterable
+
+import grain
+import jax
+import numpy as np
+from jax.experimental import multihost_utils
+from tqdm import tqdm
+
+from rae_nwm_jax.train import sharding as shd
+from rae_nwm_jax.train.checkpoint import Checkpointer
+from rae_nwm_jax.train.metrics import MetricWriter
+from rae_nwm_jax.train.optim import make_optimizer
+from rae_nwm_jax.train.state import create_train_state
+from rae_nwm_jax.train.step import make_train_step, make_world_model_loss
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------------------- config
+
+
+def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:
+    """``["train.lr=2e-4", "mesh.fsdp=2"]`` -> a copy of ``config`` with those leaves replaced.
+
+    Values are Python literals (numbers, strings, tuples, None, True); anything else is kept as a
+    string. Only existing keys can be set, so a typo fails loudly instead of being ignored.
+    """
+    config = copy.deepcopy(config)
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like section.key=value")
+        dotted, raw = item.split("=", 1)
+        *parents, leaf = dotted.strip().split(".")
+        node = config
+        for i, p in enumerate(parents):
+            if not isinstance(node.get(p), dict):
+                raise KeyError(f"override {item!r}: {'.'.join(parents[:i + 1])!r} is not a config section; "
+                               f"sections here: {sorted(k for k, v in node.items() if isinstance(v, dict))}")
+            node = node[p]
+        if leaf not in node:
+            raise KeyError(f"override {item!r}: no key {leaf!r} under {'.'.join(parents) or 'the top level'}; "
+                           f"keys there: {sorted(node)}")
+        try:
+            node[leaf] = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            node[leaf] = raw
+    return config
+
+
+# ------------------------------------------------------------------------------------------- data
+
+
+def _synthetic_sample(seed: int, index: int, grid: int, dim: int, context: int, goals: int) -> dict:
+    rng = np.random.default_rng([seed, index])
+    length = grid * grid
+    return {
+        "context": rng.standard_normal((context, length, dim), np.float32),
+        "goals": rng.standard_normal((goals, length, dim), np.float32),
+        "actions": rng.uniform(-1.0, 1.0, (goals, 3)).astype(np.float32),
+        "rel_t": (rng.integers(1, 65, (goals,)) / 128.0).astype(np.float32),
+    }
+
+
+def synthetic_iterator(config: dict, process_index: int, process_count: int, split: str = "train"):
+    """Random tokens in the pipeline's batch format (``data.pipeline``), as a grain iterator of per-host batches.
+
+    Global batch ``i`` is samples ``[i*B, (i+1)*B)``; host ``p`` yields its contiguous ``B/P`` rows, so
+    any process count sees the same global batches in the same row order. For tests and smoke runs.
+    """
+    m, d, t = config["model"], config["data"], config["train"]
+    per_host = _per_host_batch(t["global_batch"], process_count)
+    seed = int(d["seed"]) + (0 if split == "train" else 1_000_003)
+    ds = grain.MapDataset.range(1 << 40)  # effectively endless; samples are generated on access
+    ds = ds.map(lambda i: _synthetic_sample(seed, int(i), m["grid"], m["in_dim"], m["context"], d["goals_per_obs"]))
+    ds = ds.batch(per_host, drop_remainder=True)[process_index::process_count]
+    return iter(ds.to_iter_dataset())
+
+
+def _per_host_batch(global_batch: int, process_count: int) -> int:
+    if global_batch % process_count:
+        raise ValueError(f"train.global_batch={global_batch} is not divisible by the {process_count} processes")
+    return global_batch // process_count
+
+
+def nwm_iterator(config: dict, process_index: int, process_count: int, split: str = "train"):
+    """Token-cache batches of the NWM-format datasets (``data.pipeline``), this host's shard."""
+    from rae_nwm_jax.data import pipeline
+
+    m, d, t = config["model"], config["data"], config["train"]
+    if d["token_cache"] is None:
+        raise ValueError("data.token_cache is required for training: build it with the token-cache command "
+                         "(the model is trained on encoder tokens, not images)")
+    sampling = pipeline.SamplingConfig(context=m["context"], goals_per_obs=d["goals_per_obs"],
+                                       max_horizon=d["max_horizon"])
+    source = pipeline.open_source(d["root"], d["datasets"], d["split"] if split == "train" else d["eval_split"],
+                                  cfg=sampling, split_root=d["split_root"], token_cache=d["token_cache"],
+                                  spacings=d["spacings"], policy=d["policy"])
+    return pipeline.make_iterator(source, _per_host_batch(t["global_batch"], process_count), seed=int(d["seed"]),
+                                  shuffle=split == "train", shard_index=process_index, shard_count=process_count,
+                                  num_threads=int(d["num_threads"]), prefetch=int(d["prefetch"]),
+                                  num_workers=int(d["num_workers"]))
+
+
+_SOURCES = {"synthetic": synthetic_iterator, "nwm": nwm_iterator}
+
+
+def make_data_iterator(config: dict, split: str = "train"):
+    """This host's checkpointable iterator of per-host batches, per ``data.source``.
+
+    Batches: ``{"context" [b,C,L,D], "goals" [b,G,L,D], "actions" [b,G,3], "rel_t" [b,G]}`` with
+    ``b = train.global_batch / process_count`` observations and ``G = data.goals_per_obs``.
+    """
+    source = config["data"]["source"]
+    if source not in _SOURCES:
+        raise ValueError(f"data.source must be one of {sorted(_SOURCES)}, got {source!r}")
+    return _SOURCES[source](config, jax.process_index(), jax.process_count(), split)
+
+
+# ------------------------------------------------------------------------------------------ model
+
+
+def build_world_model(config: dict) -> tuple[Callable, Callable, Callable]:
+    """CDiT-DH as ``(init_fn(key) -> variables, apply_fn(variables, x_t, t, y, x_cond, rel_t) -> v,
+    condition_fn(variables, t, y, rel_t) -> GlobalCondition)``."""
+    from rae_nwm_jax.model.world_model import CDiTDH, config_from_dict, init_world_model
+
+    cfg = config_from_dict(config)
+    module = CDiTDH(cfg)
+
+    def condition_fn(variables, t, y, rel_t):
+        return module.apply(variables, t, y, rel_t, method=CDiTDH.condition)
+
+    return (lambda key: init_world_model(cfg, key)), module.apply, condition_fn
+
+
+# ------------------------------------------------------------------------------------------- loop
+
+
+class _Preemption:
+    """SIGTERM sets a flag; the loop saves and exits at the next step boundary."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self):
+        self._previous = signal.signal(signal.SIGTERM, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        log.warning("SIGTERM received: saving a checkpoint at the end of this step, then exiting")
+        self.requested = True
+
+    def any_process(self) -> bool:
+        if jax.process_count() == 1:
+            return self.requested
+        # Every process must take the same branch (the save is collective).
+        return bool(np.max(multihost_utils.process_allgather(np.int32(self.requested))))
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGTERM, self._previous)
+
+
+def _scalar_metrics(metrics) -> dict:
+    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+
+def make_eval_fn(config: dict, loss_fn, mesh, data_fn) -> Callable:
+    """Periodic evaluation: the training objective with the EMA params on ``train.eval_batches`` held-out
+    batches (fixed keys, so numbers are comparable across evaluations). Returns ``eval_fn(state) -> dict``."""
+    tcfg = config["train"]
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+    def eval_loss(ema_params, constants, batch, key):
+        return loss_fn(ema_params, constants, batch, key)[0]
+
+    compiled = None
+    key = jax.random.PRNGKey(int(tcfg["seed"]) + 1)
+
+    def eval_fn(state) -> dict:
+        nonlocal compiled
+        if compiled is None:
+            compiled = jax.jit(eval_loss, out_shardings=replicated)
+        it = data_fn(config, "eval")
+        losses = [float(compiled(state.ema_params, state.constants, shd.make_global_batch(next(it), mesh),
+                                 jax.random.fold_in(key, i))) for i in range(int(tcfg["eval_batches"]))]
+        return {"eval/loss_ema": float(np.mean(losses))}
+
+    return eval_fn
+
+
+def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Callable | None = None,
+          devices=None, hooks: Iterable[Callable] = (), eval_fn: Callable | None = None) -> dict:
+    """Train (or resume) per ``config``, writing checkpoints and metrics under ``workdir``.
+
+    ``model``: optional ``(init_fn, apply_fn, condition_fn or None)`` replacing CDiT-DH (tests use stand-ins).
+    ``data_fn(config, split) -> grain iterator``: optional replacement of ``make_data_iterator``.
+    ``devices``: devices for the mesh (default all). ``hooks``: ``hook(step, metrics)`` called after
+    each step on every process. ``eval_fn(state) -> dict`` overrides the default EMA eval.
+    Returns ``{"status": "done"|"preempted"|"nonfinite", "step": int, "losses": [float, ...] (this call's
+    steps), "state": TrainState}``.
+    """
+    tcfg, mcfg = config["train"], config["mesh"]
+    mesh = shd.make_mesh(mcfg, devices)
+    init_fn, apply_fn, condition_fn = model or build_world_model(config)
+    optimizer = make_optimizer(tcfg)
+    loss_fn = make_world_model_loss(apply_fn, tcfg, condition_fn)
+    step_fn = make_train_step(loss_fn, optimizer, tcfg)
+    init_key, train_key = jax.random.split(jax.random.PRNGKey(int(tcfg["seed"])))
+
+    def init_state(key):
+        return create_train_state(init_fn(key), optimizer)
+
+    abstract = jax.eval_shape(init_state, init_key)
+    state_sh = shd.train_state_shardings(abstract, mesh, mcfg, optimizer)
+    data_fn = data_fn or make_data_iterator
+    data_iter = data_fn(config, "train")
+    ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=int(tcfg["keep_checkpoints"]),
+                        async_save=bool(tcfg["async_checkpointing"]))
+    restored = ckpt.restore(shd.with_shardings(abstract, state_sh), data_iter)
+    if restored is None:
+        state = jax.jit(init_state, out_shardings=state_sh)(init_key)
+        start = 0
+    else:
+        start, state = restored
+        log.info("resumed from %s/%d", ckpt.directory, start)
+
+    num_steps = int(tcfg["num_steps"])
+    writer = MetricWriter(workdir, tensorboard=bool(tcfg["tensorboard"]))
+    losses, status = [], "done"
+    if start >= num_steps:
+        ckpt.close()
+        writer.close()
+        return {"status": status, "step": start, "losses": losses, "state": state}
+
+    batch = next(data_iter)
+    abstract_batch = shd.abstract_global_batch(batch, mesh)
+    t0 = time.perf_counter()
+    compiled = shd.jit_train_step(step_fn, state_sh, mesh, abstract, abstract_batch)
+    log.info("compiled the train step in %.1fs", time.perf_counter() - t0)
+    if eval_fn is None and int(tcfg["eval_every"]) > 0:
+        eval_fn = make_eval_fn(config, loss_fn, mesh, data_fn)
+    train_key = jax.device_put(train_key, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+
+    log_every, ckpt_every = int(tcfg["log_every"]), int(tcfg["checkpoint_every"])
+    eval_every = int(tcfg["eval_every"])
+    progress = tqdm(total=num_steps, initial=start, disable=jax.process_index() != 0 or not tcfg["progress"],
+                    desc="train", dynamic_ncols=True)
+    try:
+        with _Preemption() as preemption:
+            busy, steps_since = 0.0, 0  # seconds spent in steps (data + compute) since the last log line
+            for step in range(start + 1, num_steps + 1):
+                t_step = time.perf_counter()
+                if step > start + 1:
+                    batch = next(data_iter)
+                state, metrics = compiled(state, shd.make_global_batch(batch, mesh), train_key)
+                m = _scalar_metrics(metrics)
+                busy += time.perf_counter() - t_step
+                steps_since += 1
+                progress.update(1)
+                if not m.pop("finite"):
+                    log.error("step %d: loss=%s grad_norm=%s is not finite; stopping. The newest checkpoint in %s "
+                              "is the last good state.", step, m["loss"], m["grad_norm"], ckpt.directory)
+                    writer.write(step, m)
+                    status = "nonfinite"
+                    break
+                losses.append(m["loss"])
+                for hook in hooks:
+                    hook(step, m)
+                if step % log_every == 0 or step == num_steps:
+                    m["observations_per_s"] = steps_since * int(tcfg["global_batch"]) / busy
+                    busy, steps_since = 0.0, 0
+                    progress.set_postfix(loss=f"{m['loss']:.4f}")
+                    writer.write(step, m)
+                if eval_fn is not None and eval_every and step % eval_every == 0:
+                    writer.write(step, eval_fn(state))
+                preempted = preemption.any_process()
+                if preempted or step % ckpt_every == 0 or step == num_steps:
+                    ckpt.save(step, state, data_iter, config, force=preempted)
+                if preempted:
+                    status = "preempted"
+                    break
+    finally:
+        # Also on an exception: a pending async save is a good state, let it land.
+        progress.close()
+        ckpt.close()
+        writer.close()
+    return {"status": status, "step": int(jax.device_get(state.step)), "losses": losses, "state": state}

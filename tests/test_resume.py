@@ -1,0 +1,98 @@
+"""Kill and resume: the loss sequence continues exactly as an uninterrupted run; NaN stops cleanly."""
+
+import json
+import os
+import signal
+
+import grain
+import jax
+import numpy as np
+import pytest
+
+from rae_nwm_jax.train.loop import _synthetic_sample, train
+from test_train_step import standin_config, standin_model
+
+STEPS = 8
+
+
+def _run(workdir, hooks=(), data_fn=None, **overrides):
+    config = standin_config(**{"train.num_steps": STEPS, "train.checkpoint_every": 2, **overrides})
+    return train(config, str(workdir), model=standin_model(config), devices=jax.devices()[:1], hooks=hooks,
+                 data_fn=data_fn)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("full")
+    out = _run(workdir, **{"train.eval_every": 4})  # evaluation reads the EMA, never changes the state
+    out["records"] = [json.loads(line) for line in open(workdir / "metrics.jsonl")]
+    return out
+
+
+def test_periodic_eval_logs_the_ema_loss(uninterrupted):
+    evals = [r for r in uninterrupted["records"] if "eval/loss_ema" in r]
+    assert [r["step"] for r in evals] == [4, 8] and all(np.isfinite(r["eval/loss_ema"]) for r in evals)
+    assert evals[0]["eval/loss_ema"] != evals[1]["eval/loss_ema"]
+
+
+def _steps(workdir):
+    return sorted(int(d) for d in os.listdir(workdir / "checkpoints") if d.isdigit())
+
+
+def _assert_same_state(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=0)
+
+
+def test_sigterm_saves_and_resume_continues_the_sequence(tmp_path, uninterrupted):
+    """SIGTERM after step 3 -> checkpoint 3, clean return; the resumed run's losses 4..8 and final
+    params / Adam state / EMA equal the uninterrupted run's (same program, same data order and keys;
+    1e-6 relative leaves room only for non-bitwise CPU reductions)."""
+
+    def preempt(step, metrics):
+        if step == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    first = _run(tmp_path, hooks=[preempt])
+    assert first["status"] == "preempted" and first["step"] == 3
+    assert 3 in _steps(tmp_path)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL or callable(signal.getsignal(signal.SIGTERM))
+    second = _run(tmp_path)
+    assert second["status"] == "done" and len(second["losses"]) == STEPS - 3
+    np.testing.assert_allclose(first["losses"] + second["losses"], uninterrupted["losses"], rtol=1e-6)
+    _assert_same_state(second["state"], uninterrupted["state"])
+
+
+def test_crash_resumes_from_the_last_periodic_checkpoint(tmp_path, uninterrupted):
+    def crash(step, metrics):
+        if step == 5:
+            raise RuntimeError("simulated node failure")
+
+    with pytest.raises(RuntimeError, match="simulated node failure"):
+        _run(tmp_path, hooks=[crash])
+    assert _steps(tmp_path)[-1] == 4
+    resumed = _run(tmp_path)
+    np.testing.assert_allclose(resumed["losses"], uninterrupted["losses"][4:], rtol=1e-6)
+    _assert_same_state(resumed["state"], uninterrupted["state"])
+
+
+def _data_with_nan_batch(bad_batch):
+    def data_fn(config, split):
+        m, b, g = config["model"], config["train"]["global_batch"], config["data"]["goals_per_obs"]
+
+        def make(i):
+            s = _synthetic_sample(0, int(i), m["grid"], m["in_dim"], m["context"], g)
+            if int(i) // b == bad_batch:
+                s["goals"][:] = np.nan
+            return s
+
+        return iter(grain.MapDataset.range(1 << 20).map(make).batch(b).to_iter_dataset())
+
+    return data_fn
+
+
+def test_nonfinite_loss_stops_with_the_last_good_checkpoint_intact(tmp_path):
+    out = _run(tmp_path, data_fn=_data_with_nan_batch(5))  # the 6th batch is NaN
+    assert out["status"] == "nonfinite" and out["step"] == 5 and len(out["losses"]) == 5
+    assert _steps(tmp_path) == [2, 4]  # nothing saved at or after the bad step
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(out["state"].params))

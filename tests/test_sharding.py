@@ -1,0 +1,89 @@
+"""Mesh, fsdp rules, global batches, and the (data=4, fsdp=2) run agreeing with one device."""
+
+import jax
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+from rae_nwm_jax.train import sharding as shd
+from rae_nwm_jax.configs import load_config
+from rae_nwm_jax.train.loop import apply_overrides, train
+from test_train_step import standin_config, standin_model
+
+RULES = {"rules": [(r".*kernel", "fsdp"), (r"keep/.*", ("fsdp", None)), (r".*", "replicate")], "fsdp_min_size": 16}
+
+
+def test_make_mesh_fills_minus_one_and_rejects_mismatch():
+    mesh = shd.make_mesh({"data": -1, "fsdp": 2})
+    assert dict(mesh.shape) == {"data": 4, "fsdp": 2}
+    assert all(t == jax.sharding.AxisType.Auto for t in mesh.axis_types)
+    assert dict(shd.make_mesh({"data": 1, "fsdp": 1}, jax.devices()[:1]).shape) == {"data": 1, "fsdp": 1}
+    with pytest.raises(ValueError, match="3 x fsdp=2 = 6 devices, but 8"):
+        shd.make_mesh({"data": 3, "fsdp": 2})
+
+
+def test_fsdp_rule_shards_the_largest_divisible_dim():
+    mesh = shd.make_mesh({"data": 2, "fsdp": 4})
+    params = {
+        "a": {"kernel": np.zeros((6, 16))},  # 16 divisible by 4, 6 not -> dim 1
+        "b": {"kernel": np.zeros((12, 8))},  # largest divisible is 12 -> dim 0
+        "c": {"kernel": np.zeros((3, 5))},  # nothing divides -> replicated
+        "d": {"kernel": np.zeros((2, 4))},  # below fsdp_min_size -> replicated
+        "e": {"bias": np.zeros((64,))},  # rule "replicate"
+        "keep": {"w": np.zeros((8, 3))},  # literal spec
+    }
+    specs = shd.param_partition_specs(params, mesh, RULES)
+    assert specs["a"]["kernel"] == P(None, "fsdp")
+    assert specs["b"]["kernel"] == P("fsdp", None)
+    assert specs["c"]["kernel"] == P() and specs["d"]["kernel"] == P() and specs["e"]["bias"] == P()
+    assert specs["keep"]["w"] == P("fsdp", None)
+    with pytest.raises(ValueError, match="'keep/w' has 2 entries but the param has shape"):
+        shd.param_partition_specs({"keep": {"w": np.zeros((8,))}}, mesh, RULES)
+
+
+def test_global_batch_is_split_over_data_and_fsdp():
+    mesh = shd.make_mesh({"data": 4, "fsdp": 2})
+    local = {"x": np.arange(16 * 3, dtype=np.float32).reshape(16, 3)}
+    g = shd.make_global_batch(local, mesh)["x"]
+    assert g.shape == (16, 3) and g.sharding.spec == P(("data", "fsdp"), None)
+    assert {s.data.shape for s in g.addressable_shards} == {(2, 3)}
+    np.testing.assert_array_equal(np.asarray(g), local["x"])
+    with pytest.raises(ValueError, match="global batch 12 .* not divisible by the 8"):
+        shd.make_global_batch({"x": np.zeros((12, 3))}, mesh)
+
+
+def test_data4_fsdp2_matches_single_device_for_20_steps(tmp_path):
+    """20 steps on a (data=4, fsdp=2) mesh vs one device: same loss sequence within 1e-5 relative
+    (only reduction order differs), and params / Adam moments / EMA really are fsdp-sharded."""
+    config = standin_config(**{"train.num_steps": 20})
+    one = train(config, str(tmp_path / "one"), model=standin_model(config),
+                devices=jax.devices()[:1])
+    config8 = standin_config(**{"train.num_steps": 20, "mesh.data": 4, "mesh.fsdp": 2})
+    eight = train(config8, str(tmp_path / "eight"), model=standin_model(config8))
+    assert len(one["losses"]) == len(eight["losses"]) == 20
+    np.testing.assert_allclose(eight["losses"], one["losses"], rtol=1e-5)
+    assert len(set(np.round(one["losses"], 4))) > 10  # the sequence actually moves
+
+    state = eight["state"]
+    kernel = state.params["inp"]["kernel"]  # [16, 32]: the 32 axis is the largest divisible one
+    assert kernel.sharding.spec == P(None, "fsdp") and len(kernel.sharding.device_set) == 8
+    assert {s.data.shape for s in kernel.addressable_shards} == {(16, 16)}
+    assert state.ema_params["inp"]["kernel"].sharding.spec == P(None, "fsdp")
+    mu = state.opt_state[1][0].mu["inp"]["kernel"]  # chain(clip, adamw) -> adam's ScaleByAdamState
+    assert mu.sharding.spec == P(None, "fsdp")
+    assert state.params["inp"]["bias"].sharding.spec == P()
+    np.testing.assert_allclose(np.asarray(kernel), np.asarray(one["state"].params["inp"]["kernel"]),
+                               rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_tiny_cdit_dh_data4_fsdp2_matches_single_device(tmp_path):
+    """The same property on the real tiny CDiT-DH (configs/tiny_cpu.py, one block): 20 steps, 1e-5 relative."""
+    base = ["train.num_steps=20", "train.progress=False", "train.tensorboard=False", "train.checkpoint_every=1000",
+            "model.depth=1"]
+    one = train(apply_overrides(load_config("tiny_cpu"), base), str(tmp_path / "one"), devices=jax.devices()[:1])
+    config8 = apply_overrides(load_config("tiny_cpu"), base + ["mesh.data=4", "mesh.fsdp=2"])
+    eight = train(config8, str(tmp_path / "eight"))
+    np.testing.assert_allclose(eight["losses"], one["losses"], rtol=1e-5)
+    qkv = eight["state"].params["blocks_0"]["attn"]["qkv"]["kernel"]  # [32, 96] -> the 96 axis
+    assert qkv.sharding.spec == P(None, "fsdp") and len(qkv.sharding.device_set) == 8

@@ -1,0 +1,229 @@
+"""Train step: optimizer vs PyTorch, EMA, constants, keys, non-finite guard, the loop on the tiny CDiT-DH.
+
+Also home of the stand-in world model the other training tests use: a two-layer Flax MLP with the
+CDiT-DH call signature and a frozen ``constants`` collection. It compiles in a second or two, where
+the tiny CDiT-DH takes tens of seconds on a loaded two-core machine; the machinery under test
+(sharding, checkpoints, resume, multi-process) does not depend on what the network is.
+"""
+
+import json
+import os
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from rae_nwm_jax.cli import main
+from rae_nwm_jax.configs import load_config
+from rae_nwm_jax.train.loop import apply_overrides, train
+from rae_nwm_jax.train.optim import ema_update, learning_rate_schedule, make_optimizer
+from rae_nwm_jax.train.state import create_train_state
+from rae_nwm_jax.train.step import flatten_goals, make_train_step, make_world_model_loss
+
+
+class StandIn(nn.Module):
+    """``v = MLP(x_t + mean_c x_cond, Fourier(t, rel_t), y)``; ``constants/W`` plays the frozen Fourier W."""
+
+    hidden: int = 32
+
+    @nn.compact
+    def __call__(self, x_t, t, y, x_cond, rel_t):
+        w = self.variable("constants", "W", lambda: jax.random.normal(jax.random.PRNGKey(7), (8,))).value
+        feats = jnp.concatenate([jnp.sin(t[:, None] * w), jnp.cos(rel_t[:, None] * w), y], axis=-1)
+        h = nn.Dense(self.hidden, name="inp")(x_t + x_cond.mean(axis=1))
+        h = h + nn.Dense(self.hidden, name="cond")(feats)[:, None]
+        return nn.Dense(x_t.shape[-1], name="out")(nn.gelu(h))
+
+
+def standin_model(config):
+    """``(init_fn, apply_fn, None)`` for ``train(..., model=...)``, shaped by ``config["model"]``."""
+    m = config["model"]
+    module = StandIn()
+    length, dim, ctx = m["grid"] ** 2, m["in_dim"], m["context"]
+
+    def init_fn(key):
+        return module.init(key, jnp.zeros((1, length, dim)), jnp.zeros((1,)), jnp.zeros((1, 3)),
+                           jnp.zeros((1, ctx, length, dim)), jnp.zeros((1,)))
+
+    return init_fn, module.apply, None
+
+
+def standin_config(**overrides):
+    """tiny_cpu with small shapes for the stand-in; ``overrides`` as ``{"train.num_steps": 4}``."""
+    config = load_config("tiny_cpu")
+    config["model"].update(grid=2, in_dim=16, context=2)
+    config["train"].update(progress=False, tensorboard=False, checkpoint_every=1000)
+    config["mesh"]["fsdp_min_size"] = 16
+    return apply_overrides(config, [f"{k}={v!r}" for k, v in overrides.items()])
+
+
+def _toy_batch(n=2, g=2, c=2, length=4, dim=16, seed=0):
+    r = np.random.default_rng(seed)
+    return {
+        "context": r.standard_normal((n, c, length, dim), np.float32),
+        "goals": r.standard_normal((n, g, length, dim), np.float32),
+        "actions": r.uniform(-1, 1, (n, g, 3)).astype(np.float32),
+        "rel_t": r.uniform(0, 0.5, (n, g)).astype(np.float32),
+    }
+
+
+def test_schedule_is_linear_from_lr_to_end_lr():
+    cfg = load_config("rae_nwm_b")["train"] | {"num_steps": 100}
+    sched = learning_rate_schedule(cfg)
+    # Analytic: lr(s) = 1e-4 + (1e-6 - 1e-4) * s / 100, constant afterwards.
+    for s in [0, 1, 37, 100, 150]:
+        expected = 1e-4 + (1e-6 - 1e-4) * min(s, 100) / 100
+        np.testing.assert_allclose(float(sched(s)), expected, rtol=1e-6)
+    paper = load_config("paper_recipe")["train"] | {"num_steps": 10}
+    assert float(learning_rate_schedule(paper)(0)) == pytest.approx(2e-4)
+    assert float(learning_rate_schedule(paper)(10)) == pytest.approx(2e-6)
+
+
+def test_optimizer_matches_torch_adamw_with_clipping_and_linear_decay():
+    """Reference recipe (AdamW 0.9/0.95, wd 0, clip 1.0, linear decay) vs torch.optim.AdamW +
+    clip_grad_norm_ + LambdaLR on the same gradients; tolerance 1e-6 relative on the params."""
+    import torch  # here, not at the top: the multi-process test imports this module in subprocesses
+    cfg = load_config("rae_nwm_b")["train"] | {"num_steps": 5, "weight_decay": 0.01}
+    rng = np.random.default_rng(0)
+    p0 = rng.standard_normal((4, 3)).astype(np.float32)
+    grads = [rng.standard_normal((4, 3)).astype(np.float32) * s for s in (0.1, 3.0, 0.5, 10.0)]
+
+    tx = make_optimizer(cfg)
+    params, state = jnp.asarray(p0), tx.init(jnp.asarray(p0))
+    tp = torch.nn.Parameter(torch.tensor(p0))
+    topt = torch.optim.AdamW([tp], lr=cfg["lr"], betas=(cfg["b1"], cfg["b2"]), eps=cfg["eps"],
+                             weight_decay=cfg["weight_decay"])
+    lr_ratio = lambda s: (cfg["lr"] + (cfg["end_lr"] - cfg["lr"]) * min(s, 5) / 5) / cfg["lr"]  # noqa: E731
+    tsched = torch.optim.lr_scheduler.LambdaLR(topt, lr_ratio)
+    for g in grads:
+        updates, state = tx.update(jnp.asarray(g), state, params)
+        params = optax.apply_updates(params, updates)
+        tp.grad = torch.tensor(g)
+        torch.nn.utils.clip_grad_norm_([tp], cfg["grad_clip"])
+        topt.step()
+        tsched.step()
+        np.testing.assert_allclose(np.asarray(params), tp.detach().numpy(), rtol=1e-6, atol=1e-8)
+
+
+def test_ema_update_is_the_exponential_average():
+    ema = {"w": jnp.zeros(3)}
+    for k in range(1, 4):
+        ema = ema_update(ema, {"w": jnp.full(3, float(k))}, 0.9)
+    # Analytic: 0.9^2*0.1*1 + 0.9*0.1*2 + 0.1*3
+    np.testing.assert_allclose(np.asarray(ema["w"]), 0.081 + 0.18 + 0.3, rtol=1e-6)
+
+
+def test_flatten_goals_pairs_each_goal_with_its_context():
+    b = _toy_batch(n=3, g=2)
+    f = flatten_goals(jax.tree.map(jnp.asarray, b))
+    assert f["x"].shape == (6, 4, 16) and f["x_cond"].shape == (6, 2, 4, 16)
+    for obs in range(3):
+        for g in range(2):
+            row = obs * 2 + g
+            np.testing.assert_array_equal(f["x"][row], b["goals"][obs, g])
+            np.testing.assert_array_equal(f["x_cond"][row], b["context"][obs])
+            np.testing.assert_array_equal(f["y"][row], b["actions"][obs, g])
+            assert float(f["rel_t"][row]) == b["rel_t"][obs, g]
+
+
+def _standin_step(config):
+    init_fn, apply_fn, _ = standin_model(config)
+    tx = make_optimizer(config["train"])
+    loss_fn = make_world_model_loss(apply_fn, config["train"])
+    step = jax.jit(make_train_step(loss_fn, tx, config["train"]))
+    return create_train_state(init_fn(jax.random.PRNGKey(0)), tx), step, loss_fn
+
+
+def test_step_updates_params_not_constants_and_folds_the_step_into_the_key():
+    config = standin_config()
+    state, step, loss_fn = _standin_step(config)
+    batch = jax.tree.map(jnp.asarray, _toy_batch())
+    key = jax.random.PRNGKey(3)
+    assert "W" not in str(jax.tree_util.tree_structure(state.opt_state))  # constants unseen by optax
+    new, metrics = step(state, batch, key)
+    assert int(new.step) == 1 and int(metrics["finite"]) == 1
+    np.testing.assert_array_equal(new.constants["W"], state.constants["W"])
+    assert not np.allclose(new.params["out"]["kernel"], state.params["out"]["kernel"])
+    # The step's loss is loss_fn at fold_in(key, step), before the update.
+    expected, _ = jax.jit(loss_fn)(state.params, state.constants, batch, jax.random.fold_in(key, 0))
+    np.testing.assert_allclose(float(metrics["loss"]), float(expected), rtol=1e-6)
+    # Same key and batch, next step -> a different fold-in, hence a different noise draw.
+    _, m2 = step(new.replace(params=state.params, opt_state=state.opt_state), batch, key)
+    assert float(m2["loss"]) != float(metrics["loss"])
+    # EMA after one step: decay * p0 + (1 - decay) * p1.
+    d = config["train"]["ema_decay"]
+    np.testing.assert_allclose(new.ema_params["out"]["kernel"],
+                               d * state.params["out"]["kernel"] + (1 - d) * new.params["out"]["kernel"], rtol=1e-6)
+
+
+def test_dino_reg_objective_regresses_the_goal_tokens_at_t1_x0():
+    """DINO-Reg (supplement C): loss = MSE(f(x_t=0, t=1 | context, action, k), goal), no noise drawn."""
+    config = standin_config(**{"train.objective": "dino_reg"})
+    init_fn, apply_fn, _ = standin_model(config)
+    variables = init_fn(jax.random.PRNGKey(0))
+    loss_fn = jax.jit(make_world_model_loss(apply_fn, config["train"]))
+    batch = jax.tree.map(jnp.asarray, _toy_batch())
+    f = flatten_goals(batch)
+    pred = apply_fn(variables, jnp.zeros_like(f["x"]), jnp.ones(4), f["y"], f["x_cond"], f["rel_t"])
+    expected = float(jnp.mean((pred - f["x"]) ** 2))
+    for key in (0, 1):  # deterministic: the key does not matter
+        loss, _ = loss_fn(variables["params"], variables["constants"], batch, jax.random.PRNGKey(key))
+        np.testing.assert_allclose(float(loss), expected, rtol=1e-6)
+
+
+def test_nonfinite_step_leaves_the_state_untouched():
+    state, step, _ = _standin_step(standin_config())
+    batch = jax.tree.map(jnp.asarray, _toy_batch())
+    batch["goals"] = batch["goals"].at[0, 0, 0, 0].set(jnp.nan)
+    new, metrics = step(state, batch, jax.random.PRNGKey(0))
+    assert int(metrics["finite"]) == 0
+    for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_overrides_parse_literals_and_reject_unknown_keys():
+    config = load_config("tiny_cpu")
+    out = apply_overrides(config, ["train.lr=2e-4", "mesh.fsdp=2", "train.objective=dino_reg", "train.time_shift=None"])
+    assert out["train"]["lr"] == 2e-4 and out["mesh"]["fsdp"] == 2 and out["train"]["time_shift"] is None
+    assert out["train"]["objective"] == "dino_reg" and config["train"]["lr"] == 1e-3  # input untouched
+    with pytest.raises(KeyError, match="no key 'lrr' under train"):
+        apply_overrides(config, ["train.lrr=1"])
+    with pytest.raises(ValueError, match="section.key=value"):
+        apply_overrides(config, ["train.lr"])
+
+
+def test_cli_train_on_tiny_cdit_dh_writes_metrics_and_tensorboard(tmp_path, capsys):
+    """`rae-nwm train` with the real tiny CDiT-DH (one block, to compile faster) on all 8 devices: two
+    steps, JSONL metrics with the gate statistics, TensorBoard events, a final checkpoint; a second
+    call resumes and has nothing to do."""
+    argv = ["train", "--config", "tiny_cpu", "--workdir", str(tmp_path), "--set", "train.num_steps=2",
+            "--set", "train.progress=False", "--set", "model.depth=1"]
+    assert main(argv) == 0
+    assert f"{tmp_path}: done at step 2" in capsys.readouterr().out
+    records = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
+    assert [r["step"] for r in records] == [1, 2]
+    for key in ("loss", "grad_norm", "lr", "observations_per_s", "gate/mean", "gate/p_dyn_median"):
+        assert np.isfinite(records[0][key]), key
+    assert 0.0 < records[0]["gate/mean"] < 1.0  # a sigmoid gate
+    assert records[0]["lr"] == pytest.approx(1e-3)
+    assert os.listdir(tmp_path / "tensorboard") and os.path.isdir(tmp_path / "checkpoints" / "2")
+    assert main(argv) == 0 and len(open(tmp_path / "metrics.jsonl").readlines()) == 2
+    assert main(["train", "--config", "tiny_cpu", "--workdir", str(tmp_path), "--set", "train.lrr=1"]) == 2
+    assert "no key 'lrr' under train" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bfloat16_compute_keeps_float32_master_weights(tmp_path):
+    """model.dtype=bfloat16 (bf16 activations): a finite loss, and params, Adam moments and EMA stay
+    float32 (the model's own bf16-vs-f32 accuracy is tested with the model)."""
+    config = apply_overrides(load_config("tiny_cpu"), ["train.num_steps=1", "train.progress=False",
+                                                       "train.tensorboard=False", "model.depth=1",
+                                                       "model.dtype='bfloat16'"])
+    out = train(config, str(tmp_path), devices=jax.devices()[:1])
+    assert out["status"] == "done" and np.isfinite(out["losses"][0])
+    s = out["state"]
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((s.params, s.ema_params, s.opt_state))
+               if jnp.issubdtype(x.dtype, jnp.floating))
