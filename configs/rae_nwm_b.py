@@ -67,6 +67,7 @@ def get_config():
             "spacings": None,
             "goals_per_obs": 4,
             "max_horizon": 64,
+            "image_size": 224,  # frames are center-cropped to 4:3 and resized to this before encoding
             "seed": 0,
             "policy": "error",
             "num_threads": 4,

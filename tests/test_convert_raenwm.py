@@ -11,10 +11,9 @@ from rae_nwm_jax.cli import main
 from rae_nwm_jax.convert.torch_raenwm import (
     convert_raenwm,
     convert_raenwm_to_dir,
-    export_raenwm,
-    load_world_model,
     torch_key,
 )
+from rae_nwm_jax.model.store import load_world_model
 from rae_nwm_jax.model.world_model import WorldModelConfig
 from torch_reference.cdit_dh import TorchCDiTDH, randomize_
 
@@ -72,7 +71,7 @@ def test_round_trip_is_bit_exact_and_loads_strictly_in_torch(tmp_path):
     sd = _state_dict(3)
     torch.save(sd, tmp_path / "src.pt")
     convert_raenwm_to_dir(tmp_path / "src.pt", tmp_path / "a")
-    export_raenwm(tmp_path / "a", tmp_path / "exported.pt")
+    assert main(["export", "raenwm", str(tmp_path / "a"), str(tmp_path / "exported.pt")]) == 0
     exported = torch.load(tmp_path / "exported.pt", weights_only=True)
     unused = ("head_cond_projector.", "final_cond_proj.")
     assert set(exported) == set(sd)
@@ -135,7 +134,7 @@ def test_cli_convert_and_export(tmp_path, capsys):
     exported = torch.load(tmp_path / "out.pt", weights_only=True)
     assert set(exported) == set(sd) and all(torch.equal(exported[k], sd[k]) for k in sd if "feat_rope." not in k)
     assert main(["export", "raenwm", str(tmp_path / "nowhere"), str(tmp_path / "x.pt")]) == 2
-    assert "not a converted world model" in capsys.readouterr().err
+    assert "no world model at" in capsys.readouterr().err
 
 
 def test_export_from_training_checkpoint(tmp_path):
@@ -156,8 +155,9 @@ def test_export_from_training_checkpoint(tmp_path):
     ckpt = Checkpointer(str(tmp_path / "work" / "checkpoints"), async_save=False)
     ckpt.save(5, state, iter(grain.MapDataset.range(4).to_iter_dataset()), {"model": dataclasses.asdict(conv.cfg)})
     ckpt.close()
-    export_raenwm(tmp_path / "work", tmp_path / "ema.pt")
-    export_raenwm(tmp_path / "work" / "checkpoints" / "5", tmp_path / "raw.pt", weights="model")
+    assert main(["export", "raenwm", str(tmp_path / "work"), str(tmp_path / "ema.pt")]) == 0
+    assert main(["export", "raenwm", str(tmp_path / "work" / "checkpoints" / "5"), str(tmp_path / "raw.pt"),
+                 "--weights", "model"]) == 0
     ema, raw = torch.load(tmp_path / "ema.pt"), torch.load(tmp_path / "raw.pt")
     key = "head_blocks.0.mlp.w3.weight"
     assert torch.equal(ema[key], sd[key]) and torch.equal(raw[key], sd[key] + 1.0)

@@ -1,16 +1,15 @@
 """``rae-nwm encode``: batching, one compilation per image size, outputs and clear errors."""
 
-import contextlib
-
-import jax
 import numpy as np
 import pytest
 from PIL import Image
-from test_dinov2 import make_hf_model
 
 from rae_nwm_jax import cli
 from rae_nwm_jax.encoders import latent_stats
 from rae_nwm_jax.encoders.dinov2 import Encoder, encode_image_files
+
+from helpers import count_compilations
+from test_dinov2 import make_hf_model
 
 
 @pytest.fixture(scope="module")
@@ -27,22 +26,6 @@ def write_images(folder, sizes, seed=0):
         paths.append(folder / f"{i}.png")
         Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)).save(paths[-1])
     return paths
-
-
-@contextlib.contextmanager
-def count_compilations():
-    """Counts XLA backend compilations (any function) while the block runs."""
-    events = []
-
-    def listener(name, _secs, **_):
-        if name == "/jax/core/compile/backend_compile_duration":
-            events.append(name)
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        yield events
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 def test_encode_cli_matches_encoder_in_order(tmp_path, model_dir):

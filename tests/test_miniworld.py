@@ -10,16 +10,14 @@ from rae_nwm_jax.data import miniworld as mw
 from rae_nwm_jax.data import nwm_format as nf
 from rae_nwm_jax.data import pipeline
 
+from helpers import miniworld_env_or_skip
+
 pytestmark = pytest.mark.sim
 
 
 @pytest.fixture(scope="module")
 def env():
-    try:
-        env = mw.make_env("OneRoom", 80, 60, seed=0)
-        env.render_obs()
-    except Exception as e:  # no EGL / GL driver on this machine
-        pytest.skip(f"MiniWorld cannot render here: {type(e).__name__}: {e}")
+    env = miniworld_env_or_skip(80, 60)
     yield env
     env.close()
 

@@ -12,9 +12,11 @@ from rae_nwm_jax import geometry
 from rae_nwm_jax.data import miniworld as mw
 from rae_nwm_jax.eval import navigation as nav
 from rae_nwm_jax.flow.samplers import SamplerConfig
-from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig, abstract_variables
+from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig
 from rae_nwm_jax.planning import trajectory_samplers as ts
 from rae_nwm_jax.planning.cem import CEMConfig, WorldModelRollout
+
+from helpers import miniworld_env_or_skip, random_variables, tiny_encode
 
 pytestmark = pytest.mark.sim
 
@@ -24,28 +26,9 @@ CFG = nav.NavConfig(episodes=2, max_steps=3, width=32, height=24, image_size=8, 
 
 @pytest.fixture(scope="module")
 def env():
-    try:
-        env = mw.make_env("OneRoom", 32, 24, seed=0)
-        env.render_obs()
-    except Exception as e:  # no EGL / GL driver on this machine
-        pytest.skip(f"MiniWorld cannot render here: {type(e).__name__}: {e}")
+    env = miniworld_env_or_skip(32, 24)
     yield env
     env.close()
-
-
-def random_variables(wm, seed=0):
-    """Random N(0, 0.02) variables of the world model's shapes (no init trace: fast on 2 CPU cores)."""
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda s: 0.02 * rng.normal(size=s.shape).astype(np.float32), abstract_variables(wm))
-
-
-def tiny_encode(images):
-    """Mean colour of each 2x2 cell -> fixed random projection: ``[B, 4, 32]``."""
-    x = np.asarray(images, np.float32)
-    b, h, w, _ = x.shape
-    cells = x.reshape(b, 2, h // 2, 2, w // 2, 3).mean(axis=(2, 4)).reshape(b, 4, 3)
-    proj = np.random.default_rng(0).normal(size=(3, 32)).astype(np.float32)
-    return np.tanh(cells @ proj + 0.1)
 
 
 def test_move_stops_at_walls_and_is_exact_in_free_space(env):

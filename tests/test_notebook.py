@@ -9,31 +9,18 @@ import pytest
 
 from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data.token_cache import cache_tokens
-from rae_nwm_jax.model.world_model import WorldModelConfig, abstract_variables
+from rae_nwm_jax.model.world_model import WorldModelConfig
+
+from helpers import random_variables, tiny_encode
 
 NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "evaluate_checkpoint.ipynb"
-
-
-def random_variables(wm, seed=0):
-    """Random N(0, 0.02) variables of the world model's shapes (no init trace: fast on 2 CPU cores)."""
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda s: 0.02 * rng.normal(size=s.shape).astype(np.float32), abstract_variables(wm))
-
-
-def tiny_encode(images):
-    """Mean colour of each 2x2 cell -> fixed random projection: ``[B, 4, 32]``."""
-    x = np.asarray(images, np.float32)
-    b, h, w, _ = x.shape
-    cells = x.reshape(b, 2, h // 2, 2, w // 2, 3).mean(axis=(2, 4)).reshape(b, 4, 3)
-    proj = np.random.default_rng(0).normal(size=(3, 32)).astype(np.float32)
-    return np.tanh(cells @ proj + 0.1)
 
 
 def test_notebook_executes(tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
-    from rae_nwm_jax.convert.torch_raenwm import save_world_model
+    from rae_nwm_jax.model.store import save_world_model
 
     nwm_format.write_synthetic_dataset(tmp_path / "data", "recon", 3, 20, image_hw=(12, 16), num_test=2)
     cache_tokens(tmp_path / "data", tmp_path / "cache", tiny_encode, encoder_id={"tiny": 1}, image_size=8,

@@ -19,19 +19,15 @@ from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data.token_cache import cache_tokens
 from rae_nwm_jax.eval import open_loop as ol
 from rae_nwm_jax.flow.samplers import SamplerConfig
-from rae_nwm_jax.model.world_model import WorldModelConfig, abstract_variables
+from rae_nwm_jax.model.world_model import WorldModelConfig
 from rae_nwm_jax.planning import trajectory_samplers as ts
 from rae_nwm_jax.planning.cem import CEMConfig
+
+from helpers import random_variables, tiny_encode
 
 SPACING = 0.3
 L, D = 4, 8
 REG = SamplerConfig(method="dino_reg")
-
-
-def random_variables(wm, seed=0):
-    """Random N(0, 0.02) variables of the world model's shapes (no init trace: fast on 2 CPU cores)."""
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda s: 0.02 * rng.normal(size=s.shape).astype(np.float32), abstract_variables(wm))
 
 
 def pose_tokens(pos, yaw):
@@ -110,19 +106,10 @@ def test_decoded_metrics_equal_token_metrics_for_an_exact_decoder():
         ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), cfg, decode_fn=decode)
 
 
-def tiny_encode(images):
-    """Mean colour of each 2x2 cell -> fixed random projection: ``[B, 4, 32]``."""
-    x = np.asarray(images, np.float32)
-    b, h, w, _ = x.shape
-    cells = x.reshape(b, 2, h // 2, 2, w // 2, 3).mean(axis=(2, 4)).reshape(b, 4, 3)
-    proj = np.random.default_rng(0).normal(size=(3, 32)).astype(np.float32)
-    return np.tanh(cells @ proj + 0.1)
-
-
 @pytest.fixture(scope="module")
 def tiny_setup(tmp_path_factory):
     """Synthetic data root, its token cache and a tiny random world model saved as a checkpoint."""
-    from rae_nwm_jax.convert.torch_raenwm import save_world_model
+    from rae_nwm_jax.model.store import save_world_model
 
     root = tmp_path_factory.mktemp("ol")
     nwm_format.write_synthetic_dataset(root / "data", "recon", 3, 20, image_hw=(12, 16), num_test=2)

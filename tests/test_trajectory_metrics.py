@@ -127,7 +127,7 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
 
     from rae_nwm_jax.cli import main
     from rae_nwm_jax.configs import load_config
-    from rae_nwm_jax.convert.torch_raenwm import save_world_model
+    from rae_nwm_jax.model.store import save_world_model
     from rae_nwm_jax.data import nwm_format, token_cache
     from rae_nwm_jax.model.world_model import abstract_variables, config_from_dict
 

@@ -1,8 +1,7 @@
 """The authors' PyTorch RAE-NWM checkpoints <-> this package's world-model folders (names and layouts only).
 
-A converted folder is ``OUT_DIR/{config.json, variables/}``: ``config.json`` holds
-``{"model": WorldModelConfig fields, "source": ..., "notes": [...]}`` and ``variables/`` an orbax
-checkpoint of ``{"params", "constants"}`` (REFERENCE.md sections 8-9).
+``convert raenwm`` writes a world-model folder (``rae_nwm_jax.model.store``) whose ``config.json``
+also records the source and the conversion notes (REFERENCE.md sections 8-9).
 
 Key mapping (one rule, both directions): torch ``a.N.b`` <-> Flax ``a_N/b``; a Linear ``weight
 [out, in]`` is a Flax ``kernel [in, out]``; the 1x1 convs ``x_embedder(_head).proj.weight [out, in,
@@ -23,6 +22,7 @@ import jax
 import numpy as np
 
 from rae_nwm_jax.convert.torch_rae_decoder import load_torch_file, to_numpy
+from rae_nwm_jax.model.store import save_world_model
 from rae_nwm_jax.model.world_model import WorldModelConfig, abstract_variables, config_from_dict
 from rae_nwm_jax.nn.rope import rope_2d_tables
 from rae_nwm_jax.nn.swiglu import swiglu_hidden
@@ -261,38 +261,6 @@ def convert_raenwm(src, weights: str | None = None, heads: int | None = None, he
     return Conversion(cfg, variables, [*notes, *cfg_notes, *map_notes, f"model: {_describe(cfg)}"])
 
 
-# ----------------------------------------------------------------------------- converted folders
-
-
-def save_world_model(out_dir: str | Path, cfg: WorldModelConfig, variables: dict, **meta) -> Path:
-    """Write ``out_dir/{config.json, variables/}`` (see module docstring)."""
-    import orbax.checkpoint as ocp
-
-    out = Path(out_dir).absolute()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps({"model": dataclasses.asdict(cfg), **meta}, indent=2))
-    with ocp.StandardCheckpointer() as ckptr:
-        ckptr.save(out / "variables", jax.tree.map(np.asarray, variables), force=True)
-    return out
-
-
-def load_world_model(ckpt_dir: str | Path) -> tuple[WorldModelConfig, dict]:
-    """Read a folder written by :func:`save_world_model` -> ``(cfg, {"params", "constants"})`` (numpy leaves)."""
-    import orbax.checkpoint as ocp
-
-    d = Path(ckpt_dir).absolute()
-    if not (d / "config.json").is_file() or not (d / "variables").is_dir():
-        raise FileNotFoundError(
-            f"{d} is not a converted world model (needs config.json and variables/); "
-            "create one with `rae-nwm convert raenwm SRC.pth.tar OUT_DIR`"
-        )
-    cfg = config_from_dict(json.loads((d / "config.json").read_text()), str(d / "config.json"))
-    target = jax.tree.map(lambda s: np.empty(s.shape, s.dtype), abstract_variables(cfg))
-    with ocp.StandardCheckpointer() as ckptr:
-        variables = ckptr.restore(d / "variables", target)
-    return cfg, jax.tree.map(np.asarray, variables)
-
-
 def convert_raenwm_to_dir(src, out_dir, weights=None, heads=None, head_heads=None) -> Conversion:
     """``rae-nwm convert raenwm``: convert ``src`` and write the folder."""
     conv = convert_raenwm(src, weights, heads, head_heads)
@@ -328,42 +296,10 @@ def export_state_dict(cfg: WorldModelConfig, variables: dict) -> dict[str, np.nd
     return sd
 
 
-def _training_step_dir(d: Path) -> Path | None:
-    """``d`` itself, or the newest ``<step>`` under ``d`` or ``d/checkpoints``, holding ``state/`` + ``config/``."""
-    if (d / "state").is_dir() and (d / "config").is_dir():
-        return d
-    for root in (d / "checkpoints", d):
-        steps = sorted((int(p.name), p) for p in root.glob("*") if p.name.isdigit() and (p / "state").is_dir())
-        if steps:
-            return steps[-1][1]
-    return None
-
-
-def load_for_export(ckpt_dir: str | Path, weights: str = "ema") -> tuple[WorldModelConfig, dict]:
-    """A converted folder, or a training checkpoint (``<workdir>``, ``<workdir>/checkpoints`` or one
-    ``<step>`` of ``train.checkpoint``; ``weights`` picks ``ema_params`` or ``params``) -> ``(cfg, variables)``."""
-    import orbax.checkpoint as ocp
-
-    d = Path(ckpt_dir).absolute()
-    if (d / "config.json").is_file():
-        return load_world_model(d)
-    step = _training_step_dir(d)
-    if step is None:
-        raise FileNotFoundError(
-            f"{d} is not a converted world model (config.json + variables/) nor a training checkpoint "
-            "(<step>/state + <step>/config)"
-        )
-    cfg = config_from_dict(json.loads((step / "config" / "metadata").read_text()), str(step / "config"))
-    with ocp.StandardCheckpointer() as ckptr:
-        state = ckptr.restore(step / "state")
-    return cfg, {"params": state["ema_params" if weights == "ema" else "params"], "constants": state["constants"]}
-
-
-def export_raenwm(ckpt_dir, out_pt, weights: str = "ema") -> Path:
-    """``rae-nwm export raenwm CKPT_DIR OUT.pt``: world model -> ``torch.save(state_dict)`` (reference layout)."""
+def export_raenwm(cfg: WorldModelConfig, variables: dict, out_pt) -> Path:
+    """``rae-nwm export raenwm``: world model -> ``torch.save(state_dict)`` in the reference layout."""
     import torch
 
-    cfg, variables = load_for_export(ckpt_dir, weights)
     sd = {k: torch.from_numpy(np.array(v, np.float32)) for k, v in export_state_dict(cfg, variables).items()}
     out = Path(out_pt)
     out.parent.mkdir(parents=True, exist_ok=True)

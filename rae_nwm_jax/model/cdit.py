@@ -42,6 +42,7 @@ class CDiTBlock(nn.Module):
     heads: int
     mlp_hidden: int
     dtype: jnp.dtype = jnp.float32
+    attention: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, c: jax.Array, ctx: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
@@ -50,11 +51,11 @@ class CDiTBlock(nn.Module):
         m = dict(zip(BLOCK_CHUNKS, jnp.split(mod[:, None, :], len(BLOCK_CHUNKS), axis=-1)))
 
         h = modulate(RMSNorm(name="norm1")(x), m["shift_msa"], m["scale_msa"])
-        x = x + m["gate_msa"] * SelfAttention(self.heads, self.dtype, name="attn")(h, rope)
+        x = x + m["gate_msa"] * SelfAttention(self.heads, self.dtype, self.attention, name="attn")(h, rope)
 
         ctx = modulate(RMSNorm(name="norm_cond")(ctx), m["shift_ca_xcond"], m["scale_ca_xcond"])
         h = modulate(RMSNorm(name="norm2")(x), m["shift_ca_x"], m["scale_ca_x"])
-        x = x + m["gate_ca_x"] * CrossAttention(self.heads, self.dtype, name="cttn")(h, ctx)
+        x = x + m["gate_ca_x"] * CrossAttention(self.heads, self.dtype, self.attention, name="cttn")(h, ctx)
 
         h = modulate(RMSNorm(name="norm3")(x), m["shift_mlp"], m["scale_mlp"])
         return x + m["gate_mlp"] * SwiGLU(self.mlp_hidden, self.dtype, name="mlp")(h)

@@ -24,6 +24,7 @@ class HeadBlock(nn.Module):
     heads: int
     mlp_hidden: int
     dtype: jnp.dtype = jnp.float32
+    attention: str = "auto"
 
     @nn.compact
     def __call__(self, h: jax.Array, z: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
@@ -31,7 +32,7 @@ class HeadBlock(nn.Module):
         mod = nn.Dense(6 * dim, dtype=self.dtype, name="adaLN_modulation_1", **zero_init())(nn.silu(z))
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = jnp.split(mod, 6, axis=-1)
         a = modulate(RMSNorm(name="norm1")(h), shift_msa, scale_msa)
-        h = h + gate_msa * SelfAttention(self.heads, self.dtype, name="attn")(a, rope)
+        h = h + gate_msa * SelfAttention(self.heads, self.dtype, self.attention, name="attn")(a, rope)
         a = modulate(RMSNorm(name="norm2")(h), shift_mlp, scale_mlp)
         return h + gate_mlp * SwiGLU(self.mlp_hidden, self.dtype, name="mlp")(a)
 

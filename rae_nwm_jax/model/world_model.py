@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from rae_nwm_jax.model import conditioning as cond_lib
 from rae_nwm_jax.model.cdit import CDiTBlock, TokenEmbedder
 from rae_nwm_jax.model.ddt_head import FinalLayer, HeadBlock
+from rae_nwm_jax.nn.attention import ATTENTION_IMPLS
 from rae_nwm_jax.nn.embeddings import GaussianFourierEmbedder, sincos_2d_table
 from rae_nwm_jax.nn.init import linear_init
 from rae_nwm_jax.nn.rope import rope_2d_tables
@@ -37,6 +38,8 @@ class WorldModelConfig:
 
     ``dtype`` is the compute dtype ("float32" or "bfloat16"); parameters are always float32.
     ``remat`` recomputes each block's activations in the backward pass (less memory, same numbers).
+    ``attention`` picks the attention kernel (``nn.attention.ATTENTION_IMPLS``): ``"auto"`` is the
+    hand-written einsum path on a CPU and fused (cuDNN for bf16) attention on a GPU.
     """
 
     in_dim: int = 768
@@ -56,10 +59,13 @@ class WorldModelConfig:
     rope_theta: float = 1e4
     dtype: str = "float32"
     remat: bool = False
+    attention: str = "auto"
 
     def __post_init__(self):
         if self.conditioning not in cond_lib.CONDITIONING_KINDS:
             raise ValueError(f"WorldModelConfig.conditioning={self.conditioning!r}; choose one of {cond_lib.CONDITIONING_KINDS}")
+        if self.attention not in ATTENTION_IMPLS:
+            raise ValueError(f"WorldModelConfig.attention={self.attention!r}; choose one of {ATTENTION_IMPLS}")
         if self.dtype not in DTYPES:
             raise ValueError(f"WorldModelConfig.dtype={self.dtype!r}; choose one of {tuple(DTYPES)}")
         for width, heads, what in [(self.hidden, self.heads, ""), (self.head_hidden, self.head_heads, "head_")]:
@@ -104,12 +110,12 @@ class CDiTDH(nn.Module):
             self.cond_mlp_1 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
             self.cond_mlp_3 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
         block_cls, head_cls = (nn.remat(CDiTBlock), nn.remat(HeadBlock)) if cfg.remat else (CDiTBlock, HeadBlock)
-        self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), dt) for _ in range(cfg.depth)]
+        self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), dt, cfg.attention) for _ in range(cfg.depth)]
         if cfg.use_ddt_head:
             self.x_embedder_head = TokenEmbedder(cfg.head_hidden, dt)
             self.head_projector = nn.Dense(cfg.head_hidden, dtype=dt, **linear_init())
             self.head_blocks = [
-                head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), dt)
+                head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), dt, cfg.attention)
                 for _ in range(cfg.head_depth)
             ]
         self.final_layer = FinalLayer(cfg.in_dim, dt)

@@ -10,14 +10,40 @@ from rae_nwm_jax.nn.init import linear_init
 from rae_nwm_jax.nn.rope import apply_rope
 
 
-def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+ATTENTION_IMPLS = ("auto", "einsum", "xla", "cudnn")
+
+
+def resolve_attention(impl: str, dtype) -> str:
+    """The attention kernel for ``impl`` on the default backend.
+
+    ``"auto"``: ``"einsum"`` on a CPU (the hand-written ``[N, H, L, hd]`` path measured fastest
+    there, bench/RESULTS.md); on a GPU ``"cudnn"`` (fused flash attention) for 16-bit inputs and
+    ``"xla"`` otherwise (cuDNN's fused kernel needs bf16/f16); ``"xla"`` elsewhere.
+    """
+    if impl not in ATTENTION_IMPLS:
+        raise ValueError(f"attention implementation {impl!r}; choose one of {ATTENTION_IMPLS}")
+    if impl != "auto":
+        return impl
+    backend = jax.default_backend()
+    if backend == "cpu":
+        return "einsum"
+    return "cudnn" if backend == "gpu" and jnp.dtype(dtype).itemsize == 2 else "xla"
+
+
+def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, impl: str = "einsum") -> jax.Array:
     """``softmax(q k^T / sqrt(hd)) v`` with q ``[N, Lq, H, hd]``, k, v ``[N, Lk, H, hd]`` -> ``[N, Lq, H, hd]``.
 
-    Logits and softmax are float32 whatever the compute dtype.
+    ``impl`` (see :func:`resolve_attention`): ``"einsum"`` moves heads next to the batch
+    (``[N, H, L, hd]``) so both products are plain batched matmuls, with float32 logits and
+    softmax whatever the compute dtype; ``"xla"`` / ``"cudnn"`` call ``jax.nn.dot_product_attention``.
     """
-    logits = jnp.einsum("nqhd,nkhd->nhqk", q, k, preferred_element_type=jnp.float32) * q.shape[-1] ** -0.5
+    impl = resolve_attention(impl, q.dtype)
+    if impl != "einsum":
+        return jax.nn.dot_product_attention(q, k, v, implementation=impl)
+    q, k, v = (jnp.swapaxes(a, 1, 2) for a in (q, k, v))
+    logits = jnp.einsum("nhqd,nhkd->nhqk", q, k, preferred_element_type=jnp.float32) * q.shape[-1] ** -0.5
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-    return jnp.einsum("nhqk,nkhd->nqhd", probs, v)
+    return jnp.swapaxes(jnp.einsum("nhqk,nhkd->nhqd", probs, v), 1, 2)
 
 
 def split_heads(x: jax.Array, heads: int) -> jax.Array:
@@ -34,6 +60,7 @@ class SelfAttention(nn.Module):
 
     heads: int
     dtype: jnp.dtype = jnp.float32
+    attention: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
@@ -41,7 +68,7 @@ class SelfAttention(nn.Module):
         qkv = nn.Dense(3 * dim, dtype=self.dtype, name="qkv", **linear_init())(x)
         q, k, v = jnp.moveaxis(qkv.reshape(n, length, 3, self.heads, dim // self.heads), 2, 0)
         q, k = apply_rope(q, *rope), apply_rope(k, *rope)
-        out = scaled_dot_product(q, k, v).reshape(n, length, dim)
+        out = scaled_dot_product(q, k, v, self.attention).reshape(n, length, dim)
         return nn.Dense(dim, dtype=self.dtype, name="proj", **linear_init())(out)
 
 
@@ -78,6 +105,7 @@ class CrossAttention(nn.Module):
 
     heads: int
     dtype: jnp.dtype = jnp.float32
+    attention: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, ctx: jax.Array) -> jax.Array:
@@ -90,5 +118,5 @@ class CrossAttention(nn.Module):
         k = jnp.concatenate([k, jnp.broadcast_to(bias_k, (n, 1, dim)).astype(k.dtype)], axis=1)
         v = jnp.concatenate([v, jnp.broadcast_to(bias_v, (n, 1, dim)).astype(v.dtype)], axis=1)
         q, k, v = (split_heads(a, self.heads) for a in (q, k, v))
-        out = scaled_dot_product(q, k, v).reshape(n, lq, dim)
+        out = scaled_dot_product(q, k, v, self.attention).reshape(n, lq, dim)
         return nn.Dense(dim, dtype=self.dtype, name="out_proj", **linear_init())(out)

@@ -14,8 +14,10 @@ listed as a step in the first place.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+from pathlib import Path
 from typing import Any
 
 import grain
@@ -127,3 +129,33 @@ class Checkpointer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _newest_step_dir(d: Path) -> Path | None:
+    """``d`` itself, or the newest ``<step>`` under ``d`` or ``d/checkpoints``, holding ``state/`` + ``config/``."""
+    if (d / "state").is_dir() and (d / "config").is_dir():
+        return d
+    for root in (d / "checkpoints", d):
+        steps = sorted((int(p.name), p) for p in root.glob("*") if p.name.isdigit() and (p / "state").is_dir())
+        if steps:
+            return steps[-1][1]
+    return None
+
+
+def load_trained_world_model(workdir, weights: str = "ema"):
+    """The world model of a training run: ``<workdir>``, ``<workdir>/checkpoints`` or one ``<step>``
+    (the newest step) -> ``(WorldModelConfig, {"params", "constants"})``; ``weights`` is ``"ema"``
+    (EMA parameters, what inference uses) or ``"params"`` (the raw trained parameters)."""
+    from rae_nwm_jax.model.world_model import config_from_dict
+
+    if weights not in ("ema", "params"):
+        raise ValueError(f"weights must be 'ema' or 'params' for a training checkpoint, got {weights!r}")
+    d = Path(workdir).absolute()
+    step = _newest_step_dir(d)
+    if step is None:
+        raise FileNotFoundError(f"{d} is neither a world-model folder (config.json + variables/) nor a training "
+                                "workdir (checkpoints/<step>/state + config)")
+    cfg = config_from_dict(json.loads((step / "config" / "metadata").read_text()), str(step / "config"))
+    with ocp.StandardCheckpointer() as ckptr:
+        state = ckptr.restore(step / "state")
+    return cfg, {"params": state["ema_params" if weights == "ema" else "params"], "constants": state["constants"]}

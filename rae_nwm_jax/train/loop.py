@@ -113,7 +113,7 @@ def nwm_iterator(config: dict, process_index: int, process_count: int, split: st
         raise ValueError("data.token_cache is required for training: build it with the token-cache command "
                          "(the model is trained on encoder tokens, not images)")
     sampling = pipeline.SamplingConfig(context=m["context"], goals_per_obs=d["goals_per_obs"],
-                                       max_horizon=d["max_horizon"])
+                                       max_horizon=d["max_horizon"], image_size=d["image_size"])
     source = pipeline.open_source(d["root"], d["datasets"], d["split"] if split == "train" else d["eval_split"],
                                   cfg=sampling, split_root=d["split_root"], token_cache=d["token_cache"],
                                   spacings=d["spacings"], policy=d["policy"])

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The one prepared GPU check for issue 9 (not run in CI): bfloat16 throughput at batch 120, model
+# FLOPs utilisation against the measured matmul peak, compile time and memory, on the lent device.
+#
+#   bash bench/run_gpu.sh [OUT_DIR]          # from the repository root; OUT_DIR defaults to $OUT or bench/gpu_out
+#   PYTHON=/path/to/python bash bench/run_gpu.sh
+#
+# Needs a Python with jax[cuda] and this package's dependencies (flax, einops, numpy); torch is not
+# needed (every script runs with --no-torch: random JAX weights, JAX timings only). Each stage has
+# its own timeout so a slow stage cannot eat the device budget; the whole script is sized for
+# ~8 minutes on one H100. Afterwards paste OUT_DIR/summary.md into bench/RESULTS.md (device named).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+OUT_DIR=${1:-${OUT:-bench/gpu_out}}
+mkdir -p "$OUT_DIR"
+
+$PY - <<'EOF' | tee "$OUT_DIR/device.txt" || { echo "no JAX GPU backend: install jax[cuda] first" >&2; exit 2; }
+import jax
+d = jax.devices()[0]
+assert d.platform == "gpu", f"JAX sees {d.platform}, not a GPU"
+print(d.device_kind, "| jax", jax.__version__)
+EOF
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$OUT_DIR/device.txt"
+
+run() {  # run NAME TIMEOUT_S ARGS...
+  local name=$1 limit=$2; shift 2
+  echo "== $name: $*" | tee -a "$OUT_DIR/summary.md"
+  timeout "$limit" $PY "$@" 2>&1 | tee "$OUT_DIR/$name.txt" | grep -v '^  done' >> "$OUT_DIR/summary.md"
+  echo "(exit ${PIPESTATUS[0]})" >> "$OUT_DIR/summary.md"
+}
+
+run forward 180 bench/bench_forward.py --no-torch --batches 1 8 120 --dtypes bfloat16 --repeats 5
+run forward_attention 180 bench/bench_forward.py --no-torch --batches 120 --dtypes bfloat16 float32 --attentions auto xla einsum --repeats 3
+run sampling 120 bench/bench_sampling.py --no-torch --size paper --batch 8 --dtypes bfloat16 --full --repeats 2
+run cem 180 bench/bench_cem.py --no-torch --sizes tiny paper --full --dtype bfloat16 --evals 49 --repeats 1
+echo "device: $(head -1 "$OUT_DIR/device.txt")" >> "$OUT_DIR/summary.md"
+cat "$OUT_DIR/summary.md"

@@ -1,0 +1,62 @@
+"""The embedded default: `rae-nwm demo` end to end on MiniWorld, sized for a 2-core CPU.
+
+Everything the demo does is read from here: the collection, the (random or given) encoder, the
+world model (a small CDiT-DH with the learned gate and the DDT head), its training run through the
+real loop, and the evaluation sizes. The `demo` section is the demo's own; `model`, `train`,
+`mesh` and `data` are the training loop's (see configs/tiny_cpu.py for their meaning).
+"""
+
+from rae_nwm_jax.configs import load_config
+
+IMAGE_SIZE = 112  # 8x8 patches of 14 px: 64 tokens per frame
+
+
+def get_config():
+    config = load_config("tiny_cpu")
+    config["demo"] = {
+        "env": "OneRoom",
+        "nav_env": "OneRoom",
+        "trajectories": 28,  # the last 3 are the test split
+        "steps": 96,  # frames per trajectory (4 Hz equivalent)
+        "render": (160, 120),  # MiniWorld render size (4:3), then crop+resize to IMAGE_SIZE
+        "seed": 0,
+        # Used when no --encoder is given: a randomly initialised small DINOv2 with registers.
+        "random_encoder": {
+            "hidden_size": 64,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 2,
+            "intermediate_size": 256,
+            "patch_size": 14,
+            "image_size": IMAGE_SIZE,
+            "num_register_tokens": 4,
+        },
+        "image_size": IMAGE_SIZE,
+        "dino_reg_steps": 600,
+        "eval_horizons": (4, 8, 16),  # frames ahead at 4 fps: 1, 2, 4 s (the paper's shortest horizons)
+        "rollout_steps": 8,  # one frame per step: a 2 s sequential rollout
+        "eval_windows": 24,
+        "sampler_steps": 12,  # Euler steps per prediction (the reference's 49 costs 4x more)
+        "plan_problems": 8,
+        "plan_horizon": 8,
+        "plan_stride": 4,  # frames per world-model step inside CEM (2 predictions per candidate)
+        "plan_samples": 48,
+        "plan_iterations": 2,
+        "nav_episodes": 4,
+        "nav_max_steps": 12,
+        "nav_samples": 32,
+        "nav_iterations": 1,
+    }
+    config["model"].update(
+        in_dim=64, grid=IMAGE_SIZE // 14, hidden=64, depth=2, heads=4,
+        head_hidden=96, head_depth=1, head_heads=4, fourier_dim=32,
+    )
+    config["train"].update(
+        lr=1e-3, end_lr=1e-4, ema_decay=0.995, global_batch=8, num_steps=1500,
+        log_every=25, checkpoint_every=250, eval_every=0, progress=True,
+    )
+    config["data"].update(
+        source="nwm", root=None, datasets=("miniworld",), split="train", eval_split="test",
+        split_root=None, token_cache=None, spacings={}, policy="skip", goals_per_obs=4,
+        max_horizon=16, image_size=IMAGE_SIZE, num_threads=0, prefetch=0, num_workers=0,
+    )
+    return config

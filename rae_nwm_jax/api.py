@@ -1,0 +1,111 @@
+"""The small public API for notebooks and other code.
+
+    wm = load_world_model("converted_dir")            # or a training workdir, or a .pth.tar
+    v = wm.velocity(x_t, t, context, action, rel_t)   # [N, L, D]
+    x = wm.predict(context, action, rel_t, key)       # [N, L, D]
+    xs = wm.rollout(context, actions, key)            # [N, T, L, D]
+
+Tokens are channels-last: frames ``[N, L, D]`` (``L = grid*grid`` row-major), context
+``[N, C, L, D]`` (oldest first), actions ``[N, 3]`` / ``[N, T, 3]`` in the model's normalized
+units (``rae_nwm_jax.data.actions``). Every method calls a jitted function with the weights passed
+as an argument, so a ``WorldModel`` compiles once per input shape and can be re-pointed at new
+weights (``with_variables``) without recompiling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from rae_nwm_jax.flow.rollout import predict, predict_direct, rollout
+from rae_nwm_jax.flow.samplers import SamplerConfig
+from rae_nwm_jax.model import store
+from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig, init_world_model
+
+
+@functools.lru_cache(maxsize=None)
+def apply_fn_for(cfg: WorldModelConfig):
+    """One ``CDiTDH(cfg).apply`` object per config: jitted callers take it as a static argument, so
+    reusing the same object is what lets them reuse their compilation."""
+    return CDiTDH(cfg).apply
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _velocity(apply_fn, variables, x_t, t, y, x_cond, rel_t):
+    return apply_fn(variables, x_t, t, y, x_cond, rel_t)
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModel:
+    """A CDiT-DH world model: its config, its variables (``{"params", "constants"}``) and its apply."""
+
+    cfg: WorldModelConfig
+    variables: dict
+
+    @property
+    def apply_fn(self):
+        """``apply_fn(variables, x_t, t, y, x_cond, rel_t)``, the same object for equal configs."""
+        return apply_fn_for(self.cfg)
+
+    def with_variables(self, variables: dict) -> "WorldModel":
+        return dataclasses.replace(self, variables=variables)
+
+    def velocity(self, x_t, t, context, action, rel_t):
+        """Network output ``v [N, L, D]`` for ``x_t [N, L, D]``, flow time ``t [N]``, context
+        ``[N, C, L, D]``, action ``[N, 3]``, horizon ``rel_t [N]`` (``frames / 128``)."""
+        n = x_t.shape[0]
+        t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), (n,))
+        rel_t = jnp.broadcast_to(jnp.asarray(rel_t, jnp.float32), (n,))
+        return _velocity(self.apply_fn, self.variables, x_t, t, action, context, rel_t)
+
+    def predict(self, context, action, rel_t, key, sampler: SamplerConfig = SamplerConfig()):
+        """One generated frame ``rel_t * 128`` frames ahead: ``[N, L, D]``."""
+        return predict(self.apply_fn, self.variables, key, context, action, rel_t, sampler)
+
+    def predict_direct(self, context, step_actions, key, frames_per_step: int = 1,
+                       sampler: SamplerConfig = SamplerConfig()):
+        """Direct prediction after the per-step actions ``[N, k, 3]`` composed in SE(2): ``[N, L, D]``."""
+        return predict_direct(self.apply_fn, self.variables, key, context, step_actions,
+                                          frames_per_step, sampler)
+
+    def rollout(self, context, actions, key, frames_per_step: int = 1, sampler: SamplerConfig = SamplerConfig()):
+        """Sequential rollout with the sliding context: actions ``[N, T, 3]`` -> frames ``[N, T, L, D]``."""
+        return rollout(self.apply_fn, self.variables, key, context, actions, frames_per_step, sampler)
+
+    def condition(self, t, y, rel_t):
+        """Eq. 3 pieces ``(t_emb, c_dyn, g, c)``, each ``[N, D]``, for gate analysis."""
+        return CDiTDH(self.cfg).apply(self.variables, t, y, rel_t, method=CDiTDH.condition)
+
+
+def init(cfg: WorldModelConfig, key=None) -> WorldModel:
+    """A freshly initialised (reference init, so zero velocity) world model."""
+    return WorldModel(cfg, init_world_model(cfg, jax.random.key(0) if key is None else key))
+
+
+def load_world_model(path: str | Path, weights: str = "ema") -> WorldModel:
+    """Load a world model from a world-model folder (``config.json`` + ``variables/``, as written
+    by ``rae-nwm convert raenwm``), a training workdir (its newest checkpoint), or an authors'
+    PyTorch checkpoint file (``.pth.tar`` / ``.pt``, converted in memory).
+
+    ``weights``: ``"ema"`` (default, what inference uses) or ``"model"`` / ``"params"`` for the raw
+    trained parameters; ignored for world-model folders, which hold one set.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"no world model at {p}")
+    if weights not in ("ema", "model", "params"):
+        raise ValueError(f"weights must be 'ema', 'model' or 'params', got {weights!r}")
+    if p.is_file():
+        from rae_nwm_jax.convert.torch_raenwm import convert_raenwm
+
+        conv = convert_raenwm(p, weights="ema" if weights == "ema" else "model")
+        return WorldModel(conv.cfg, conv.variables)
+    if store.is_world_model_dir(p):
+        return WorldModel(*store.load_world_model(p))
+    from rae_nwm_jax.train.checkpoint import load_trained_world_model
+
+    return WorldModel(*load_trained_world_model(p, weights="ema" if weights == "ema" else "params"))
