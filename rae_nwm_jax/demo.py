@@ -44,6 +44,7 @@ class Stage:
         self.name = name
         self.inputs = inputs
         self.key = _digest(inputs)
+        self._t0 = time.perf_counter()
         marker = self.dir / "stage.json"
         if marker.is_file() and json.loads(marker.read_text()).get("key") != self.key:
             print(f"[demo] {name}: inputs changed, redoing it")
@@ -57,8 +58,9 @@ class Stage:
         return json.loads((self.dir / "stage.json").read_text())["done"]
 
     def finish(self, result: dict | None = None) -> None:
+        """Mark the stage complete; ``seconds`` is the time of the run that completed it."""
         rec = json.loads((self.dir / "stage.json").read_text())
-        rec.update(done=True, result=result or {})
+        rec.update(done=True, result={"seconds": time.perf_counter() - self._t0, **(result or {})})
         (self.dir / "stage.json").write_text(json.dumps(rec, default=str, indent=1))
 
     @property
@@ -133,11 +135,10 @@ def train_model(out: Path, name: str, cfg: dict) -> Stage:
     st = Stage(out, name, {"config": cfg})
     if not st.done:
         _log(f"{name}: training {cfg['train']['num_steps']} steps ({cfg['train']['objective']})")
-        t0 = time.perf_counter()
         res = train(cfg, str(st.dir))
         if res["status"] != "done":
             raise RuntimeError(f"{name}: training stopped with status {res['status']!r} at step {res['step']}")
-        st.finish({"seconds": time.perf_counter() - t0, "step": res["step"]})
+        st.finish({"step": res["step"]})
     return st
 
 
@@ -431,13 +432,12 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
         timings[name] = time.perf_counter() - t0
         return res
 
-    data = timed("collect data", collect_data, out, d)
-    encoder_dir, random_encoder = timed("encoder", make_encoder, out, d, encoder)
-    tokens = timed("token cache", cache_tokens, out, d, data, encoder_dir)
-    flow_cfg = train_config(cfg, data, tokens, "flow")
-    reg_cfg = train_config(cfg, data, tokens, "dino_reg")
-    flow_stage = timed("train RAE-NWM", train_model, out, "train_flow", flow_cfg)
-    reg_stage = timed("train DINO-Reg", train_model, out, "train_dino_reg", reg_cfg)
+    data = collect_data(out, d)
+    encoder_dir, random_encoder = make_encoder(out, d, encoder)
+    tokens = cache_tokens(out, d, data, encoder_dir)
+    flow_stage = train_model(out, "train_flow", train_config(cfg, data, tokens, "flow"))
+    reg_stage = train_model(out, "train_dino_reg", train_config(cfg, data, tokens, "dino_reg"))
+    stages = {"collect data": data, "token cache": tokens, "train RAE-NWM": flow_stage, "train DINO-Reg": reg_stage}
 
     ev = Stage(out, "eval", {"flow": flow_stage.key, "reg": reg_stage.key, "tokens": tokens.key, "demo": d})
     if not ev.done:
@@ -470,8 +470,8 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
         (ev.dir / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
         ev.finish({"figures": figures, "timings": timings})
     metrics = json.loads((ev.dir / "metrics.json").read_text())
-    for k, v in ev.result["timings"].items():
-        timings.setdefault(k, v)
+    # Seconds of the run that completed each stage (a reused stage keeps its original time).
+    timings = {name: st.result["seconds"] for name, st in stages.items()} | ev.result["timings"]
     for name in ev.result["figures"].values():
         shutil.copy(ev.dir / name, out / name)
     shutil.copy(ev.dir / "metrics.json", out / "metrics.json")

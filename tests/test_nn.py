@@ -194,3 +194,20 @@ def test_bf16_attention_runs_in_bf16_with_float32_softmax():
     out16 = attn.apply(variables, x, rope)
     assert out16.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(out16, np.float32), out32, atol=5e-2, rtol=5e-2)
+
+
+def test_attention_kernels_agree_and_unknown_kernel_is_refused():
+    # The hand-written einsum layout (CPU default) against jax.nn.dot_product_attention (XLA), float32,
+    # with a key/value length different from the query length (the cross-attention case).
+    from rae_nwm_jax.nn.attention import resolve_attention, scaled_dot_product
+
+    k = jax.random.split(jax.random.key(0), 3)
+    q = jax.random.normal(k[0], (2, 5, 3, 8))
+    kk = jax.random.normal(k[1], (2, 7, 3, 8))
+    v = jax.random.normal(k[2], (2, 7, 3, 8))
+    a, b = scaled_dot_product(q, kk, v, "einsum"), scaled_dot_product(q, kk, v, "xla")
+    assert a.shape == (2, 5, 3, 8)
+    assert float(jnp.abs(a - b).max()) < 1e-5
+    assert resolve_attention("auto", jnp.float32) in ("einsum", "xla", "cudnn")
+    with pytest.raises(ValueError, match="attention implementation"):
+        resolve_attention("flash3", jnp.float32)

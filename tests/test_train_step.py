@@ -227,3 +227,36 @@ def test_bfloat16_compute_keeps_float32_master_weights(tmp_path):
     s = out["state"]
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((s.params, s.ema_params, s.opt_state))
                if jnp.issubdtype(x.dtype, jnp.floating))
+
+
+@pytest.mark.slow
+def test_full_size_train_step_compiles_ahead_of_time():
+    # CDiT-B/2 + DDT head with the reference recipe (configs/rae_nwm_b.py): lower and compile one
+    # training step on abstract shapes (no parameter memory), so shape bugs at the paper size show here.
+    from rae_nwm_jax.configs import load_config
+    from rae_nwm_jax.model.world_model import CDiTDH, abstract_variables, config_from_dict
+    from rae_nwm_jax.train.optim import make_optimizer
+    from rae_nwm_jax.train.state import create_train_state
+    from rae_nwm_jax.train.step import make_train_step, make_world_model_loss
+
+    config = load_config("rae_nwm_b")
+    cfg, tcfg = config_from_dict(config), config["train"]
+    module = CDiTDH(cfg)
+    optimizer = make_optimizer(tcfg)
+    cond = lambda v, t, y, r: module.apply(v, t, y, r, method=CDiTDH.condition)  # noqa: E731
+    step = make_train_step(make_world_model_loss(module.apply, tcfg, cond), optimizer, tcfg)
+    state = jax.eval_shape(lambda v: create_train_state(v, optimizer), abstract_variables(cfg))
+    b, g, c, l, d = 1, config["data"]["goals_per_obs"], cfg.context, cfg.tokens, cfg.in_dim
+    f32 = jnp.float32
+    batch = {"context": jax.ShapeDtypeStruct((b, c, l, d), f32), "goals": jax.ShapeDtypeStruct((b, g, l, d), f32),
+             "actions": jax.ShapeDtypeStruct((b, g, 3), f32), "rel_t": jax.ShapeDtypeStruct((b, g), f32)}
+    compiled = jax.jit(step).lower(state, batch, jax.random.key(0)).compile()
+    out_state, metrics = jax.eval_shape(step, state, batch, jax.random.key(0))
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), out_state.params) == \
+        jax.tree.map(lambda a: (a.shape, a.dtype), state.params)
+    assert set(metrics) >= {"loss", "grad_norm", "lr", "finite"}
+    # The whole network is in the program: forward + backward of 4 samples is ~3 x 4 x 177 GFLOPs
+    # (REFERENCE.md section 11); XLA's count must be at least the forward passes alone.
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    assert cost["flops"] > b * g * 170e9

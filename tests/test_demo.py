@@ -1,0 +1,68 @@
+"""`rae-nwm demo` at seconds-scale sizes: every stage runs, the report agrees with metrics.json, and a
+second run reuses the finished stages instead of redoing them."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from rae_nwm_jax.demo import run_demo
+
+from helpers import miniworld_env_or_skip
+
+pytestmark = [pytest.mark.sim, pytest.mark.slow]
+
+TINY = [
+    "demo.trajectories=3", "demo.steps=36", "demo.render=(64, 48)", "train.num_steps=4",
+    "train.checkpoint_every=2", "demo.dino_reg_steps=2", "demo.eval_horizons=(4, 8)", "demo.rollout_steps=4",
+    "demo.eval_windows=2", "demo.sampler_steps=2", "demo.plan_problems=2", "demo.plan_samples=8",
+    "demo.plan_iterations=1", "demo.nav_episodes=1", "demo.nav_max_steps=2", "demo.nav_samples=8",
+]
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    miniworld_env_or_skip(32, 24).close()
+    out = tmp_path_factory.mktemp("demo")
+    metrics = run_demo(out, overrides=TINY)
+    return out, metrics
+
+
+def test_report_files_exist_and_agree_with_metrics(demo_dir):
+    out, metrics = demo_dir
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["checks"] == metrics["checks"]
+    report = (out / "report.md").read_text()
+    assert "RANDOMLY INITIALISED" in report.upper() or "randomly initialised" in report
+    for png in ("dino_vs_horizon.png", "rollout_strip.png", "loss_curve.png", "plans.png"):
+        assert f"]({png})" in report
+        with Image.open(out / png) as im:
+            assert im.size[0] > 100 and im.size[1] > 100
+    # Every open-loop number in the table is the one in metrics.json, and the check follows from them.
+    table = saved["open_loop_table"]
+    assert len(table) == 2 + 1  # direct at 4 and 8 frames, the 4-step rollout at 4 frames
+    for label, row in table.items():
+        assert f"| {label} | " + " | ".join(f"{v:.3f}" for v in row.values()) + " |" in report
+    name = "RAE-NWM (flow, Euler)"
+    assert saved["checks"]["beats_copy_last_everywhere"] == all(r[name] < r["copy last frame"] for r in table.values())
+    plan = saved["planning"]
+    assert saved["checks"]["beats_random_ate"] == (plan["CEM + RAE-NWM"]["ate"] < plan["random (prior sample)"]["ate"])
+    assert set(saved["navigation"]) == {"CEM + RAE-NWM", "random walk", "goal-greedy (no world model)"}
+    for row in saved["navigation"].values():
+        assert 0.0 <= row["spl"] <= row["sr"] <= 1.0
+    assert np.asarray(saved["plans"]["planned"]).shape == np.asarray(saved["plans"]["true"]).shape
+    assert '"num_steps": 4' in report  # the exact configs are in the report
+
+
+def test_rerun_reuses_finished_stages(demo_dir):
+    out, metrics = demo_dir
+    marks = {p.parent.name: p.read_text() for p in out.glob("*/stage.json")}
+    assert {"data", "encoder", "tokens", "train_flow", "train_dino_reg", "eval"} <= set(marks)
+    again = run_demo(out, overrides=TINY)
+    assert again["checks"] == metrics["checks"]
+    assert {p.parent.name: p.read_text() for p in out.glob("*/stage.json")} == marks  # nothing redone
+    # A changed input redoes that stage and what depends on it, not the stages before it.
+    run_demo(out, overrides=[*TINY[:-1], "demo.nav_samples=10"])
+    after = {p.parent.name: p.read_text() for p in out.glob("*/stage.json")}
+    assert after["train_flow"] == marks["train_flow"] and after["eval"] != marks["eval"]
