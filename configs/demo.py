@@ -8,7 +8,7 @@ real loop, and the evaluation sizes. The `demo` section is the demo's own; `mode
 
 from rae_nwm_jax.configs import load_config
 
-IMAGE_SIZE = 112  # 8x8 patches of 14 px: 64 tokens per frame
+IMAGE_SIZE = 56  # 4x4 patches of 14 px: 16 tokens per frame
 
 
 def get_config():
@@ -31,7 +31,7 @@ def get_config():
             "num_register_tokens": 4,
         },
         "image_size": IMAGE_SIZE,
-        "dino_reg_steps": 600,
+        "dino_reg_steps": 1500,
         "eval_horizons": (4, 8, 16),  # frames ahead at 4 fps: 1, 2, 4 s (the paper's shortest horizons)
         "rollout_steps": 8,  # one frame per step: a 2 s sequential rollout
         "eval_windows": 24,
@@ -49,9 +49,13 @@ def get_config():
     config["model"].update(
         in_dim=64, grid=IMAGE_SIZE // 14, hidden=64, depth=2, heads=4,
         head_hidden=96, head_depth=1, head_heads=4, fourier_dim=32,
+        # One context frame: the reference's frames share one position table (no temporal
+        # embedding), and a model this small trained this briefly cannot tell which of 4 frames is
+        # the current one; the paper's 4-frame context is configs/rae_nwm_b.py.
+        context=1,
     )
     config["train"].update(
-        lr=1e-3, end_lr=1e-4, ema_decay=0.995, global_batch=8, num_steps=1500,
+        lr=2e-3, end_lr=2e-4, ema_decay=0.995, global_batch=8, num_steps=5000,
         log_every=25, checkpoint_every=250, eval_every=0, progress=True,
     )
     config["data"].update(
