@@ -471,7 +471,8 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
         ev.finish({"figures": figures, "timings": timings})
     metrics = json.loads((ev.dir / "metrics.json").read_text())
     # Seconds of the run that completed each stage (a reused stage keeps its original time).
-    timings = {name: st.result["seconds"] for name, st in stages.items()} | ev.result["timings"]
+    timings = {name: st.result["seconds"] for name, st in stages.items() if "seconds" in st.result}
+    timings |= ev.result["timings"]
     for name in ev.result["figures"].values():
         shutil.copy(ev.dir / name, out / name)
     shutil.copy(ev.dir / "metrics.json", out / "metrics.json")
