@@ -197,17 +197,26 @@ def test_bf16_attention_runs_in_bf16_with_float32_softmax():
 
 
 def test_attention_kernels_agree_and_unknown_kernel_is_refused():
-    # The hand-written einsum layout (CPU default) against jax.nn.dot_product_attention (XLA), float32,
-    # with a key/value length different from the query length (the cross-attention case).
+    # The hand-written kernels (per-head loop = CPU default, [N, H, L, d] einsum) against
+    # jax.nn.dot_product_attention (XLA), float32, with a key/value length different from the query
+    # length (the cross-attention case); values and gradients (the training path) within 1e-5.
     from rae_nwm_jax.nn.attention import resolve_attention, scaled_dot_product
 
-    k = jax.random.split(jax.random.key(0), 3)
+    k = jax.random.split(jax.random.key(0), 4)
     q = jax.random.normal(k[0], (2, 5, 3, 8))
     kk = jax.random.normal(k[1], (2, 7, 3, 8))
     v = jax.random.normal(k[2], (2, 7, 3, 8))
-    a, b = scaled_dot_product(q, kk, v, "einsum"), scaled_dot_product(q, kk, v, "xla")
-    assert a.shape == (2, 5, 3, 8)
-    assert float(jnp.abs(a - b).max()) < 1e-5
-    assert resolve_attention("auto", jnp.float32) in ("einsum", "xla", "cudnn")
+    w = jax.random.normal(k[3], (2, 5, 3, 8))
+    outs, grads = {}, {}
+    for impl in ("einsum", "headloop", "xla"):
+        outs[impl] = scaled_dot_product(q, kk, v, impl)
+        grads[impl] = jax.grad(lambda q, kk, v: jnp.sum(w * scaled_dot_product(q, kk, v, impl)), argnums=(0, 1, 2))(q, kk, v)
+        assert outs[impl].shape == (2, 5, 3, 8)
+    for impl in ("einsum", "headloop"):
+        assert float(jnp.abs(outs[impl] - outs["xla"]).max()) < 1e-5, impl
+        for g, g_ref in zip(grads[impl], grads["xla"]):
+            assert float(jnp.abs(g - g_ref).max()) < 1e-5, impl
+    if jax.default_backend() == "cpu":
+        assert resolve_attention("auto", jnp.float32) == "headloop"
     with pytest.raises(ValueError, match="attention implementation"):
         resolve_attention("flash3", jnp.float32)

@@ -39,7 +39,7 @@ class WorldModelConfig:
     ``dtype`` is the compute dtype ("float32" or "bfloat16"); parameters are always float32.
     ``remat`` recomputes each block's activations in the backward pass (less memory, same numbers).
     ``attention`` picks the attention kernel (``nn.attention.ATTENTION_IMPLS``): ``"auto"`` is the
-    hand-written einsum path on a CPU and fused (cuDNN for bf16) attention on a GPU.
+    per-head loop (``"headloop"``) on a CPU and fused (cuDNN for bf16) attention on a GPU.
     """
 
     in_dim: int = 768

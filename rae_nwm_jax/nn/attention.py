@@ -10,14 +10,14 @@ from rae_nwm_jax.nn.init import linear_init
 from rae_nwm_jax.nn.rope import apply_rope
 
 
-ATTENTION_IMPLS = ("auto", "einsum", "xla", "cudnn")
+ATTENTION_IMPLS = ("auto", "einsum", "headloop", "xla", "cudnn")
 
 
 def resolve_attention(impl: str, dtype) -> str:
     """The attention kernel for ``impl`` on the default backend.
 
-    ``"auto"``: ``"einsum"`` on a CPU (the hand-written ``[N, H, L, hd]`` path measured fastest
-    there, bench/RESULTS.md); on a GPU ``"cudnn"`` (fused flash attention) for 16-bit inputs and
+    ``"auto"``: ``"headloop"`` on a CPU (one head at a time, so each head's logits stay in cache;
+    measured fastest there, bench/RESULTS.md); on a GPU ``"cudnn"`` (fused flash attention) for 16-bit inputs and
     ``"xla"`` otherwise (cuDNN's fused kernel needs bf16/f16); ``"xla"`` elsewhere.
     """
     if impl not in ATTENTION_IMPLS:
@@ -26,7 +26,7 @@ def resolve_attention(impl: str, dtype) -> str:
         return impl
     backend = jax.default_backend()
     if backend == "cpu":
-        return "einsum"
+        return "headloop"
     return "cudnn" if backend == "gpu" and jnp.dtype(dtype).itemsize == 2 else "xla"
 
 
@@ -38,12 +38,37 @@ def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, impl: str = "ei
     softmax whatever the compute dtype; ``"xla"`` / ``"cudnn"`` call ``jax.nn.dot_product_attention``.
     """
     impl = resolve_attention(impl, q.dtype)
+    if impl == "headloop":
+        return _attention_per_head(q, k, v)
     if impl != "einsum":
         return jax.nn.dot_product_attention(q, k, v, implementation=impl)
     q, k, v = (jnp.swapaxes(a, 1, 2) for a in (q, k, v))
     logits = jnp.einsum("nhqd,nhkd->nhqk", q, k, preferred_element_type=jnp.float32) * q.shape[-1] ** -0.5
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     return jnp.swapaxes(jnp.einsum("nhqk,nhkd->nhqd", probs, v), 1, 2)
+
+
+def _attention_per_head(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """The ``"headloop"`` kernel: ``lax.map`` over heads, all of the batch at once per head.
+
+    XLA:CPU writes a whole ``[N, H, Lq, Lk]`` logits tensor to memory between the two products
+    (100 MB per cross-attention at batch 8); one head at a time keeps it cache-sized. Each head
+    computes ``exp(l - max l) v / sum exp(l - max l)`` (the normalisation divides the ``[Lq, hd]``
+    output instead of the ``[Lq, Lk]`` probabilities), with ``q`` scaled before its product and
+    float32 logits. Heads are never sharded here, so a batch sharded over devices stays sharded.
+    """
+    scale = q.shape[-1] ** -0.5
+
+    def one_head(qkv):
+        qh, kh, vh = qkv  # [N, Lq, hd], [N, Lk, hd], [N, Lk, hd]
+        qh = (qh.astype(jnp.float32) * scale).astype(qh.dtype)
+        logits = jnp.einsum("nqd,nkd->nqk", qh, kh, preferred_element_type=jnp.float32)
+        e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+        out = jnp.einsum("nqk,nkd->nqd", e.astype(vh.dtype), vh, preferred_element_type=jnp.float32)
+        return (out / jnp.sum(e, axis=-1, keepdims=True)).astype(vh.dtype)
+
+    heads_first = [jnp.moveaxis(a, 2, 0) for a in (q, k, v)]
+    return jnp.moveaxis(jax.lax.map(one_head, tuple(heads_first)), 0, 2)
 
 
 def split_heads(x: jax.Array, heads: int) -> jax.Array:
