@@ -87,3 +87,32 @@ def test_tiny_cdit_dh_data4_fsdp2_matches_single_device(tmp_path):
     np.testing.assert_allclose(eight["losses"], one["losses"], rtol=1e-5)
     qkv = eight["state"].params["blocks_0"]["attn"]["qkv"]["kernel"]  # [32, 96] -> the 96 axis
     assert qkv.sharding.spec == P(None, "fsdp") and len(qkv.sharding.device_set) == 8
+
+
+def test_compiled_train_step_donates_the_state_buffers():
+    """The AOT step (``jit_train_step``) reuses the incoming state's memory for the new state: the old
+    params are deleted after a step, and XLA reports at least the params', moments' and EMA's
+    per-device bytes as aliased input/output memory."""
+    from rae_nwm_jax.train.optim import make_optimizer
+    from rae_nwm_jax.train.state import create_train_state
+    from rae_nwm_jax.train.step import make_train_step, make_world_model_loss
+    from test_train_step import _toy_batch
+
+    config = standin_config()
+    init_fn, apply_fn, _ = standin_model(config)
+    tx = make_optimizer(config["train"])
+    step = make_train_step(make_world_model_loss(apply_fn, config["train"]), tx, config["train"])
+    mesh = shd.make_mesh({"data": 4, "fsdp": 2})
+    state = create_train_state(init_fn(jax.random.PRNGKey(0)), tx)
+    state_sh = shd.train_state_shardings(jax.eval_shape(lambda: state), mesh, RULES, tx)
+    state = shd.shard_state(state, state_sh)
+    batch = shd.make_global_batch(_toy_batch(n=8), mesh)
+    compiled = shd.jit_train_step(step, state_sh, mesh, jax.eval_shape(lambda: state),
+                                  shd.abstract_global_batch(_toy_batch(n=8), mesh))
+    # memory_analysis is per device: count each leaf's shard on one device
+    per_device = sum(x.addressable_shards[0].data.nbytes
+                     for x in jax.tree.leaves((state.params, state.opt_state, state.ema_params)))
+    assert compiled.memory_analysis().alias_size_in_bytes >= per_device
+    new_state, _ = compiled(state, batch, jax.random.PRNGKey(0))
+    assert all(x.is_deleted() for x in jax.tree.leaves(state.params))
+    assert not any(x.is_deleted() for x in jax.tree.leaves(new_state.params))
