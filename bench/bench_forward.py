@@ -35,6 +35,8 @@ def main(argv=None) -> None:
     p.add_argument("--size", choices=sorted(common.SIZES), default="paper")
     p.add_argument("--no-torch", action="store_true", help="JAX only (e.g. on a GPU machine)")
     p.add_argument("--attentions", nargs="+", default=["auto"], help="WorldModelConfig.attention values to compare")
+    p.add_argument("--compile-options", nargs="+", default=["{}"], metavar="JSON",
+                   help='XLA compile options per variant, e.g. \'{}\' \'{"xla_cpu_experimental_ynn_fusion_type": ""}\'')
     a = p.parse_args(argv)
     batches = sorted(set(a.batches + ([120] if a.full else [])))
 
@@ -51,11 +53,12 @@ def main(argv=None) -> None:
     flops = common.forward_flops(sizes)
     pair = (common.make_jax_only if a.no_torch else common.make_pair)(sizes)
     rows = []
-    for dtype, attention, n in itertools.product(a.dtypes, a.attentions, batches):
+    for dtype, attention, options, n in itertools.product(a.dtypes, a.attentions, a.compile_options, batches):
         cfg = dataclasses.replace(pair.cfg, dtype=dtype, attention=attention)
         fwd = jax.jit(CDiTDH(cfg).apply)
         tin, jin = common.random_inputs(sizes, n, with_torch=not a.no_torch)
-        compiled, compile_s, mem, xla_flops = common.compile_jax(fwd, pair.variables, *jin)
+        compiled, compile_s, mem, xla_flops = common.compile_jax(fwd, pair.variables, *jin,
+                                                                 compiler_options=json.loads(options) or None)
         fns = {"jax": lambda: common.block(compiled(pair.variables, *jin))}
         torch_mem = None
         if not a.no_torch:
@@ -72,7 +75,7 @@ def main(argv=None) -> None:
         r = common.interleaved(fns, a.repeats, warmup=0)  # torch warmed by the RSS call, jax by compile
         total = flops["total"] * n
         row = {
-            "dtype": dtype, "attention": attention, "batch": n, "jax_s": r["jax"]["median"],
+            "dtype": dtype, "attention": attention, "options": options, "batch": n, "jax_s": r["jax"]["median"],
             "torch_s": r["torch"]["median"] if "torch" in r else None,
             "jax_gflops": total / r["jax"]["median"] / 1e9,
             "jax_peak_frac": total / r["jax"]["median"] / 1e9 / peak[dtype]["jax"],
@@ -88,7 +91,7 @@ def main(argv=None) -> None:
             row["torch_gflops"] = total / row["torch_s"] / 1e9
             row["torch_peak_frac"] = row["torch_gflops"] / peak[dtype]["torch"]
         rows.append(row)
-        print(f"  done {dtype} {attention} batch {n}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
+        print(f"  done {dtype} {attention} {options} batch {n}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
 
     m = common.machine()
     print(f"\nCDiT-DH ({a.size}) velocity forward, {flops['total'] / 1e9:.1f} GFLOPs/sample "
@@ -102,7 +105,7 @@ def main(argv=None) -> None:
               f"{100 * r['jax_peak_frac']:5.0f}% {r.get('torch_gflops', float('nan')):10.0f} "
               f"{100 * r.get('torch_peak_frac', float('nan')):5.0f}% {r['compile_s']:9.1f} "
               f"{common.fmt_bytes(r['jax_mem']):>8s} {common.fmt_bytes(r['torch_mem']):>9s} "
-              f"{(r['xla_flops_ratio'] or float('nan')):8.3f}")
+              f"{(r['xla_flops_ratio'] or float('nan')):8.3f}" + (f"  {r['options']}" if r["options"] != "{}" else ""))
     common.print_machine(m)
     print("BENCH_FORWARD " + json.dumps({"machine": m, "size": a.size, "flops_per_sample": flops,
                                          "matmul_peak_gflops": peak, "rows": rows}, default=float))

@@ -130,10 +130,10 @@ def _rss() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def compile_jax(jitted, *args, **kwargs):
-    """``jitted.lower(*args).compile()`` -> ``(compiled, seconds, memory dict, xla flops or None)``."""
+def compile_jax(jitted, *args, compiler_options: dict | None = None, **kwargs):
+    """``jitted.lower(*args).compile(compiler_options)`` -> ``(compiled, seconds, memory dict, xla flops or None)``."""
     t0 = time.perf_counter()
-    compiled = jitted.lower(*args, **kwargs).compile()
+    compiled = jitted.lower(*args, **kwargs).compile(compiler_options)
     seconds = time.perf_counter() - t0
     mem = {}
     try:
