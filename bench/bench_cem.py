@@ -20,6 +20,7 @@ Prints the table and a ``BENCH_CEM {json}`` line.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 
@@ -78,6 +79,9 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--full", action="store_true", help="allow the paper size (~8 PFLOPs per iteration)")
     p.add_argument("--no-torch", action="store_true")
+    p.add_argument("--attentions", nargs="+", default=["auto"], help="WorldModelConfig.attention values to compare")
+    p.add_argument("--compile-options", nargs="+", default=["{}"], metavar="JSON",
+                   help="XLA compile options per JAX variant (as in bench_forward.py)")
     a = p.parse_args(argv)
     if "paper" in a.sizes and not a.full:
         p.error("--sizes paper needs --full (one iteration is ~8 PFLOPs: a GPU job)")
@@ -99,14 +103,19 @@ def main(argv=None) -> None:
     for size in a.sizes:
         sizes = common.SIZES[size]
         pair = (common.make_jax_only if a.no_torch else common.make_pair)(sizes)
-        cfg = dataclasses.replace(pair.cfg, dtype=a.dtype)
         tin, jin = common.random_inputs(sizes, 1, with_torch=not a.no_torch)
         t_ctx, t_goal = (tin[3], tin[0]) if tin else (None, None)
         j_ctx, j_goal = jin[3], jin[0]
-        rollout_fn = WorldModelRollout(CDiTDH(cfg).apply, SamplerConfig(num_steps=a.evals))
         jargs = (pair.variables, j_ctx, j_goal, jnp.asarray(mu0), jnp.asarray(sigma0), jax.random.key(0))
-        compiled, compile_s, mem, _ = common.compile_jax(cem_plan, *jargs, rollout_fn=rollout_fn, cfg=cem_cfg)
-        fns = {"jax": lambda: common.block(compiled(*jargs))}
+        fns, compiled_info = {}, {}
+        for attention, options in itertools.product(a.attentions, a.compile_options):
+            cfg = dataclasses.replace(pair.cfg, dtype=a.dtype, attention=attention)
+            rollout_fn = WorldModelRollout(CDiTDH(cfg).apply, SamplerConfig(num_steps=a.evals))
+            compiled, compile_s, mem, _ = common.compile_jax(cem_plan, *jargs, rollout_fn=rollout_fn, cfg=cem_cfg,
+                                                             compiler_options=json.loads(options) or None)
+            name = f"jax {attention}" + ("" if options == "{}" else f" {options}")
+            fns[name] = lambda compiled=compiled: common.block(compiled(*jargs))
+            compiled_info[name] = (compile_s, mem)
         torch_mem = None
         if not a.no_torch:
             t_mu, t_sigma = torch.from_numpy(mu0), torch.from_numpy(sigma0)
@@ -124,22 +133,24 @@ def main(argv=None) -> None:
         r = common.interleaved(fns, a.repeats, warmup=0)
         evals = (a.samples + 1) * a.horizon * a.evals
         flops = common.forward_flops(sizes)["total"] * evals
-        row = {"size": size, "dtype": a.dtype, "evals": a.evals, "sample_evals": evals,
-               "jax_s": r["jax"]["median"], "torch_s": r.get("torch", {}).get("median"),
-               "compile_s": compile_s, "jax_mem": mem.get("temp", 0) + mem.get("output", 0),
-               "torch_mem": torch_mem, "jax_gflops": flops / r["jax"]["median"] / 1e9}
-        if row["torch_s"]:
-            row["speedup"] = row["torch_s"] / row["jax_s"]
-        rows.append(row)
-        print(f"  done {size}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
+        for name, (compile_s, mem) in compiled_info.items():
+            row = {"size": size, "variant": name, "dtype": a.dtype, "evals": a.evals, "sample_evals": evals,
+                   "jax_s": r[name]["median"], "torch_s": r.get("torch", {}).get("median"),
+                   "compile_s": compile_s, "jax_mem": mem.get("temp", 0) + mem.get("output", 0),
+                   "torch_mem": torch_mem, "jax_gflops": flops / r[name]["median"] / 1e9,
+                   "times": {k: r[k]["times"] for k in (name, "torch") if k in r}}
+            if row["torch_s"]:
+                row["speedup"] = row["torch_s"] / row["jax_s"]
+            rows.append(row)
+            print(f"  done {size} {name}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
 
     m = common.machine()
     print(f"\nOne CEM iteration: {a.samples} candidates (+ the new mean) x {a.horizon} rollout steps x "
           f"{a.evals} Euler evaluations, {a.dtype}")
-    print(f"{'size':6s} {'jax s':>8s} {'torch s':>8s} {'torch/jax':>9s} {'jax GF/s':>8s} {'compile s':>9s} "
+    print(f"{'size':6s} {'variant':24s} {'jax s':>8s} {'torch s':>8s} {'torch/jax':>9s} {'jax GF/s':>8s} {'compile s':>9s} "
           f"{'jax mem':>8s} {'torch mem':>9s}")
     for r in rows:
-        print(f"{r['size']:6s} {r['jax_s']:8.3f} {(r['torch_s'] or float('nan')):8.3f} "
+        print(f"{r['size']:6s} {r['variant']:24s} {r['jax_s']:8.3f} {(r['torch_s'] or float('nan')):8.3f} "
               f"{r.get('speedup', float('nan')):9.2f} {r['jax_gflops']:8.1f} {r['compile_s']:9.1f} "
               f"{common.fmt_bytes(r['jax_mem']):>8s} {common.fmt_bytes(r['torch_mem']):>9s}")
     common.print_machine(m)

@@ -216,7 +216,8 @@ def test_attention_kernels_agree_and_unknown_kernel_is_refused():
         assert float(jnp.abs(outs[impl] - outs["xla"]).max()) < 1e-5, impl
         for g, g_ref in zip(grads[impl], grads["xla"]):
             assert float(jnp.abs(g - g_ref).max()) < 1e-5, impl
-    if jax.default_backend() == "cpu":
-        assert resolve_attention("auto", jnp.float32) == "headloop"
+    if jax.default_backend() == "cpu":  # the per-head loop only for big logits tensors
+        assert resolve_attention("auto", jnp.float32, logits_bytes=1 << 20) == "einsum"
+        assert resolve_attention("auto", jnp.float32, logits_bytes=100 << 20) == "headloop"
     with pytest.raises(ValueError, match="attention implementation"):
         resolve_attention("flash3", jnp.float32)

@@ -38,8 +38,9 @@ class WorldModelConfig:
 
     ``dtype`` is the compute dtype ("float32" or "bfloat16"); parameters are always float32.
     ``remat`` recomputes each block's activations in the backward pass (less memory, same numbers).
-    ``attention`` picks the attention kernel (``nn.attention.ATTENTION_IMPLS``): ``"auto"`` is the
-    per-head loop (``"headloop"``) on a CPU and fused (cuDNN for bf16) attention on a GPU.
+    ``attention`` picks the attention kernel (``nn.attention.ATTENTION_IMPLS``): ``"auto"`` is, on a
+    CPU, the per-head loop for large attention logits and the batched einsum otherwise
+    (``nn.attention.resolve_attention``), and fused (cuDNN for bf16) attention on a GPU.
     """
 
     in_dim: int = 768

@@ -13,12 +13,20 @@ from rae_nwm_jax.nn.rope import apply_rope
 ATTENTION_IMPLS = ("auto", "einsum", "headloop", "xla", "cudnn")
 
 
-def resolve_attention(impl: str, dtype) -> str:
+# On a CPU, "auto" loops over heads once the full logits tensor reaches this size (bench/RESULTS.md:
+# the paper-size cross-attention at batch 8, 100 MB, is 1.33x faster per head; the 25-33 MB
+# self-attentions and everything at the tiny size, e.g. CEM's many small calls, are faster in one piece).
+HEADLOOP_MIN_LOGITS_BYTES = 64 * 2**20
+
+
+def resolve_attention(impl: str, dtype, logits_bytes: int | None = None) -> str:
     """The attention kernel for ``impl`` on the default backend.
 
-    ``"auto"``: ``"headloop"`` on a CPU (one head at a time, so each head's logits stay in cache;
-    measured fastest there, bench/RESULTS.md); on a GPU ``"cudnn"`` (fused flash attention) for 16-bit inputs and
-    ``"xla"`` otherwise (cuDNN's fused kernel needs bf16/f16); ``"xla"`` elsewhere.
+    ``"auto"`` on a CPU: ``"headloop"`` (one head at a time, so each head's logits stay in cache)
+    when the float32 logits ``[N, H, Lq, Lk]`` take ``logits_bytes >= HEADLOOP_MIN_LOGITS_BYTES``,
+    else ``"einsum"`` (the ``[N, H, L, hd]`` batched products); on a GPU ``"cudnn"`` (fused flash
+    attention) for 16-bit inputs and ``"xla"`` otherwise (cuDNN's fused kernel needs bf16/f16);
+    ``"xla"`` elsewhere.
     """
     if impl not in ATTENTION_IMPLS:
         raise ValueError(f"attention implementation {impl!r}; choose one of {ATTENTION_IMPLS}")
@@ -26,7 +34,8 @@ def resolve_attention(impl: str, dtype) -> str:
         return impl
     backend = jax.default_backend()
     if backend == "cpu":
-        return "headloop"
+        big = logits_bytes is not None and logits_bytes >= HEADLOOP_MIN_LOGITS_BYTES
+        return "headloop" if big else "einsum"
     return "cudnn" if backend == "gpu" and jnp.dtype(dtype).itemsize == 2 else "xla"
 
 
@@ -35,9 +44,11 @@ def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, impl: str = "ei
 
     ``impl`` (see :func:`resolve_attention`): ``"einsum"`` moves heads next to the batch
     (``[N, H, L, hd]``) so both products are plain batched matmuls, with float32 logits and
-    softmax whatever the compute dtype; ``"xla"`` / ``"cudnn"`` call ``jax.nn.dot_product_attention``.
+    softmax whatever the compute dtype; ``"headloop"`` runs that per head (:func:`_attention_per_head`);
+    ``"xla"`` / ``"cudnn"`` call ``jax.nn.dot_product_attention``.
     """
-    impl = resolve_attention(impl, q.dtype)
+    n, lq, heads, _ = q.shape
+    impl = resolve_attention(impl, q.dtype, logits_bytes=4 * n * heads * lq * k.shape[1])
     if impl == "headloop":
         return _attention_per_head(q, k, v)
     if impl != "einsum":
