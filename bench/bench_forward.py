@@ -10,7 +10,8 @@ The PyTorch side is ``tests/torch_reference/cdit_dh.py`` (eager, ``torch.set_num
 ``inference_mode``; bfloat16 = ``torch.autocast("cpu", bfloat16)``), with every tensor random
 (``randomize_``); the JAX side gets the same weights through ``convert_state_dict`` and runs the
 jitted ``CDiTDH.apply(variables, ...)`` with the variables as an argument. JAX and torch calls are
-interleaved (one of each per round) so machine load hits both alike; the table shows medians.
+interleaved (one of each per round, every ``--attentions`` x ``--compile-options`` variant in the
+same rounds) so machine load hits all alike; the table shows medians and per-round ratios.
 GFLOP/s use the analytic count of ``common.forward_flops`` (checked against XLA's cost analysis),
 and "% peak" divides by this machine's measured matmul rate of the same dtype in the same library.
 Memory: JAX ``compiled.memory_analysis()`` (temp + output), torch peak RSS growth during one call.
@@ -53,13 +54,17 @@ def main(argv=None) -> None:
     flops = common.forward_flops(sizes)
     pair = (common.make_jax_only if a.no_torch else common.make_pair)(sizes)
     rows = []
-    for dtype, attention, options, n in itertools.product(a.dtypes, a.attentions, a.compile_options, batches):
-        cfg = dataclasses.replace(pair.cfg, dtype=dtype, attention=attention)
-        fwd = jax.jit(CDiTDH(cfg).apply)
+    for dtype, n in itertools.product(a.dtypes, batches):
         tin, jin = common.random_inputs(sizes, n, with_torch=not a.no_torch)
-        compiled, compile_s, mem, xla_flops = common.compile_jax(fwd, pair.variables, *jin,
-                                                                 compiler_options=json.loads(options) or None)
-        fns = {"jax": lambda: common.block(compiled(pair.variables, *jin))}
+        # Every (attention, options) variant of this dtype and batch runs in the same interleaved
+        # rounds as torch, so variants compare with each other as fairly as with torch.
+        fns, info = {}, {}
+        for attention, options in itertools.product(a.attentions, a.compile_options):
+            cfg = dataclasses.replace(pair.cfg, dtype=dtype, attention=attention)
+            compiled, compile_s, mem, xla_flops = common.compile_jax(
+                jax.jit(CDiTDH(cfg).apply), pair.variables, *jin, compiler_options=json.loads(options) or None)
+            fns[(attention, options)] = lambda compiled=compiled: common.block(compiled(pair.variables, *jin))
+            info[(attention, options)] = (compile_s, mem, xla_flops)
         torch_mem = None
         if not a.no_torch:
             ctx = torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16")
@@ -74,24 +79,26 @@ def main(argv=None) -> None:
             fns["torch"] = run_torch
         r = common.interleaved(fns, a.repeats, warmup=0)  # torch warmed by the RSS call, jax by compile
         total = flops["total"] * n
-        row = {
-            "dtype": dtype, "attention": attention, "options": options, "batch": n, "jax_s": r["jax"]["median"],
-            "torch_s": r["torch"]["median"] if "torch" in r else None,
-            "jax_gflops": total / r["jax"]["median"] / 1e9,
-            "jax_peak_frac": total / r["jax"]["median"] / 1e9 / peak[dtype]["jax"],
-            "compile_s": compile_s, "jax_mem": mem.get("temp", 0) + mem.get("output", 0),
-            "torch_mem": torch_mem,
-            "xla_flops_ratio": xla_flops / total if xla_flops else None,
-            "times": {k: v["times"] for k, v in r.items()},
-        }
-        if "torch" in r:
-            row["ratio"] = row["jax_s"] / row["torch_s"]
-            # Same-round ratios cancel load changes between rounds better than a ratio of medians.
-            row["ratio_per_round"] = statistics.median(j / t for j, t in zip(r["jax"]["times"], r["torch"]["times"]))
-            row["torch_gflops"] = total / row["torch_s"] / 1e9
-            row["torch_peak_frac"] = row["torch_gflops"] / peak[dtype]["torch"]
-        rows.append(row)
-        print(f"  done {dtype} {attention} {options} batch {n}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
+        for (attention, options), (compile_s, mem, xla_flops) in info.items():
+            rj = r[(attention, options)]
+            row = {
+                "dtype": dtype, "attention": attention, "options": options, "batch": n, "jax_s": rj["median"],
+                "torch_s": r["torch"]["median"] if "torch" in r else None,
+                "jax_gflops": total / rj["median"] / 1e9,
+                "jax_peak_frac": total / rj["median"] / 1e9 / peak[dtype]["jax"],
+                "compile_s": compile_s, "jax_mem": mem.get("temp", 0) + mem.get("output", 0),
+                "torch_mem": torch_mem,
+                "xla_flops_ratio": xla_flops / total if xla_flops else None,
+                "times": {"jax": rj["times"], **({"torch": r["torch"]["times"]} if "torch" in r else {})},
+            }
+            if "torch" in r:
+                row["ratio"] = row["jax_s"] / row["torch_s"]
+                # Same-round ratios cancel load changes between rounds better than a ratio of medians.
+                row["ratio_per_round"] = statistics.median(j / t for j, t in zip(rj["times"], r["torch"]["times"]))
+                row["torch_gflops"] = total / row["torch_s"] / 1e9
+                row["torch_peak_frac"] = row["torch_gflops"] / peak[dtype]["torch"]
+            rows.append(row)
+            print(f"  done {dtype} {attention} {options} batch {n}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
 
     m = common.machine()
     print(f"\nCDiT-DH ({a.size}) velocity forward, {flops['total'] / 1e9:.1f} GFLOPs/sample "
