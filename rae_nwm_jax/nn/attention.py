@@ -43,43 +43,34 @@ def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, impl: str = "ei
     """``softmax(q k^T / sqrt(hd)) v`` with q ``[N, Lq, H, hd]``, k, v ``[N, Lk, H, hd]`` -> ``[N, Lq, H, hd]``.
 
     ``impl`` (see :func:`resolve_attention`): ``"einsum"`` moves heads next to the batch
-    (``[N, H, L, hd]``) so both products are plain batched matmuls, with float32 logits and
-    softmax whatever the compute dtype; ``"headloop"`` runs that per head (:func:`_attention_per_head`);
-    ``"xla"`` / ``"cudnn"`` call ``jax.nn.dot_product_attention``.
+    (``[N, H, L, hd]``) so both products are plain batched matmuls; ``"headloop"`` computes the same
+    one head at a time (``lax.map`` over heads, the whole batch per head): XLA:CPU otherwise writes
+    the whole ``[N, H, Lq, Lk]`` logits tensor to memory between the two products (100 MB per
+    cross-attention at batch 8), one head's logits stay cache-sized, and a batch sharded over
+    devices stays sharded. Both use :func:`_attend`. ``"xla"`` / ``"cudnn"`` call
+    ``jax.nn.dot_product_attention``.
     """
     n, lq, heads, _ = q.shape
     impl = resolve_attention(impl, q.dtype, logits_bytes=4 * n * heads * lq * k.shape[1])
+    if impl == "einsum":
+        return jnp.swapaxes(_attend(*(jnp.swapaxes(a, 1, 2) for a in (q, k, v))), 1, 2)
     if impl == "headloop":
-        return _attention_per_head(q, k, v)
-    if impl != "einsum":
-        return jax.nn.dot_product_attention(q, k, v, implementation=impl)
-    q, k, v = (jnp.swapaxes(a, 1, 2) for a in (q, k, v))
-    logits = jnp.einsum("nhqd,nhkd->nhqk", q, k, preferred_element_type=jnp.float32) * q.shape[-1] ** -0.5
-    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-    return jnp.swapaxes(jnp.einsum("nhqk,nhkd->nhqd", probs, v), 1, 2)
+        return jnp.moveaxis(jax.lax.map(lambda qkv: _attend(*qkv), tuple(jnp.moveaxis(a, 2, 0) for a in (q, k, v))), 0, 2)
+    return jax.nn.dot_product_attention(q, k, v, implementation=impl)
 
 
-def _attention_per_head(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """The ``"headloop"`` kernel: ``lax.map`` over heads, all of the batch at once per head.
+def _attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """Attention over the last two axes, ``q [..., Lq, hd]``, ``k, v [..., Lk, hd]`` -> ``[..., Lq, hd]``.
 
-    XLA:CPU writes a whole ``[N, H, Lq, Lk]`` logits tensor to memory between the two products
-    (100 MB per cross-attention at batch 8); one head at a time keeps it cache-sized. Each head
-    computes ``exp(l - max l) v / sum exp(l - max l)`` (the normalisation divides the ``[Lq, hd]``
-    output instead of the ``[Lq, Lk]`` probabilities), with ``q`` scaled before its product and
-    float32 logits. Heads are never sharded here, so a batch sharded over devices stays sharded.
+    ``exp(l - max l) v / sum exp(l - max l)`` with float32 logits whatever the compute dtype, ``q``
+    scaled before its product, and the normalisation applied to the ``[Lq, hd]`` output rather than
+    to the ``[Lq, Lk]`` probabilities.
     """
-    scale = q.shape[-1] ** -0.5
-
-    def one_head(qkv):
-        qh, kh, vh = qkv  # [N, Lq, hd], [N, Lk, hd], [N, Lk, hd]
-        qh = (qh.astype(jnp.float32) * scale).astype(qh.dtype)
-        logits = jnp.einsum("nqd,nkd->nqk", qh, kh, preferred_element_type=jnp.float32)
-        e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-        out = jnp.einsum("nqk,nkd->nqd", e.astype(vh.dtype), vh, preferred_element_type=jnp.float32)
-        return (out / jnp.sum(e, axis=-1, keepdims=True)).astype(vh.dtype)
-
-    heads_first = [jnp.moveaxis(a, 2, 0) for a in (q, k, v)]
-    return jnp.moveaxis(jax.lax.map(one_head, tuple(heads_first)), 0, 2)
+    q = (q.astype(jnp.float32) * q.shape[-1] ** -0.5).astype(q.dtype)
+    logits = jnp.einsum("...qd,...kd->...qk", q, k, preferred_element_type=jnp.float32)
+    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+    out = jnp.einsum("...qk,...kd->...qd", e.astype(v.dtype), v, preferred_element_type=jnp.float32)
+    return (out / jnp.sum(e, axis=-1, keepdims=True)).astype(v.dtype)
 
 
 def split_heads(x: jax.Array, heads: int) -> jax.Array:
