@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from rae_nwm_jax.flow.rollout import predict, predict_direct, rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.model import store
-from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig, init_world_model
+from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig, condition_outputs, init_world_model
 
 
 @functools.lru_cache(maxsize=None)
@@ -69,8 +69,7 @@ class WorldModel:
     def predict_direct(self, context, step_actions, key, frames_per_step: int = 1,
                        sampler: SamplerConfig = SamplerConfig()):
         """Direct prediction after the per-step actions ``[N, k, 3]`` composed in SE(2): ``[N, L, D]``."""
-        return predict_direct(self.apply_fn, self.variables, key, context, step_actions,
-                                          frames_per_step, sampler)
+        return predict_direct(self.apply_fn, self.variables, key, context, step_actions, frames_per_step, sampler)
 
     def rollout(self, context, actions, key, frames_per_step: int = 1, sampler: SamplerConfig = SamplerConfig()):
         """Sequential rollout with the sliding context: actions ``[N, T, 3]`` -> frames ``[N, T, L, D]``."""
@@ -78,7 +77,7 @@ class WorldModel:
 
     def condition(self, t, y, rel_t):
         """Eq. 3 pieces ``(t_emb, c_dyn, g, c)``, each ``[N, D]``, for gate analysis."""
-        return CDiTDH(self.cfg).apply(self.variables, t, y, rel_t, method=CDiTDH.condition)
+        return condition_outputs(self.cfg, self.variables, t, y, rel_t)
 
 
 def init(cfg: WorldModelConfig, key=None) -> WorldModel:

@@ -84,11 +84,19 @@ _CONVERT_BUILDERS = [
 ]
 
 
-def _add_convert(sub):
-    p = sub.add_parser("convert", help="convert outside checkpoints into this package's format")
-    conv = p.add_subparsers(dest="what", required=True)
-    for add in _CONVERT_BUILDERS:
-        add(conv)
+def _command_group(name: str, help: str, dest: str, builders: list):
+    """A builder for ``rae-nwm <name> <sub>``: each of ``builders`` adds one ``<sub>``."""
+
+    def add_group(sub):
+        group = sub.add_parser(name, help=help).add_subparsers(dest=dest, required=True)
+        for add in builders:
+            add(group)
+
+    return add_group
+
+
+_add_convert = _command_group("convert", "convert outside checkpoints into this package's format", "what",
+                              _CONVERT_BUILDERS)
 
 
 def _add_encode(sub):
@@ -157,11 +165,8 @@ _COLLECT_BUILDERS = [
 ]
 
 
-def _add_collect(sub):
-    p = sub.add_parser("collect", help="collect navigation trajectories in the NWM format from a simulator")
-    col = p.add_subparsers(dest="source", required=True)
-    for add in _COLLECT_BUILDERS:
-        add(col)
+_add_collect = _command_group("collect", "collect navigation trajectories in the NWM format from a simulator",
+                              "source", _COLLECT_BUILDERS)
 
 
 def _add_cache_tokens(sub):
@@ -194,9 +199,7 @@ def _add_cache_tokens(sub):
     p.set_defaults(func=run)
 
 
-def _add_export(sub):
-    p = sub.add_parser("export", help="export this package's checkpoints to outside formats")
-    exp = p.add_subparsers(dest="what", required=True)
+def _add_export_raenwm(exp):
     q = exp.add_parser("raenwm", help="world-model folder -> PyTorch state_dict in the reference layout")
     q.add_argument("ckpt_dir", help="`convert raenwm` folder, or a training workdir / checkpoints/<step> (newest step)")
     q.add_argument("out", help="output .pt (torch.save of the state_dict)")
@@ -210,6 +213,10 @@ def _add_export(sub):
         print(f"wrote {export_raenwm(wm.cfg, wm.variables, a.out)}")
 
     q.set_defaults(func=run)
+
+
+_add_export = _command_group("export", "export this package's checkpoints to outside formats", "what",
+                             [_add_export_raenwm])
 
 
 def _add_probe(sub):
@@ -276,6 +283,7 @@ def _add_plan(sub):
 
         from rae_nwm_jax.api import load_world_model
         from rae_nwm_jax.data.nwm_format import spacing_for
+        from rae_nwm_jax.eval.open_loop import planning_baselines
         from rae_nwm_jax.eval.probe import load_token_split
         from rae_nwm_jax.eval.trajectory_metrics import evaluate_planning, summarize, write_planning_report
         from rae_nwm_jax.flow.samplers import SamplerConfig
@@ -286,15 +294,14 @@ def _add_plan(sub):
                         sampler=a.traj_sampler, rollout_stride=a.stride, num_repeat_eval=a.repeats)
         prior = get_prior(a.prior or (a.dataset if a.dataset in PRIORS else "default"))
         trajs = load_token_split(a.cache, a.data, a.dataset, a.split, split_root=a.split_root)
+        spacing = spacing_for(a.dataset, a.spacing)
         per = evaluate_planning(
-            wm.variables, trajs, spacing_for(a.dataset, a.spacing),
+            wm.variables, trajs, spacing,
             rollout_fn=WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=a.sampler_steps)),
             cfg=cfg, prior=prior.arrays(cfg.num_control_points), key=jax.random.key(a.seed),
             context=wm.cfg.context, every=a.every, batch_size=a.batch, max_problems=a.max_problems)
         rows = {a.dataset: summarize(per)}
-        from rae_nwm_jax.eval.open_loop import planning_baselines
-
-        base = planning_baselines(trajs, spacing_for(a.dataset, a.spacing), cfg, prior, jax.random.key(a.seed + 1),
+        base = planning_baselines(trajs, spacing, cfg, prior, jax.random.key(a.seed + 1),
                                   context=wm.cfg.context, every=a.every, max_problems=a.max_problems)
         rows.update({f"{a.dataset} {name}": {**summarize(v), "score": float("nan")} for name, v in base.items()})
         paths = write_planning_report(rows, a.out, meta={"problems": len(per["ate"]), "cem": dataclasses.asdict(cfg)})
