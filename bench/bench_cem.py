@@ -134,13 +134,9 @@ def main(argv=None) -> None:
         evals = (a.samples + 1) * a.horizon * a.evals
         flops = common.forward_flops(sizes)["total"] * evals
         for name, (compile_s, mem) in compiled_info.items():
-            row = {"size": size, "variant": name, "dtype": a.dtype, "evals": a.evals, "sample_evals": evals,
-                   "jax_s": r[name]["median"], "torch_s": r.get("torch", {}).get("median"),
-                   "compile_s": compile_s, "jax_mem": mem.get("temp", 0) + mem.get("output", 0),
-                   "torch_mem": torch_mem, "jax_gflops": flops / r[name]["median"] / 1e9,
-                   "times": {k: r[k]["times"] for k in (name, "torch") if k in r}}
-            if row["torch_s"]:
-                row["speedup"] = row["torch_s"] / row["jax_s"]
+            row = common.timing_row(r, name, compile_s, mem, torch_mem, flops, size=size, variant=name, dtype=a.dtype,
+                                    evals=a.evals, sample_evals=evals)
+            row["times"] = {k: r[k]["times"] for k in (name, "torch") if k in r}
             rows.append(row)
             print(f"  done {size} {name}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
 

@@ -87,12 +87,8 @@ def main(argv=None) -> None:
                 torch_mem = rss.bytes
                 fns["torch"] = run_torch
             r = common.interleaved(fns, a.repeats)
-            row = {"task": task, "dtype": dtype, "batch": n, "evals": evals, "jax_s": r["jax"]["median"],
-                   "torch_s": r.get("torch", {}).get("median"), "compile_s": compile_s,
-                   "jax_mem": mem.get("temp", 0) + mem.get("output", 0), "torch_mem": torch_mem,
-                   "jax_gflops": flops * n * evals / r["jax"]["median"] / 1e9}
-            if row["torch_s"]:
-                row["speedup"] = row["torch_s"] / row["jax_s"]
+            row = common.timing_row(r, "jax", compile_s, mem, torch_mem, flops * n * evals,
+                                    task=task, dtype=dtype, batch=n, evals=evals)
             rows.append(row)
             print(f"  done {task} {dtype}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
 

@@ -151,6 +151,18 @@ def compile_jax(jitted, *args, compiler_options: dict | None = None, **kwargs):
     return compiled, seconds, mem, flops
 
 
+def timing_row(r: dict, jax_key: str, compile_s: float, mem: dict, torch_mem, flops: float, **fields) -> dict:
+    """One result row from an :func:`interleaved` result ``r``: the medians of ``r[jax_key]`` and
+    (when timed) ``r["torch"]``, compile time, JAX temp + output memory, torch's peak RSS, JAX GFLOP/s
+    for ``flops`` per call and the torch/jax ``speedup``; ``fields`` go first (the row's labels)."""
+    row = {**fields, "jax_s": r[jax_key]["median"], "torch_s": r["torch"]["median"] if "torch" in r else None,
+           "compile_s": compile_s, "jax_mem": mem.get("temp", 0) + mem.get("output", 0), "torch_mem": torch_mem,
+           "jax_gflops": flops / r[jax_key]["median"] / 1e9}
+    if row["torch_s"]:
+        row["speedup"] = row["torch_s"] / row["jax_s"]
+    return row
+
+
 # ------------------------------------------------------------------------------------ matmul peak
 
 
