@@ -26,6 +26,7 @@ from rae_nwm_jax.model.ddt_head import FinalLayer, HeadBlock
 from rae_nwm_jax.nn.attention import ATTENTION_IMPLS
 from rae_nwm_jax.nn.embeddings import GaussianFourierEmbedder, sincos_2d_table
 from rae_nwm_jax.nn.init import linear_init
+from rae_nwm_jax.nn.matmul import MATMUL_IMPLS, dot_general_for
 from rae_nwm_jax.nn.rope import rope_2d_tables
 from rae_nwm_jax.nn.swiglu import swiglu_hidden
 
@@ -41,6 +42,9 @@ class WorldModelConfig:
     ``attention`` picks the attention kernel (``nn.attention.ATTENTION_IMPLS``): ``"auto"`` is, on a
     CPU, the per-head loop for large attention logits and the batched einsum otherwise
     (``nn.attention.resolve_attention``), and fused (cuDNN for bf16) attention on a GPU.
+    ``matmul`` picks the library of the per-token dense layers (``nn.matmul.MATMUL_IMPLS``): ``"auto"``
+    is OpenBLAS through an FFI kernel for float32 on a single-device CPU process (``kernels.blas``),
+    XLA's dot otherwise. Neither switch changes the parameters or the numbers beyond float rounding.
     """
 
     in_dim: int = 768
@@ -61,12 +65,15 @@ class WorldModelConfig:
     dtype: str = "float32"
     remat: bool = False
     attention: str = "auto"
+    matmul: str = "auto"
 
     def __post_init__(self):
         if self.conditioning not in cond_lib.CONDITIONING_KINDS:
             raise ValueError(f"WorldModelConfig.conditioning={self.conditioning!r}; choose one of {cond_lib.CONDITIONING_KINDS}")
         if self.attention not in ATTENTION_IMPLS:
             raise ValueError(f"WorldModelConfig.attention={self.attention!r}; choose one of {ATTENTION_IMPLS}")
+        if self.matmul not in MATMUL_IMPLS:
+            raise ValueError(f"WorldModelConfig.matmul={self.matmul!r}; choose one of {MATMUL_IMPLS}")
         if self.dtype not in DTYPES:
             raise ValueError(f"WorldModelConfig.dtype={self.dtype!r}; choose one of {tuple(DTYPES)}")
         for width, heads, what in [(self.hidden, self.heads, ""), (self.head_hidden, self.head_heads, "head_")]:
@@ -98,7 +105,7 @@ class CDiTDH(nn.Module):
         self.pos_embed = self.variable(
             "constants", "pos_embed", lambda: jnp.broadcast_to(jnp.asarray(table), (cfg.context + 1, cfg.tokens, cfg.hidden))
         )
-        self.x_embedder = TokenEmbedder(cfg.hidden, dt)
+        self.x_embedder = TokenEmbedder(cfg.hidden, dt, cfg.matmul)
         self.t_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, dt)
         self.time_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, dt)
         self.y_embedder = cond_lib.ActionEmbedder(cfg.hidden, cfg.fourier_dim, dt)
@@ -111,15 +118,15 @@ class CDiTDH(nn.Module):
             self.cond_mlp_1 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
             self.cond_mlp_3 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
         block_cls, head_cls = (nn.remat(CDiTBlock), nn.remat(HeadBlock)) if cfg.remat else (CDiTBlock, HeadBlock)
-        self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), dt, cfg.attention) for _ in range(cfg.depth)]
+        self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), dt, cfg.attention, cfg.matmul) for _ in range(cfg.depth)]
         if cfg.use_ddt_head:
-            self.x_embedder_head = TokenEmbedder(cfg.head_hidden, dt)
-            self.head_projector = nn.Dense(cfg.head_hidden, dtype=dt, **linear_init())
+            self.x_embedder_head = TokenEmbedder(cfg.head_hidden, dt, cfg.matmul)
+            self.head_projector = nn.Dense(cfg.head_hidden, dtype=dt, dot_general=dot_general_for(cfg.matmul, dt), **linear_init())
             self.head_blocks = [
-                head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), dt, cfg.attention)
+                head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), dt, cfg.attention, cfg.matmul)
                 for _ in range(cfg.head_depth)
             ]
-        self.final_layer = FinalLayer(cfg.in_dim, dt)
+        self.final_layer = FinalLayer(cfg.in_dim, dt, cfg.matmul)
 
     def condition(self, t: jax.Array, y: jax.Array, rel_t: jax.Array) -> cond_lib.GlobalCondition:
         """``t [N]``, ``y [N, 3]``, ``rel_t [N]`` -> ``GlobalCondition`` (t_emb, c_dyn, g, c), each ``[N, D]``."""

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from rae_nwm_jax.nn.init import linear_init
+from rae_nwm_jax.nn.matmul import dot_general_for, matmul
 from rae_nwm_jax.nn.rope import apply_rope
 
 
@@ -88,15 +89,17 @@ class SelfAttention(nn.Module):
     heads: int
     dtype: jnp.dtype = jnp.float32
     attention: str = "auto"
+    matmul: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
         n, length, dim = x.shape
-        qkv = nn.Dense(3 * dim, dtype=self.dtype, name="qkv", **linear_init())(x)
+        dot = dot_general_for(self.matmul, self.dtype)
+        qkv = nn.Dense(3 * dim, dtype=self.dtype, dot_general=dot, name="qkv", **linear_init())(x)
         q, k, v = jnp.moveaxis(qkv.reshape(n, length, 3, self.heads, dim // self.heads), 2, 0)
         q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         out = scaled_dot_product(q, k, v, self.attention).reshape(n, length, dim)
-        return nn.Dense(dim, dtype=self.dtype, name="proj", **linear_init())(out)
+        return nn.Dense(dim, dtype=self.dtype, dot_general=dot, name="proj", **linear_init())(out)
 
 
 class PackedInProjection(nn.Module):
@@ -106,6 +109,7 @@ class PackedInProjection(nn.Module):
     """
 
     dtype: jnp.dtype = jnp.float32
+    matmul: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, ctx: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -115,9 +119,9 @@ class PackedInProjection(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (3 * dim,), jnp.float32)
         kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
         x, ctx = x.astype(self.dtype), ctx.astype(self.dtype)
-        q = x @ kernel[:, :dim] + bias[:dim]
-        k = ctx @ kernel[:, dim : 2 * dim] + bias[dim : 2 * dim]
-        v = ctx @ kernel[:, 2 * dim :] + bias[2 * dim :]
+        q = matmul(x, kernel[:, :dim], self.matmul) + bias[:dim]
+        k = matmul(ctx, kernel[:, dim : 2 * dim], self.matmul) + bias[dim : 2 * dim]
+        v = matmul(ctx, kernel[:, 2 * dim :], self.matmul) + bias[2 * dim :]
         return q, k, v
 
 
@@ -133,6 +137,7 @@ class CrossAttention(nn.Module):
     heads: int
     dtype: jnp.dtype = jnp.float32
     attention: str = "auto"
+    matmul: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, ctx: jax.Array) -> jax.Array:
@@ -141,9 +146,10 @@ class CrossAttention(nn.Module):
         kv_init = nn.initializers.normal(dim**-0.5)
         bias_k = self.param("bias_k", kv_init, (1, 1, dim), jnp.float32)
         bias_v = self.param("bias_v", kv_init, (1, 1, dim), jnp.float32)
-        q, k, v = PackedInProjection(dtype=self.dtype, name="in_proj")(x, ctx)
+        q, k, v = PackedInProjection(self.dtype, self.matmul, name="in_proj")(x, ctx)
         k = jnp.concatenate([k, jnp.broadcast_to(bias_k, (n, 1, dim)).astype(k.dtype)], axis=1)
         v = jnp.concatenate([v, jnp.broadcast_to(bias_v, (n, 1, dim)).astype(v.dtype)], axis=1)
         q, k, v = (split_heads(a, self.heads) for a in (q, k, v))
         out = scaled_dot_product(q, k, v, self.attention).reshape(n, lq, dim)
-        return nn.Dense(dim, dtype=self.dtype, name="out_proj", **linear_init())(out)
+        dot = dot_general_for(self.matmul, self.dtype)
+        return nn.Dense(dim, dtype=self.dtype, dot_general=dot, name="out_proj", **linear_init())(out)

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from rae_nwm_jax.nn.init import linear_init
+from rae_nwm_jax.nn.matmul import dot_general_for
 
 
 def swiglu_hidden(dim: int, mlp_ratio: float) -> int:
@@ -19,8 +20,10 @@ class SwiGLU(nn.Module):
 
     hidden: int
     dtype: jnp.dtype = jnp.float32
+    matmul: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        a, b = jnp.split(nn.Dense(2 * self.hidden, dtype=self.dtype, name="w12", **linear_init())(x), 2, axis=-1)
-        return nn.Dense(x.shape[-1], dtype=self.dtype, name="w3", **linear_init())(nn.silu(a) * b)
+        dot = dot_general_for(self.matmul, self.dtype)
+        a, b = jnp.split(nn.Dense(2 * self.hidden, dtype=self.dtype, dot_general=dot, name="w12", **linear_init())(x), 2, axis=-1)
+        return nn.Dense(x.shape[-1], dtype=self.dtype, dot_general=dot, name="w3", **linear_init())(nn.silu(a) * b)

@@ -1,0 +1,162 @@
+"""float32 matrix products on XLA:CPU through OpenBLAS, as an XLA FFI custom call.
+
+XLA:CPU's own float32 dots (YNNPACK or Eigen) run 1.1-1.6x slower than an optimised BLAS at the
+model's dense-layer shapes (``bench/bench_kernels.py``, ``bench/RESULTS.md`` section 1b), and the
+dense layers are ~87 % of a forward. jaxlib itself calls an external LAPACK for ``jnp.linalg`` on
+CPU; this module does the same for GEMM: ``blas_gemm.cc`` is an XLA FFI handler that calls
+``cblas_sgemm`` of ``scipy-openblas32`` (the OpenBLAS build numpy and scipy ship).
+
+The handler is compiled on first use with the system C++ compiler (``$CXX``, else ``c++``) against
+jaxlib's FFI headers, cached under ``$RAE_NWM_JAX_CACHE`` (default ``~/.cache/rae_nwm_jax``) keyed by
+the source and the jaxlib / OpenBLAS versions, and registered for the CPU platform. When it cannot be
+built (no compiler, no ``scipy_openblas32``), :func:`available` is False and :func:`unavailable_reason`
+says why; ``nn.matmul`` then keeps XLA's dot (with one warning) unless ``"blas"`` was asked for.
+
+:func:`matmul` ``x [..., K] @ w [K, N]`` has a custom VJP (both gradients are GEMMs through the same
+handler) and batches under ``vmap`` (``vmap_method="expand_dims"``; the handler broadcasts batch
+dims, and folds a batched ``x`` against an unbatched ``w`` into one GEMM). It has no forward-mode
+(JVP) rule, and XLA's SPMD partitioner cannot split the custom call, so ``nn.matmul`` uses it only
+where the process has a single CPU device unless told otherwise.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+TARGET = "rae_nwm_blas_gemm"
+SOURCE = Path(__file__).with_name("blas_gemm.cc")
+
+
+def cache_dir() -> Path:
+    """Where compiled handlers live: ``$RAE_NWM_JAX_CACHE``, else ``$XDG_CACHE_HOME/rae_nwm_jax``, else ``~/.cache/rae_nwm_jax``."""
+    if os.environ.get("RAE_NWM_JAX_CACHE"):
+        return Path(os.environ["RAE_NWM_JAX_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rae_nwm_jax"
+
+
+def _compile(openblas, out: Path) -> None:
+    """Compile ``SOURCE`` into the shared library ``out`` (atomically: a temp file, then a rename)."""
+    cxx = os.environ.get("CXX") or "c++"
+    if shutil.which(cxx) is None:
+        raise RuntimeError(f"no C++ compiler {cxx!r} on PATH (set $CXX) to build {SOURCE.name}")
+    lib_dir = openblas.get_lib_dir()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    cmd = [
+        cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-w",
+        f"-I{jax.ffi.include_dir()}", f"-I{openblas.get_include_dir()}",
+        str(SOURCE), f"-L{lib_dir}", f"-l{openblas.get_library()}", f"-Wl,-rpath,{lib_dir}", "-o", tmp,
+    ]  # fmt: skip
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        if proc.returncode:
+            raise RuntimeError(f"compiling {SOURCE} failed ({' '.join(cmd)}):\n{proc.stderr[-2000:]}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+@functools.cache
+def _load() -> str | None:
+    """Build (once per cache key), load and register the handler; None on success, else the reason."""
+    # OpenBLAS's worker threads busy-wait ~2^28 cycles (~0.1 s) after every call by default, which
+    # takes a core from the XLA ops that run between the GEMMs; 2^4 cycles lets them sleep at once.
+    # Read when the library loads, i.e. at the import below.
+    os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+    try:
+        import scipy_openblas32 as openblas
+    except ImportError as e:
+        return f"scipy_openblas32 is not installed ({e}); `pip install scipy-openblas32`"
+    try:
+        import jaxlib
+
+        key = hashlib.sha256(
+            b"\0".join(
+                s.encode()
+                for s in (SOURCE.read_text(), jaxlib.__version__, openblas.get_openblas_config(), sys.platform,
+                          os.environ.get("CXX") or "c++")
+            )
+        ).hexdigest()[:16]  # fmt: skip
+        path = cache_dir() / f"blas_gemm-{key}.so"
+        if not path.exists():
+            _compile(openblas, path)
+        lib = ctypes.cdll.LoadLibrary(str(path))
+        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.RaeNwmBlasGemm), platform="cpu")
+    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+        return f"{type(e).__name__}: {e}"
+    return None
+
+
+def available() -> bool:
+    """Whether the OpenBLAS GEMM handler is built and registered (builds it on the first call)."""
+    return _load() is None
+
+
+def unavailable_reason() -> str | None:
+    """Why :func:`available` is False (None when it is True)."""
+    return _load()
+
+
+def gemm(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = False) -> jax.Array:
+    """``op(a) @ op(b)`` over the last two axes (``op(x) = x^T`` when ``trans_x``), float32, rank-2 inputs
+    (more leading axes appear only under ``vmap``). Raises RuntimeError when the handler is unavailable."""
+    reason = _load()
+    if reason is not None:
+        raise RuntimeError(f"the OpenBLAS GEMM kernel is unavailable: {reason}")
+    if a.ndim != 2 or b.ndim != 2 or a.dtype != jnp.float32 or b.dtype != jnp.float32:
+        raise ValueError(f"blas.gemm takes two float32 matrices, got {a.dtype}{list(a.shape)} and {b.dtype}{list(b.shape)}")
+    (m, k), (k2, n) = (a.shape[::-1] if trans_a else a.shape), (b.shape[::-1] if trans_b else b.shape)
+    if k != k2:
+        raise ValueError(f"blas.gemm: op(a) is {m}x{k} but op(b) is {k2}x{n}")
+    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct((m, n), jnp.float32), vmap_method="expand_dims")
+    return call(a, b, trans_a=bool(trans_a), trans_b=bool(trans_b))
+
+
+@jax.custom_vjp
+def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """``x [..., K] @ w [K, N] -> [..., N]`` in float32 through OpenBLAS."""
+    return gemm(x.reshape(-1, x.shape[-1]), w).reshape(*x.shape[:-1], w.shape[-1])
+
+
+def _matmul_fwd(x, w):
+    return matmul(x, w), (x, w)
+
+
+def _matmul_bwd(res, g):
+    x, w = res
+    x2, g2 = x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1])
+    dx = gemm(g2, w, trans_b=True).reshape(x.shape)
+    dw = gemm(x2, g2, trans_a=True)
+    return dx, dw
+
+
+matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
+def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None, **kwargs):
+    """``jax.lax.dot_general`` for ``flax.linen.Dense``: its ``x [..., K] . kernel [K, N]`` contraction
+    in float32 goes to :func:`matmul`; any other contraction or dtype goes to ``lax.dot_general``."""
+    (lc, rc), (lb, rb) = dimension_numbers
+    plain = (
+        tuple(lc) == (lhs.ndim - 1,) and tuple(rc) == (0,) and not lb and not rb and rhs.ndim == 2
+        and lhs.dtype == rhs.dtype == jnp.float32 and preferred_element_type in (None, jnp.float32, np.float32)
+        and not kwargs
+    )  # fmt: skip
+    if not plain:
+        return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
+                                   preferred_element_type=preferred_element_type, **kwargs)  # fmt: skip
+    return matmul(lhs, rhs)

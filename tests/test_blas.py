@@ -1,0 +1,156 @@
+"""The OpenBLAS FFI GEMM (kernels.blas) and the model's matmul switch (nn.matmul).
+
+Values are compared with numpy's float64 product (tolerance 1e-5 relative to the output's scale, the
+float32 rounding of a K <= 64 sum), gradients with XLA's dot through the same function.
+"""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rae_nwm_jax.kernels import blas
+from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig, init_world_model
+from rae_nwm_jax.nn import matmul as matmul_lib
+
+pytestmark = pytest.mark.skipif(not blas.available(), reason=f"OpenBLAS GEMM kernel unavailable: {blas.unavailable_reason()}")
+
+
+def _rand(*shape, seed=0):
+    return np.random.default_rng(seed).standard_normal(shape).astype(np.float32)
+
+
+def _close(got, want):
+    want = np.asarray(want, np.float64)
+    np.testing.assert_allclose(np.asarray(got, np.float64), want, rtol=0, atol=1e-5 * (np.abs(want).max() + 1))
+
+
+@pytest.mark.parametrize("trans_a,trans_b", [(False, False), (True, False), (False, True), (True, True)])
+def test_gemm_matches_numpy_for_every_transpose(trans_a, trans_b):
+    a, b = _rand(37, 19), _rand(19, 23, seed=1)
+    aa, bb = (a.T.copy() if trans_a else a), (b.T.copy() if trans_b else b)
+    _close(jax.jit(blas.gemm, static_argnums=(2, 3))(aa, bb, trans_a, trans_b), a.astype(np.float64) @ b)
+
+
+def test_matmul_batches_under_vmap_with_either_operand_batched():
+    x, w = _rand(3, 5, 7, 16), _rand(16, 9, seed=1)
+    xs, ws = _rand(4, 6, 16, seed=2), _rand(4, 16, 9, seed=3)
+    _close(jax.jit(blas.matmul)(x, w), x @ w)  # leading dims fold into rows
+    _close(jax.vmap(blas.matmul, (0, None))(xs, w), xs @ w)
+    _close(jax.vmap(blas.matmul, (None, 0))(xs[0], ws), xs[0] @ ws)
+    _close(jax.vmap(blas.matmul)(xs, ws), xs @ ws)
+    _close(jax.vmap(jax.vmap(blas.matmul, (0, None)), (None, 0))(xs, ws), np.einsum("ilk,jkn->jiln", xs, ws))
+
+
+def test_matmul_gradients_match_xla_including_per_example_grads():
+    x, w, g = _rand(4, 6, 16), _rand(16, 9, seed=1), _rand(4, 6, 9, seed=2)
+
+    def loss(mm, x, w):
+        return jnp.sum(jnp.tanh(mm(x, w)) * g)
+
+    for got, want in zip(jax.grad(lambda x, w: loss(blas.matmul, x, w), (0, 1))(x, w),
+                         jax.grad(lambda x, w: loss(jnp.matmul, x, w), (0, 1))(x, w)):  # fmt: skip
+        _close(got, want)
+    per_example = jax.vmap(jax.grad(lambda x, w: loss(blas.matmul, x[None], w), 1), (0, None))(x, w)
+    want = jax.vmap(jax.grad(lambda x, w: loss(jnp.matmul, x[None], w), 1), (0, None))(x, w)
+    _close(per_example, want)
+
+
+def test_gemm_refuses_bad_input_with_its_shapes():
+    with pytest.raises(ValueError, match="op\\(a\\) is 4x5 but op\\(b\\) is 6x3"):
+        blas.gemm(jnp.zeros((4, 5)), jnp.zeros((6, 3)))
+    with pytest.raises(ValueError, match="float32"):
+        blas.gemm(jnp.zeros((4, 5), jnp.bfloat16), jnp.zeros((5, 3), jnp.bfloat16))
+
+
+def test_dense_dot_general_routes_only_the_dense_contraction():
+    x, w = jnp.asarray(_rand(3, 8)), jnp.asarray(_rand(8, 5, seed=1))
+    dn = (((1,), (0,)), ((), ()))
+    assert "rae_nwm_blas_gemm" in jax.jit(lambda x, w: blas.dense_dot_general(x, w, dn)).lower(x, w).as_text()
+    other = (((0,), (0,)), ((), ()))  # x^T-style contraction: XLA's dot
+    text = jax.jit(lambda x, w: blas.dense_dot_general(x, x, other)).lower(x, w).as_text()
+    assert "rae_nwm_blas_gemm" not in text and "dot_general" in text
+    bf = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    assert "rae_nwm_blas_gemm" not in jax.jit(lambda x, w: blas.dense_dot_general(x, w, dn)).lower(*bf).as_text()
+
+
+def test_resolve_matmul_rules():
+    assert matmul_lib.resolve_matmul("xla", jnp.float32) == "xla"
+    assert matmul_lib.resolve_matmul("blas", jnp.float32) == "blas"
+    assert matmul_lib.resolve_matmul("blas", jnp.bfloat16) == "xla"  # no bf16 kernel: XLA's dot
+    # the suite runs on 8 CPU devices: "auto" keeps XLA's partitionable dot
+    assert jax.local_device_count() > 1 and matmul_lib.resolve_matmul("auto", jnp.float32) == "xla"
+    with pytest.raises(ValueError, match="choose one of"):
+        matmul_lib.resolve_matmul("mkl", jnp.float32)
+    with pytest.raises(ValueError, match="WorldModelConfig.matmul"):
+        WorldModelConfig(matmul="mkl")
+
+
+_NO_COMPILER = """
+import warnings, jax, jax.numpy as jnp
+from rae_nwm_jax.kernels import blas
+from rae_nwm_jax.nn.matmul import resolve_matmul
+assert not blas.available(), "built without a compiler?"
+print("REASON", blas.unavailable_reason())
+with warnings.catch_warnings(record=True) as w:
+    warnings.simplefilter("always")
+    assert resolve_matmul("auto", jnp.float32) == "xla"
+    assert resolve_matmul("auto", jnp.float32) == "xla"
+print("WARNINGS", len(w), w[0].message if w else None)
+try:
+    resolve_matmul("blas", jnp.float32)
+except RuntimeError as e:
+    print("RAISED", e)
+"""
+
+
+def test_without_a_compiler_auto_warns_once_and_blas_raises(tmp_path):
+    env = {**os.environ, "CXX": "no-such-compiler-xyz", "RAE_NWM_JAX_CACHE": str(tmp_path), "XLA_FLAGS": ""}
+    out = subprocess.run([sys.executable, "-c", _NO_COMPILER], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "REASON RuntimeError: no C++ compiler 'no-such-compiler-xyz'" in out.stdout
+    assert "WARNINGS 1 matmul='auto' keeps XLA's CPU dot" in out.stdout
+    assert "RAISED matmul='blas' but the OpenBLAS GEMM kernel is unavailable: RuntimeError: no C++ compiler" in out.stdout
+    assert not list(tmp_path.glob("*.so"))
+
+
+def test_kernel_is_built_once_into_the_cache(tmp_path):
+    code = "from rae_nwm_jax.kernels import blas; assert blas.available(), blas.unavailable_reason()"
+    env = {**os.environ, "RAE_NWM_JAX_CACHE": str(tmp_path), "XLA_FLAGS": ""}
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    (lib,) = tmp_path.glob("blas_gemm-*.so")
+    mtime = lib.stat().st_mtime_ns
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    assert [p.name for p in tmp_path.iterdir()] == [lib.name] and lib.stat().st_mtime_ns == mtime
+
+
+def test_world_model_blas_matches_xla_values_and_gradients():
+    """The tiny CDiT-DH with matmul="blas" vs "xla": outputs within 1e-5 of their scale, and gradients
+    of a squared loss within 1e-4 of each leaf's scale; the blas program holds the custom call."""
+    cfg = WorldModelConfig(in_dim=16, grid=4, hidden=32, depth=1, heads=2, context=2, head_hidden=48, head_depth=1,
+                           head_heads=2, fourier_dim=8)  # fmt: skip
+    variables = init_world_model(cfg, jax.random.key(0))
+    # the reference init zeroes the adaLN and final layers (v = 0): perturb every tensor
+    leaves, tree = jax.tree.flatten(variables)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    variables = jax.tree.unflatten(tree, [a + 0.05 * jax.random.normal(k, a.shape) for a, k in zip(leaves, keys)])
+    inputs = (jnp.asarray(_rand(3, 16, 16)), jnp.full((3,), 0.3), jnp.ones((3, 3)), jnp.asarray(_rand(3, 2, 16, 16, seed=1)),
+              jnp.ones((3,)))  # fmt: skip
+
+    def forward(impl, params):
+        model = CDiTDH(dataclasses.replace(cfg, matmul=impl))
+        return model.apply({"params": params, "constants": variables["constants"]}, *inputs)
+
+    fwd = jax.jit(forward, static_argnums=0)
+    assert "rae_nwm_blas_gemm" in fwd.lower("blas", variables["params"]).as_text()
+    _close(fwd("blas", variables["params"]), fwd("xla", variables["params"]))
+    grad = jax.jit(jax.grad(lambda p, impl: jnp.sum(forward(impl, p) ** 2)), static_argnums=1)
+    grads = {impl: grad(variables["params"], impl) for impl in ("xla", "blas")}
+    for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(grads["blas"]), jax.tree.leaves(grads["xla"])):
+        want = np.asarray(want)
+        np.testing.assert_allclose(np.asarray(got), want, atol=1e-4 * (np.abs(want).max() + 1e-6), err_msg=str(path))
