@@ -85,15 +85,24 @@ def block(x):
     return jax.block_until_ready(x)
 
 
-def interleaved(fns: dict, repeats: int, warmup: int = 1) -> dict[str, dict]:
+SETTLE_S = 0.2
+
+
+def interleaved(fns: dict, repeats: int, warmup: int = 1, settle: float = SETTLE_S) -> dict[str, dict]:
     """Time each callable in ``fns`` ``repeats`` times, alternating between them every round so a
-    change in machine load hits all of them alike. Returns ``{name: {median, min, times}}`` (s)."""
+    change in machine load hits all of them alike. Returns ``{name: {median, min, times}}`` (s).
+
+    Each timed call starts ``settle`` seconds after the previous one ends: the worker threads of
+    torch's OpenMP, OpenBLAS and XLA busy-wait for a while after a call, and on a 2-core machine
+    one library's spinning threads would otherwise slow the next library's call.
+    """
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     times = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
+            time.sleep(settle)
             t0 = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
@@ -170,7 +179,8 @@ def matmul_peak(n: int | None = None, repeats: int = 5, with_torch: bool = True)
     """This machine's measured dense f32 and bf16 matmul rate, GFLOP/s, in jax (and torch on the CPU).
 
     ``n x n @ n x n`` = ``2 n^3`` FLOPs (n = 2048 on a CPU, 8192 on an accelerator); the best of
-    ``repeats`` (a peak, not a typical rate).
+    ``repeats`` (a peak, not a typical rate). On a CPU, float32 also gets ``"jax_blas"``: the same
+    product through the OpenBLAS FFI kernel (``kernels.blas``) when it builds.
     """
     import jax
     import jax.numpy as jnp
@@ -183,6 +193,13 @@ def matmul_peak(n: int | None = None, repeats: int = 5, with_torch: bool = True)
         a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), dtype)
         block(f(a, a))
         fns = {"jax": lambda a=a: block(f(a, a))}
+        if dtype == "float32" and jax.devices()[0].platform == "cpu":
+            from rae_nwm_jax.kernels import blas
+
+            if blas.available():
+                fb = jax.jit(blas.matmul)
+                block(fb(a, a))
+                fns["jax_blas"] = lambda a=a: block(fb(a, a))
         if with_torch:
             torch = setup_torch()
             ta = torch.randn(n, n, dtype=getattr(torch, dtype))

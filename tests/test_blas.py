@@ -114,8 +114,8 @@ def test_without_a_compiler_auto_warns_once_and_blas_raises(tmp_path):
     out = subprocess.run([sys.executable, "-c", _NO_COMPILER], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "REASON RuntimeError: no C++ compiler 'no-such-compiler-xyz'" in out.stdout
-    assert "WARNINGS 1 matmul='auto' keeps XLA's CPU dot" in out.stdout
-    assert "RAISED matmul='blas' but the OpenBLAS GEMM kernel is unavailable: RuntimeError: no C++ compiler" in out.stdout
+    assert "WARNINGS 1 'auto' keeps XLA's CPU kernels" in out.stdout
+    assert "RAISED matmul='blas' but the OpenBLAS kernels are unavailable: RuntimeError: no C++ compiler" in out.stdout
     assert not list(tmp_path.glob("*.so"))
 
 
@@ -123,7 +123,7 @@ def test_kernel_is_built_once_into_the_cache(tmp_path):
     code = "from rae_nwm_jax.kernels import blas; assert blas.available(), blas.unavailable_reason()"
     env = {**os.environ, "RAE_NWM_JAX_CACHE": str(tmp_path), "XLA_FLAGS": ""}
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
-    (lib,) = tmp_path.glob("blas_gemm-*.so")
+    (lib,) = tmp_path.glob("blas_kernels-*.so")
     mtime = lib.stat().st_mtime_ns
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
     assert [p.name for p in tmp_path.iterdir()] == [lib.name] and lib.stat().st_mtime_ns == mtime
@@ -154,3 +154,58 @@ def test_world_model_blas_matches_xla_values_and_gradients():
     for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(grads["blas"]), jax.tree.leaves(grads["xla"])):
         want = np.asarray(want)
         np.testing.assert_allclose(np.asarray(got), want, atol=1e-4 * (np.abs(want).max() + 1e-6), err_msg=str(path))
+
+
+def test_blas_attention_matches_xla_values_gradients_and_vmap():
+    """The OpenBLAS attention kernel vs jax.nn.dot_product_attention (XLA), float32, Lk != Lq and a
+    large logit scale (the softmax's exp runs over a wide range); values within 2e-6 of the output
+    scale (the kernel's exp is a polynomial, ~2 ulp), gradients (the einsum VJP) within 1e-5."""
+    from rae_nwm_jax.nn.attention import resolve_attention, scaled_dot_product
+
+    k = jax.random.split(jax.random.key(0), 4)
+    q = 3 * jax.random.normal(k[0], (3, 9, 4, 16))
+    kk = 3 * jax.random.normal(k[1], (3, 13, 4, 16))
+    v = jax.random.normal(k[2], (3, 13, 4, 16))
+    w = jax.random.normal(k[3], (3, 9, 4, 16))
+    got = jax.jit(lambda *a: scaled_dot_product(*a, "blas"))(q, kk, v)
+    want = jax.nn.dot_product_attention(q, kk, v, implementation="xla")
+    assert "rae_nwm_blas_attention" in jax.jit(lambda *a: scaled_dot_product(*a, "blas")).lower(q, kk, v).as_text()
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=2e-6 * float(jnp.abs(want).max()))
+
+    def loss(impl, *a):
+        return jnp.sum(w * scaled_dot_product(*a, impl))
+
+    g_blas = jax.jit(jax.grad(lambda *a: loss("blas", *a), argnums=(0, 1, 2)))(q, kk, v)
+    g_xla = jax.grad(lambda *a: loss("xla", *a), argnums=(0, 1, 2))(q, kk, v)
+    for g, g_ref in zip(g_blas, g_xla):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=0, atol=1e-5 * float(jnp.abs(g_ref).max()))
+    # vmap over an extra leading axis (CEM-style batching), k and v shared across it
+    qs = jnp.stack([q, 0.5 * q])
+    vm = jax.vmap(lambda q: scaled_dot_product(q, kk, v, "blas"))(qs)
+    np.testing.assert_allclose(np.asarray(vm[1]), np.asarray(jax.nn.dot_product_attention(qs[1], kk, v)), atol=2e-6 * 4)
+    # the suite's 8 devices: "auto" keeps the partitionable XLA kernels; bf16 has no blas kernel
+    assert resolve_attention("auto", jnp.float32, logits_bytes=1 << 20) == "einsum"
+    assert resolve_attention("blas", jnp.bfloat16) == "einsum"
+
+
+def test_blas_attention_refuses_bad_shapes():
+    q = jnp.zeros((2, 5, 3, 8))
+    with pytest.raises(ValueError, match=r"q \[N, Lq, H, d\] and k, v \[N, Lk, H, d\]"):
+        blas.attention_forward(q, jnp.zeros((2, 7, 4, 8)), jnp.zeros((2, 7, 4, 8)))
+    with pytest.raises(ValueError, match="float32"):
+        blas.attention_forward(q.astype(jnp.bfloat16), jnp.zeros((2, 7, 3, 8), jnp.bfloat16), jnp.zeros((2, 7, 3, 8), jnp.bfloat16))
+
+
+def test_auto_picks_the_blas_kernels_in_a_single_device_cpu_process(tmp_path):
+    code = (
+        "import jax, jax.numpy as jnp\n"
+        "from rae_nwm_jax.nn.attention import resolve_attention\n"
+        "from rae_nwm_jax.nn.matmul import resolve_matmul\n"
+        "assert jax.local_device_count() == 1\n"
+        "print(resolve_matmul('auto', jnp.float32), resolve_attention('auto', jnp.float32, 1 << 20),"
+        " resolve_matmul('auto', jnp.bfloat16), resolve_attention('auto', jnp.bfloat16, 1 << 20))\n"
+    )
+    env = {**os.environ, "XLA_FLAGS": ""}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["blas", "blas", "xla", "einsum"]

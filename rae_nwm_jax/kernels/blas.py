@@ -1,12 +1,15 @@
-"""float32 matrix products on XLA:CPU through OpenBLAS, as an XLA FFI custom call.
+"""float32 matrix products and attention on XLA:CPU through OpenBLAS, as XLA FFI custom calls.
 
 XLA:CPU's own float32 dots (YNNPACK or Eigen) run 1.1-1.6x slower than an optimised BLAS at the
 model's dense-layer shapes (``bench/bench_kernels.py``, ``bench/RESULTS.md`` section 1b), and the
 dense layers are ~87 % of a forward. jaxlib itself calls an external LAPACK for ``jnp.linalg`` on
-CPU; this module does the same for GEMM: ``blas_gemm.cc`` is an XLA FFI handler that calls
-``cblas_sgemm`` of ``scipy-openblas32`` (the OpenBLAS build numpy and scipy ship).
+CPU; this module does the same for GEMM: ``blas_kernels.cc`` holds XLA FFI handlers that call
+``cblas_sgemm`` of ``scipy-openblas32`` (the OpenBLAS build numpy and scipy ship): a GEMM, and an
+attention that takes one (batch, head) pair at a time so its logits stay in cache (XLA:CPU writes
+the whole ``[N, H, Lq, Lk]`` logits to memory; torch's CPU SDPA was 2x faster at the
+cross-attention's shape, ``bench/bench_kernels.py``).
 
-The handler is compiled on first use with the system C++ compiler (``$CXX``, else ``c++``) against
+The handlers are compiled on first use with the system C++ compiler (``$CXX``, else ``c++``) against
 jaxlib's FFI headers, cached under ``$RAE_NWM_JAX_CACHE`` (default ``~/.cache/rae_nwm_jax``) keyed by
 the source and the jaxlib / OpenBLAS versions, and registered for the CPU platform. When it cannot be
 built (no compiler, no ``scipy_openblas32``), :func:`available` is False and :func:`unavailable_reason`
@@ -16,7 +19,8 @@ says why; ``nn.matmul`` then keeps XLA's dot (with one warning) unless ``"blas"`
 handler) and batches under ``vmap`` (``vmap_method="expand_dims"``; the handler broadcasts batch
 dims, and folds a batched ``x`` against an unbatched ``w`` into one GEMM). It has no forward-mode
 (JVP) rule, and XLA's SPMD partitioner cannot split the custom call, so ``nn.matmul`` uses it only
-where the process has a single CPU device unless told otherwise.
+where the process has a single CPU device unless told otherwise. :func:`attention_forward` has no
+derivative rule of its own; ``nn.attention`` wraps it with a VJP from its XLA formulation.
 """
 
 from __future__ import annotations
@@ -36,7 +40,9 @@ import jax.numpy as jnp
 import numpy as np
 
 TARGET = "rae_nwm_blas_gemm"
-SOURCE = Path(__file__).with_name("blas_gemm.cc")
+ATTENTION_TARGET = "rae_nwm_blas_attention"
+SOURCE = Path(__file__).with_name("blas_kernels.cc")
+CXXFLAGS = ("-O3", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC", "-w")
 
 
 def cache_dir() -> Path:
@@ -56,7 +62,7 @@ def _compile(openblas, out: Path) -> None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
     cmd = [
-        cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-w",
+        cxx, *CXXFLAGS,
         f"-I{jax.ffi.include_dir()}", f"-I{openblas.get_include_dir()}",
         str(SOURCE), f"-L{lib_dir}", f"-l{openblas.get_library()}", f"-Wl,-rpath,{lib_dir}", "-o", tmp,
     ]  # fmt: skip
@@ -88,21 +94,22 @@ def _load() -> str | None:
             b"\0".join(
                 s.encode()
                 for s in (SOURCE.read_text(), jaxlib.__version__, openblas.get_openblas_config(), sys.platform,
-                          os.environ.get("CXX") or "c++")
+                          os.environ.get("CXX") or "c++", " ".join(CXXFLAGS))
             )
         ).hexdigest()[:16]  # fmt: skip
-        path = cache_dir() / f"blas_gemm-{key}.so"
+        path = cache_dir() / f"blas_kernels-{key}.so"
         if not path.exists():
             _compile(openblas, path)
         lib = ctypes.cdll.LoadLibrary(str(path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.RaeNwmBlasGemm), platform="cpu")
+        jax.ffi.register_ffi_target(ATTENTION_TARGET, jax.ffi.pycapsule(lib.RaeNwmBlasAttention), platform="cpu")
     except (OSError, RuntimeError, subprocess.SubprocessError) as e:
         return f"{type(e).__name__}: {e}"
     return None
 
 
 def available() -> bool:
-    """Whether the OpenBLAS GEMM handler is built and registered (builds it on the first call)."""
+    """Whether the OpenBLAS handlers are built and registered (builds them on the first call)."""
     return _load() is None
 
 
@@ -111,12 +118,29 @@ def unavailable_reason() -> str | None:
     return _load()
 
 
+def _require() -> None:
+    reason = _load()
+    if reason is not None:
+        raise RuntimeError(f"the OpenBLAS kernels are unavailable: {reason}")
+
+
+def attention_forward(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """``softmax(q k^T / sqrt(d)) v`` per head: ``q [N, Lq, H, d]``, ``k, v [N, Lk, H, d]`` float32
+    -> ``[N, Lq, H, d]`` (no mask). Forward only (see ``nn.attention`` for the differentiable one)."""
+    _require()
+    if q.ndim != 4 or k.shape != v.shape or k.ndim != 4 or (q.shape[0], q.shape[2], q.shape[3]) != (k.shape[0], k.shape[2], k.shape[3]):
+        raise ValueError(f"blas.attention_forward takes q [N, Lq, H, d] and k, v [N, Lk, H, d]; got "
+                         f"{list(q.shape)}, {list(k.shape)}, {list(v.shape)}")  # fmt: skip
+    if not q.dtype == k.dtype == v.dtype == jnp.float32:
+        raise ValueError(f"blas.attention_forward takes float32, got {q.dtype}, {k.dtype}, {v.dtype}")
+    call = jax.ffi.ffi_call(ATTENTION_TARGET, jax.ShapeDtypeStruct(q.shape, jnp.float32), vmap_method="broadcast_all")
+    return call(q, k, v)
+
+
 def gemm(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = False) -> jax.Array:
     """``op(a) @ op(b)`` over the last two axes (``op(x) = x^T`` when ``trans_x``), float32, rank-2 inputs
     (more leading axes appear only under ``vmap``). Raises RuntimeError when the handler is unavailable."""
-    reason = _load()
-    if reason is not None:
-        raise RuntimeError(f"the OpenBLAS GEMM kernel is unavailable: {reason}")
+    _require()
     if a.ndim != 2 or b.ndim != 2 or a.dtype != jnp.float32 or b.dtype != jnp.float32:
         raise ValueError(f"blas.gemm takes two float32 matrices, got {a.dtype}{list(a.shape)} and {b.dtype}{list(b.shape)}")
     (m, k), (k2, n) = (a.shape[::-1] if trans_a else a.shape), (b.shape[::-1] if trans_b else b.shape)

@@ -7,11 +7,11 @@ import jax
 import jax.numpy as jnp
 
 from rae_nwm_jax.nn.init import linear_init
-from rae_nwm_jax.nn.matmul import dot_general_for, matmul
+from rae_nwm_jax.nn.matmul import dot_general_for, matmul, use_blas
 from rae_nwm_jax.nn.rope import apply_rope
 
 
-ATTENTION_IMPLS = ("auto", "einsum", "headloop", "xla", "cudnn")
+ATTENTION_IMPLS = ("auto", "blas", "einsum", "headloop", "xla", "cudnn")
 
 
 # On a CPU, "auto" loops over heads once the full logits tensor reaches this size (bench/RESULTS.md:
@@ -23,14 +23,20 @@ HEADLOOP_MIN_LOGITS_BYTES = 64 * 2**20
 def resolve_attention(impl: str, dtype, logits_bytes: int | None = None) -> str:
     """The attention kernel for ``impl`` on the default backend.
 
-    ``"auto"`` on a CPU: ``"headloop"`` (one head at a time, so each head's logits stay in cache)
-    when the float32 logits ``[N, H, Lq, Lk]`` take ``logits_bytes >= HEADLOOP_MIN_LOGITS_BYTES``,
-    else ``"einsum"`` (the ``[N, H, L, hd]`` batched products); on a GPU ``"cudnn"`` (fused flash
-    attention) for 16-bit inputs and ``"xla"`` otherwise (cuDNN's fused kernel needs bf16/f16);
-    ``"xla"`` elsewhere.
+    ``"auto"`` on a CPU: ``"blas"`` (the OpenBLAS FFI kernel, one (batch, head) pair at a time) for
+    float32 in a single-device process (``nn.matmul.use_blas``); otherwise ``"headloop"`` (one head
+    at a time, so each head's logits stay in cache) when the float32 logits ``[N, H, Lq, Lk]`` take
+    ``logits_bytes >= HEADLOOP_MIN_LOGITS_BYTES``, else ``"einsum"`` (the ``[N, H, L, hd]`` batched
+    products); on a GPU ``"cudnn"`` (fused flash attention) for 16-bit inputs and ``"xla"`` otherwise
+    (cuDNN's fused kernel needs bf16/f16); ``"xla"`` elsewhere. An explicit ``"blas"`` falls back to
+    ``"einsum"`` where it does not apply (bf16, other backends).
     """
     if impl not in ATTENTION_IMPLS:
         raise ValueError(f"attention implementation {impl!r}; choose one of {ATTENTION_IMPLS}")
+    if impl in ("auto", "blas") and use_blas(impl, dtype, "attention"):
+        return "blas"
+    if impl == "blas":
+        return "einsum"
     if impl != "auto":
         return impl
     backend = jax.default_backend()
@@ -48,13 +54,15 @@ def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, impl: str = "ei
     one head at a time (``lax.map`` over heads, the whole batch per head): XLA:CPU otherwise writes
     the whole ``[N, H, Lq, Lk]`` logits tensor to memory between the two products (100 MB per
     cross-attention at batch 8), one head's logits stay cache-sized, and a batch sharded over
-    devices stays sharded. Both use :func:`_attend`. ``"xla"`` / ``"cudnn"`` call
-    ``jax.nn.dot_product_attention``.
+    devices stays sharded. Both use :func:`_attend`. ``"blas"``: :func:`_blas_attention`.
+    ``"xla"`` / ``"cudnn"`` call ``jax.nn.dot_product_attention``.
     """
     n, lq, heads, _ = q.shape
     impl = resolve_attention(impl, q.dtype, logits_bytes=4 * n * heads * lq * k.shape[1])
+    if impl == "blas":
+        return _blas_attention(q, k, v)
     if impl == "einsum":
-        return jnp.swapaxes(_attend(*(jnp.swapaxes(a, 1, 2) for a in (q, k, v))), 1, 2)
+        return _einsum_attention(q, k, v)
     if impl == "headloop":
         return jnp.moveaxis(jax.lax.map(lambda qkv: _attend(*qkv), tuple(jnp.moveaxis(a, 2, 0) for a in (q, k, v))), 0, 2)
     return jax.nn.dot_product_attention(q, k, v, implementation=impl)
@@ -72,6 +80,30 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
     out = jnp.einsum("...qk,...kd->...qd", e.astype(v.dtype), v, preferred_element_type=jnp.float32)
     return (out / jnp.sum(e, axis=-1, keepdims=True)).astype(v.dtype)
+
+
+@jax.custom_vjp
+def _blas_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """``kernels.blas.attention_forward`` (``[N, L, H, hd]`` in and out) with the gradient of the
+    ``"einsum"`` formulation, recomputed from q, k, v in the backward pass."""
+    from rae_nwm_jax.kernels import blas
+
+    return blas.attention_forward(q, k, v)
+
+
+def _einsum_attention(q, k, v):
+    return jnp.swapaxes(_attend(*(jnp.swapaxes(a, 1, 2) for a in (q, k, v))), 1, 2)
+
+
+def _blas_attention_fwd(q, k, v):
+    return _blas_attention(q, k, v), (q, k, v)
+
+
+def _blas_attention_bwd(res, g):
+    return jax.vjp(_einsum_attention, *res)[1](g)
+
+
+_blas_attention.defvjp(_blas_attention_fwd, _blas_attention_bwd)
 
 
 def split_heads(x: jax.Array, heads: int) -> jax.Array:
