@@ -5,6 +5,7 @@ float32 rounding of a K <= 64 sum), gradients with XLA's dot through the same fu
 """
 
 import dataclasses
+import functools
 import os
 import subprocess
 import sys
@@ -209,3 +210,12 @@ def test_auto_picks_the_blas_kernels_in_a_single_device_cpu_process(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["blas", "blas", "xla", "einsum"]
+
+
+def test_auto_dense_dot_keeps_xla_for_small_products():
+    x, w = jnp.zeros((4, 8), jnp.float32), jnp.zeros((8, 5), jnp.float32)
+    dn = (((1,), (0,)), ((), ()))
+    small = functools.partial(blas.dense_dot_general, min_macs=matmul_lib.BLAS_MIN_MACS)
+    assert "rae_nwm_blas_gemm" not in jax.jit(lambda x, w: small(x, w, dn)).lower(x, w).as_text()
+    big = jax.ShapeDtypeStruct((2048, 768), jnp.float32), jax.ShapeDtypeStruct((768, 768), jnp.float32)
+    assert "rae_nwm_blas_gemm" in jax.jit(lambda x, w: small(x, w, dn)).lower(*big).as_text()

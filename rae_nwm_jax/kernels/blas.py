@@ -171,14 +171,16 @@ def _matmul_bwd(res, g):
 matmul.defvjp(_matmul_fwd, _matmul_bwd)
 
 
-def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None, **kwargs):
+def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None, min_macs: int = 0,
+                      **kwargs):  # fmt: skip
     """``jax.lax.dot_general`` for ``flax.linen.Dense``: its ``x [..., K] . kernel [K, N]`` contraction
-    in float32 goes to :func:`matmul`; any other contraction or dtype goes to ``lax.dot_general``."""
+    in float32 with at least ``min_macs`` multiply-adds (as traced; under ``vmap`` per example) goes to
+    :func:`matmul`; any other contraction, dtype or a smaller product goes to ``lax.dot_general``."""
     (lc, rc), (lb, rb) = dimension_numbers
     plain = (
         tuple(lc) == (lhs.ndim - 1,) and tuple(rc) == (0,) and not lb and not rb and rhs.ndim == 2
         and lhs.dtype == rhs.dtype == jnp.float32 and preferred_element_type in (None, jnp.float32, np.float32)
-        and not kwargs
+        and not kwargs and lhs.size * rhs.shape[1] >= min_macs
     )  # fmt: skip
     if not plain:
         return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,

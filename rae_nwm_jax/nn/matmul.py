@@ -2,7 +2,8 @@
 
 ``"xla"``: XLA's dot on every backend. ``"blas"``: float32 products on a CPU through the OpenBLAS FFI
 kernel (``kernels.blas``; bf16 and other backends keep XLA's dot). ``"auto"``: ``"blas"`` for float32
-on a CPU process with one device and kernels that build, else ``"xla"``. The exception is sharding:
+on a CPU process with one device and kernels that build, for products of at least ``BLAS_MIN_MACS``
+multiply-adds, else ``"xla"``. The exception is sharding:
 XLA cannot partition a custom call, so with several CPU devices (a mesh over fake devices, or CPU
 multi-host) ``"auto"`` keeps XLA's dot, which the partitioner splits. ``nn.attention``'s ``"blas"``
 kernel follows the same rule (:func:`use_blas`).
@@ -10,12 +11,18 @@ kernel follows the same rule (:func:`use_blas`).
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import jax
 import jax.numpy as jnp
 
 MATMUL_IMPLS = ("auto", "xla", "blas")
+
+# "auto" keeps XLA's dot for products below this many multiply-adds: at the tiny size (e.g. CEM's
+# 1936 x 64 x 192 products) XLA's dot was 1.6x faster than the FFI call (bench/RESULTS.md), while
+# the paper-size layers (>= 256 x 768 x 768 = 1.5e8 at batch 1) are above it.
+BLAS_MIN_MACS = 2**27
 
 _warned: set[str] = set()
 
@@ -52,18 +59,18 @@ def resolve_matmul(impl: str, dtype) -> str:
 
 
 def dot_general_for(impl: str, dtype):
-    """``nn.Dense(dot_general=...)`` for ``impl``: the OpenBLAS dot or None (Dense's default ``lax.dot_general``)."""
+    """``nn.Dense(dot_general=...)`` for ``impl``: the OpenBLAS dot (for ``"auto"`` only from
+    ``BLAS_MIN_MACS`` on) or None (Dense's default ``lax.dot_general``)."""
     if resolve_matmul(impl, dtype) == "xla":
         return None
     from rae_nwm_jax.kernels import blas
 
-    return blas.dense_dot_general
+    return functools.partial(blas.dense_dot_general, min_macs=BLAS_MIN_MACS if impl == "auto" else 0)
 
 
 def matmul(x: jax.Array, w: jax.Array, impl: str = "auto") -> jax.Array:
     """``x [..., K] @ w [K, N]`` with the library ``impl`` picks (for layers that hold their own kernel)."""
-    if resolve_matmul(impl, x.dtype) == "blas" and w.dtype == jnp.float32 and w.ndim == 2:
-        from rae_nwm_jax.kernels import blas
-
-        return blas.matmul(x, w)
-    return x @ w
+    dot = dot_general_for(impl, x.dtype)
+    if dot is None:
+        return x @ w
+    return dot(x, w, (((x.ndim - 1,), (0,)), ((), ())))
