@@ -80,7 +80,7 @@ ffi::Error Gemm(ffi::Buffer<ffi::F32> a, ffi::Buffer<ffi::F32> b, ffi::ResultBuf
     return ffi::Error::InvalidArgument("rae_nwm_blas_gemm: a dimension exceeds 32-bit BLAS ints");
   }
   // General case: one GEMM per output batch, broadcasting a size-1 batch dim of either operand.
-  std::vector<int64_t> stride_a(rank - 2 > 0 ? rank - 2 : 0), stride_b(stride_a.size());
+  std::vector<int64_t> stride_a(rank - 2), stride_b(rank - 2);
   int64_t sa = M * K, sb = K * N;
   for (int64_t d = rank - 3; d >= 0; --d) {
     stride_a[d] = da[d] == 1 ? 0 : sa;
@@ -106,7 +106,10 @@ ffi::Error Gemm(ffi::Buffer<ffi::F32> a, ffi::Buffer<ffi::F32> b, ffi::ResultBuf
 // polynomial for e^r (truncation < 1e-8), 2^n from the exponent bits; below -87 it is 0. Plain
 // arithmetic so the loop below vectorizes (target_clones picks AVX-512 / AVX2 / SSE at load time).
 __attribute__((target_clones("avx512f", "avx2", "default")))
-float SoftmaxRowsInPlace(float* s, int64_t rows, int64_t cols, int64_t ld, float* row_sums) {
+void SoftmaxRowsInPlace(float* s, int64_t rows, int64_t cols, int64_t ld, float* row_sums) {
+  const float shifter = 12582912.0f;  // 1.5 * 2^23: adding it rounds to an integer
+  int32_t shifter_bits;
+  std::memcpy(&shifter_bits, &shifter, 4);
   for (int64_t i = 0; i < rows; ++i) {
     float* r = s + i * ld;
     float m = -INFINITY;
@@ -117,7 +120,6 @@ float SoftmaxRowsInPlace(float* s, int64_t rows, int64_t cols, int64_t ld, float
     for (int64_t j = 0; j < cols; ++j) {
       float x = r[j] - m;
       x = x < -87.0f ? -87.0f : x;
-      const float shifter = 12582912.0f;  // 1.5 * 2^23: adding it rounds to an integer
       float t = x * 1.44269504088896341f + shifter;
       float n = t - shifter;
       float y = x - n * 0.693145751953125f;  // ln2 split in a high part exact in float...
@@ -132,9 +134,7 @@ float SoftmaxRowsInPlace(float* s, int64_t rows, int64_t cols, int64_t ld, float
       p = p * y + 1.0f;
       int32_t tb;
       std::memcpy(&tb, &t, 4);
-      int32_t sb;
-      std::memcpy(&sb, &shifter, 4);
-      int32_t e = (tb - sb + 127) << 23;
+      int32_t e = (tb - shifter_bits + 127) << 23;
       float scale;
       std::memcpy(&scale, &e, 4);
       float v = p * scale;
@@ -144,7 +144,6 @@ float SoftmaxRowsInPlace(float* s, int64_t rows, int64_t cols, int64_t ld, float
     }
     row_sums[i] = sum;
   }
-  return 0.0f;
 }
 
 // While any attention kernel runs with helpers, OpenBLAS runs single-threaded: its GEMMs are issued

@@ -3,10 +3,9 @@
 ``"xla"``: XLA's dot on every backend. ``"blas"``: float32 products on a CPU through the OpenBLAS FFI
 kernel (``kernels.blas``; bf16 and other backends keep XLA's dot). ``"auto"``: ``"blas"`` for float32
 on a CPU process with one device and kernels that build, for products of at least ``BLAS_MIN_MACS``
-multiply-adds, else ``"xla"``. The exception is sharding:
-XLA cannot partition a custom call, so with several CPU devices (a mesh over fake devices, or CPU
-multi-host) ``"auto"`` keeps XLA's dot, which the partitioner splits. ``nn.attention``'s ``"blas"``
-kernel follows the same rule (:func:`use_blas`).
+multiply-adds, else ``"xla"``. The exception is sharding: XLA cannot partition a custom call, so with
+several CPU devices (a mesh over fake devices, or CPU multi-host) ``"auto"`` keeps XLA's dot, which
+the partitioner splits. ``nn.attention``'s ``"blas"`` kernel follows the same rule (:func:`use_blas`).
 """
 
 from __future__ import annotations
