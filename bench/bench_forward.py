@@ -15,7 +15,7 @@ interleaved (one of each per round, every ``--attentions`` x ``--matmuls`` x ``-
 variant in the same rounds) so machine load hits all alike; the table shows medians and per-round ratios.
 GFLOP/s use the analytic count of ``common.forward_flops`` (checked against XLA's cost analysis),
 and "% peak" divides by this machine's measured matmul rate of the same dtype in the same library
-(XLA's dot, or for ``matmul="blas"`` rows the OpenBLAS kernel's).
+(XLA's dot, or for ``matmul="blas"`` rows the BLAS FFI kernel's: MKL or OpenBLAS, see the machine line).
 Memory: JAX ``compiled.memory_analysis()`` (temp + output), torch peak RSS growth during one call.
 Prints the table and a ``BENCH_FORWARD {json}`` line.
 """

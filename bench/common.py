@@ -65,14 +65,25 @@ def machine(extra: dict | None = None) -> dict:
         "torch_threads": torch.get_num_threads() if torch else None,
         # XLA:CPU runs its Eigen thread pool on every visible core (no flag limits it here).
         "xla_threads": os.cpu_count(),
+        "blas": _blas_library() if dev.platform == "cpu" else None,
         "loadavg": [round(x, 2) for x in os.getloadavg()],
     }
     return {**out, **(extra or {})}
 
 
+def _blas_library() -> str:
+    """The CPU kernels' BLAS (``kernels.blas.library``) with its version, or why there is none."""
+    from rae_nwm_jax.kernels import blas
+
+    if not blas.available():
+        return f"unavailable ({blas.unavailable_reason()})"
+    return f"{blas.library()} ({blas.library_version()})"
+
+
 def print_machine(m: dict) -> None:
+    blas = f", FFI BLAS {m['blas']}" if m.get("blas") else ""
     print(f"machine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} on {m['jax_device']}, torch {m['torch']} "
-          f"({m['torch_threads']} threads), XLA_FLAGS={m['xla_flags']!r}, load average {m['loadavg']}")
+          f"({m['torch_threads']} threads), XLA_FLAGS={m['xla_flags']!r}{blas}, load average {m['loadavg']}")
 
 
 # ------------------------------------------------------------------------------------------ timing
@@ -180,7 +191,7 @@ def matmul_peak(n: int | None = None, repeats: int = 5, with_torch: bool = True)
 
     ``n x n @ n x n`` = ``2 n^3`` FLOPs (n = 2048 on a CPU, 8192 on an accelerator); the best of
     ``repeats`` (a peak, not a typical rate). On a CPU, float32 also gets ``"jax_blas"``: the same
-    product through the OpenBLAS FFI kernel (``kernels.blas``) when it builds.
+    product through the BLAS FFI kernel (``kernels.blas``: MKL or OpenBLAS) when it builds.
     """
     import jax
     import jax.numpy as jnp

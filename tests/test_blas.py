@@ -1,4 +1,4 @@
-"""The OpenBLAS FFI GEMM (kernels.blas) and the model's matmul switch (nn.matmul).
+"""The BLAS FFI GEMM and attention (kernels.blas, MKL or OpenBLAS) and the model's matmul switch (nn.matmul).
 
 Values are compared with numpy's float64 product (tolerance 1e-5 relative to the output's scale, the
 float32 rounding of a K <= 64 sum), gradients with XLA's dot through the same function.
@@ -19,7 +19,7 @@ from rae_nwm_jax.kernels import blas
 from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig, init_world_model
 from rae_nwm_jax.nn import matmul as matmul_lib
 
-pytestmark = pytest.mark.skipif(not blas.available(), reason=f"OpenBLAS GEMM kernel unavailable: {blas.unavailable_reason()}")
+pytestmark = pytest.mark.skipif(not blas.available(), reason=f"BLAS kernels unavailable: {blas.unavailable_reason()}")
 
 
 def _rand(*shape, seed=0):
@@ -116,7 +116,7 @@ def test_without_a_compiler_auto_warns_once_and_blas_raises(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "REASON RuntimeError: no C++ compiler 'no-such-compiler-xyz'" in out.stdout
     assert "WARNINGS 1 'auto' keeps XLA's CPU kernels" in out.stdout
-    assert "RAISED matmul='blas' but the OpenBLAS kernels are unavailable: RuntimeError: no C++ compiler" in out.stdout
+    assert "RAISED matmul='blas' but the BLAS kernels are unavailable: RuntimeError: no C++ compiler" in out.stdout
     assert not list(tmp_path.glob("*.so"))
 
 
@@ -158,7 +158,7 @@ def test_world_model_blas_matches_xla_values_and_gradients():
 
 
 def test_blas_attention_matches_xla_values_gradients_and_vmap():
-    """The OpenBLAS attention kernel vs jax.nn.dot_product_attention (XLA), float32, Lk != Lq and a
+    """The BLAS attention kernel vs jax.nn.dot_product_attention (XLA), float32, Lk != Lq and a
     large logit scale (the softmax's exp runs over a wide range); values within 2e-6 of the output
     scale (the kernel's exp is a polynomial, ~2 ulp), gradients (the einsum VJP) within 1e-5."""
     from rae_nwm_jax.nn.attention import resolve_attention, scaled_dot_product
@@ -219,3 +219,60 @@ def test_auto_dense_dot_keeps_xla_for_small_products():
     assert "rae_nwm_blas_gemm" not in jax.jit(lambda x, w: small(x, w, dn)).lower(x, w).as_text()
     big = jax.ShapeDtypeStruct((2048, 768), jnp.float32), jax.ShapeDtypeStruct((768, 768), jnp.float32)
     assert "rae_nwm_blas_gemm" in jax.jit(lambda x, w: small(x, w, dn)).lower(*big).as_text()
+
+
+_LIBRARY_CHECK = r"""
+import sys
+import numpy as np, jax, jax.numpy as jnp
+from rae_nwm_jax.kernels import blas
+assert blas.library() == sys.argv[1], (blas.library(), blas.unavailable_reason())
+rng = np.random.default_rng(0)
+def rand(*shape):
+    return rng.standard_normal(shape).astype(np.float32)
+def close(got, want, what):
+    want = np.asarray(want, np.float64)
+    err = np.abs(np.asarray(got, np.float64) - want).max() / (np.abs(want).max() + 1)
+    assert err < 2e-6, (what, err)
+gemm = jax.jit(blas.gemm, static_argnums=(2, 3))
+# unsplit; split by rows with a ragged last block; split by columns (few rows)
+for m, k, n in [(20, 16, 24), (300, 64, 200), (8, 512, 1024)]:
+    a, b = rand(m, k), rand(k, n)
+    for ta in (False, True):
+        for tb in (False, True):
+            got = gemm(a.T.copy() if ta else a, b.T.copy() if tb else b, ta, tb)
+            close(got, a.astype(np.float64) @ b, (m, k, n, ta, tb))
+xs, ws = rand(3, 64, 128), rand(3, 128, 300)
+close(jax.vmap(blas.matmul)(xs, ws), xs.astype(np.float64) @ ws, "vmap, one GEMM per task")
+close(jax.vmap(blas.matmul, (0, None))(xs, ws[0]), xs.astype(np.float64) @ ws[0], "vmap, folded rows")
+g = rand(3, 64, 300)
+per_example = jax.vmap(jax.grad(lambda x, w, g: jnp.sum(blas.matmul(x, w) * g), (0, 1)))(xs, ws, g)
+close(per_example[0], np.einsum("bmn,bkn->bmk", g, ws), "per-example dx")
+close(per_example[1], np.einsum("bmk,bmn->bkn", xs, g), "per-example dw (a^T b, batched)")
+q, k, v = 3 * rand(2, 40, 3, 16), 3 * rand(2, 70, 3, 16), rand(2, 70, 3, 16)
+close(jax.jit(blas.attention_forward)(q, k, v), jax.nn.dot_product_attention(q, k, v, implementation="xla"), "attention")
+print("OK", blas.library_version())
+"""
+
+
+@pytest.mark.parametrize("library", ["openblas", "mkl"])
+def test_each_library_matches_numpy_on_split_and_batched_gemms(library):
+    """Run in a fresh process per library ($RAE_NWM_JAX_BLAS): GEMMs large enough to be split over
+    XLA's pool (MKL: by rows with a ragged last block, by columns when there are few rows, one whole
+    GEMM per task under vmap), per-example gradients and attention, vs numpy float64 (2e-6 of scale)."""
+    if library == "mkl" and blas._mkl_path() is None:
+        pytest.skip("the mkl package is not installed (pip install 'rae-nwm-jax[mkl]')")
+    env = {**os.environ, "RAE_NWM_JAX_BLAS": library, "XLA_FLAGS": ""}
+    out = subprocess.run([sys.executable, "-c", _LIBRARY_CHECK, library], env=env, capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.startswith("OK ") and ("Math Kernel Library" if library == "mkl" else "OpenBLAS") in out.stdout
+
+
+def test_library_choice_auto_prefers_mkl_and_bad_choices_say_why(monkeypatch):
+    assert blas.library() == ("mkl" if blas._mkl_path() is not None else "openblas")
+    with pytest.raises(RuntimeError, match=r"RAE_NWM_JAX_BLAS='bogus'; choose one of \('auto', 'mkl', 'openblas'\)"):
+        blas._open_library("bogus")
+    monkeypatch.setattr(blas, "_mkl_path", lambda: None)
+    with pytest.raises(RuntimeError, match=r"mkl package is not installed \(pip install 'rae-nwm-jax\[mkl\]'\)"):
+        blas._open_library("mkl")
+    assert blas._open_library("auto")[0] == "openblas"

@@ -1,19 +1,27 @@
-"""float32 matrix products and attention on XLA:CPU through OpenBLAS, as XLA FFI custom calls.
+"""float32 matrix products and attention on XLA:CPU through a CBLAS library (MKL or OpenBLAS), as
+XLA FFI custom calls.
 
 XLA:CPU's own float32 dots (YNNPACK or Eigen) run 1.1-1.6x slower than an optimised BLAS at the
 model's dense-layer shapes (``bench/bench_kernels.py``, ``bench/RESULTS.md`` section 1b), and the
 dense layers are ~87 % of a forward. jaxlib itself calls an external LAPACK for ``jnp.linalg`` on
-CPU; this module does the same for GEMM: ``blas_kernels.cc`` holds XLA FFI handlers that call
-``cblas_sgemm`` of ``scipy-openblas32`` (the OpenBLAS build numpy and scipy ship): a GEMM, and an
-attention that takes one (batch, head) pair at a time so its logits stay in cache (XLA:CPU writes
-the whole ``[N, H, Lq, Lk]`` logits to memory; torch's CPU SDPA was 2x faster at the
-cross-attention's shape, ``bench/bench_kernels.py``).
+CPU; this module does the same for GEMM: ``blas_kernels.cc`` holds XLA FFI handlers that call a
+``cblas_sgemm``: a GEMM, and an attention that takes one (batch, head) pair at a time so its logits
+stay in cache (XLA:CPU writes the whole ``[N, H, Lq, Lk]`` logits to memory; torch's CPU SDPA was 2x
+faster at the cross-attention's shape, ``bench/bench_kernels.py``).
+
+The library (:func:`library`) is ``$RAE_NWM_JAX_BLAS``: ``"mkl"`` (Intel MKL from the ``mkl`` wheel,
+``pip install 'rae-nwm-jax[mkl]'``: the sgemm PyTorch's CPU build uses, ~1.1x OpenBLAS's speed on
+the model's shapes), ``"openblas"`` (``scipy-openblas32``, a dependency) or ``"auto"`` (the default:
+MKL when it is installed, else OpenBLAS). MKL runs on its sequential layer and the handlers split each
+GEMM over XLA's intra-op thread pool, so no second thread pool (and no OpenMP runtime) competes with
+XLA's; OpenBLAS threads its own calls.
 
 The handlers are compiled on first use with the system C++ compiler (``$CXX``, else ``c++``) against
-jaxlib's FFI headers, cached under ``$RAE_NWM_JAX_CACHE`` (default ``~/.cache/rae_nwm_jax``) keyed by
-the source and the jaxlib / OpenBLAS versions, and registered for the CPU platform. When it cannot be
-built (no compiler, no ``scipy_openblas32``), :func:`available` is False and :func:`unavailable_reason`
-says why; ``nn.matmul`` then keeps XLA's dot (with one warning) unless ``"blas"`` was asked for.
+jaxlib's FFI headers (no BLAS is linked: the library's entry points are handed over at load time),
+cached under ``$RAE_NWM_JAX_CACHE`` (default ``~/.cache/rae_nwm_jax``) keyed by the source and the
+jaxlib version, and registered for the CPU platform. When it cannot be built or the library cannot be
+loaded, :func:`available` is False and :func:`unavailable_reason` says why; ``nn.matmul`` then keeps
+XLA's dot (with one warning) unless ``"blas"`` was asked for.
 
 :func:`matmul` ``x [..., K] @ w [K, N]`` has a custom VJP (both gradients are GEMMs through the same
 handler) and batches under ``vmap`` (``vmap_method="expand_dims"``; the handler broadcasts batch
@@ -28,6 +36,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import importlib.metadata
 import os
 import shutil
 import subprocess
@@ -52,20 +61,20 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rae_nwm_jax"
 
 
-def _compile(openblas, out: Path) -> None:
+BLAS_ENV = "RAE_NWM_JAX_BLAS"
+LIBRARIES = ("auto", "mkl", "openblas")
+_MKL_THREADING_SEQUENTIAL = 1  # MKL_Set_Threading_Layer's MKL_THREADING_SEQUENTIAL
+
+
+def _compile(out: Path) -> None:
     """Compile ``SOURCE`` into the shared library ``out`` (atomically: a temp file, then a rename)."""
     cxx = os.environ.get("CXX") or "c++"
     if shutil.which(cxx) is None:
         raise RuntimeError(f"no C++ compiler {cxx!r} on PATH (set $CXX) to build {SOURCE.name}")
-    lib_dir = openblas.get_lib_dir()
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
-    cmd = [
-        cxx, *CXXFLAGS,
-        f"-I{jax.ffi.include_dir()}", f"-I{openblas.get_include_dir()}",
-        str(SOURCE), f"-L{lib_dir}", f"-l{openblas.get_library()}", f"-Wl,-rpath,{lib_dir}", "-o", tmp,
-    ]  # fmt: skip
+    cmd = [cxx, *CXXFLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if proc.returncode:
@@ -76,9 +85,42 @@ def _compile(openblas, out: Path) -> None:
             os.unlink(tmp)
 
 
-@functools.cache
-def _load() -> str | None:
-    """Build (once per cache key), load and register the handler; None on success, else the reason."""
+def _mkl_path() -> Path | None:
+    """``libmkl_rt`` of the installed ``mkl`` wheel, or None."""
+    try:
+        files = importlib.metadata.distribution("mkl").files or ()
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    for f in files:
+        if f.name.startswith("libmkl_rt."):
+            path = Path(f.locate()).resolve()
+            if path.exists():
+                return path
+    return None
+
+
+def _fn(lib, name: str) -> int:
+    return ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
+
+
+def _open_library(choice: str):
+    """``(name, version, init arguments)`` for ``choice`` (see :func:`library`); raises RuntimeError."""
+    if choice not in LIBRARIES:
+        raise RuntimeError(f"${BLAS_ENV}={choice!r}; choose one of {LIBRARIES}")
+    mkl = _mkl_path() if choice in ("auto", "mkl") else None
+    if choice == "mkl" and mkl is None:
+        raise RuntimeError(f"${BLAS_ENV}=mkl but the mkl package is not installed (pip install 'rae-nwm-jax[mkl]')")
+    if mkl is not None:
+        lib = ctypes.CDLL(str(mkl))
+        # Sequential: the handlers split GEMMs over XLA's pool. If MKL was already in use in this process
+        # under another layer this cannot change it, and the per-thread count (set to 1 around every call)
+        # keeps the calls single-threaded all the same.
+        lib.MKL_Set_Threading_Layer.restype = ctypes.c_int
+        lib.MKL_Set_Threading_Layer(_MKL_THREADING_SEQUENTIAL)
+        buf = ctypes.create_string_buffer(256)
+        lib.MKL_Get_Version_String(buf, len(buf))
+        version = buf.value.decode(errors="replace").strip()
+        return "mkl", version, (_fn(lib, "cblas_sgemm"), None, None, _fn(lib, "MKL_Set_Num_Threads_Local"), 1)
     # OpenBLAS's worker threads busy-wait ~2^28 cycles (~0.1 s) after every call by default, which
     # takes a core from the XLA ops that run between the GEMMs; 2^4 cycles lets them sleep at once.
     # Read when the library loads, i.e. at the import below.
@@ -86,30 +128,58 @@ def _load() -> str | None:
     try:
         import scipy_openblas32 as openblas
     except ImportError as e:
-        return f"scipy_openblas32 is not installed ({e}); `pip install scipy-openblas32`"
+        raise RuntimeError(f"scipy_openblas32 is not installed ({e}); `pip install scipy-openblas32`") from e
+    lib = ctypes.CDLL(str(Path(openblas.get_lib_dir()) / f"lib{openblas.get_library()}.so"))
+    return "openblas", openblas.get_openblas_config().strip(), (
+        _fn(lib, "scipy_cblas_sgemm"), _fn(lib, "scipy_openblas_get_num_threads"),
+        _fn(lib, "scipy_openblas_set_num_threads"), None, 0)  # fmt: skip
+
+
+_LOADED: dict[str, str] = {}
+
+
+@functools.cache
+def _load() -> str | None:
+    """Build (once per cache key), load and register the handlers and open the library; None on
+    success, else the reason."""
     try:
         import jaxlib
 
+        name, version, init = _open_library(os.environ.get(BLAS_ENV, "auto").strip().lower() or "auto")
         key = hashlib.sha256(
             b"\0".join(
                 s.encode()
-                for s in (SOURCE.read_text(), jaxlib.__version__, openblas.get_openblas_config(), sys.platform,
-                          os.environ.get("CXX") or "c++", " ".join(CXXFLAGS))
+                for s in (SOURCE.read_text(), jaxlib.__version__, sys.platform, os.environ.get("CXX") or "c++",
+                          " ".join(CXXFLAGS))
             )
         ).hexdigest()[:16]  # fmt: skip
         path = cache_dir() / f"blas_kernels-{key}.so"
         if not path.exists():
-            _compile(openblas, path)
+            _compile(path)
         lib = ctypes.cdll.LoadLibrary(str(path))
+        lib.RaeNwmBlasInit.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        lib.RaeNwmBlasInit(*init)
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.RaeNwmBlasGemm), platform="cpu")
         jax.ffi.register_ffi_target(ATTENTION_TARGET, jax.ffi.pycapsule(lib.RaeNwmBlasAttention), platform="cpu")
-    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+    except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as e:
         return f"{type(e).__name__}: {e}"
+    _LOADED.update(name=name, version=version)
     return None
 
 
+def library() -> str | None:
+    """The CBLAS library the handlers call (``"mkl"`` or ``"openblas"``; None when unavailable):
+    ``$RAE_NWM_JAX_BLAS`` (``auto`` | ``mkl`` | ``openblas``), ``auto`` = MKL if installed."""
+    return _LOADED.get("name") if _load() is None else None
+
+
+def library_version() -> str | None:
+    """The library's own version string (MKL's, or OpenBLAS's build config), None when unavailable."""
+    return _LOADED.get("version") if _load() is None else None
+
+
 def available() -> bool:
-    """Whether the OpenBLAS handlers are built and registered (builds them on the first call)."""
+    """Whether the BLAS handlers are built, registered and their library open (builds them on the first call)."""
     return _load() is None
 
 
@@ -121,7 +191,7 @@ def unavailable_reason() -> str | None:
 def _require() -> None:
     reason = _load()
     if reason is not None:
-        raise RuntimeError(f"the OpenBLAS kernels are unavailable: {reason}")
+        raise RuntimeError(f"the BLAS kernels are unavailable: {reason}")
 
 
 def attention_forward(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -152,7 +222,7 @@ def gemm(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = Fals
 
 @jax.custom_vjp
 def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
-    """``x [..., K] @ w [K, N] -> [..., N]`` in float32 through OpenBLAS."""
+    """``x [..., K] @ w [K, N] -> [..., N]`` in float32 through the BLAS library (:func:`library`)."""
     return gemm(x.reshape(-1, x.shape[-1]), w).reshape(*x.shape[:-1], w.shape[-1])
 
 

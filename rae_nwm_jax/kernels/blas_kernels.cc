@@ -1,10 +1,13 @@
-// float32 kernels for XLA:CPU through OpenBLAS (scipy-openblas32), as XLA FFI handlers.
-// Built and loaded by rae_nwm_jax/kernels/blas.py; see that file for the contracts.
+// float32 kernels for XLA:CPU through a CBLAS sgemm (MKL or OpenBLAS), as XLA FFI handlers.
+// Built and loaded by rae_nwm_jax/kernels/blas.py; see that file for the contracts. The library is
+// not linked: blas.py opens it and hands its entry points to RaeNwmBlasInit before the first call.
 //
 // RaeNwmBlasGemm:  out[*batch, M, N] = op(a)[*batch, M, K] @ op(b)[*batch, K, N],  op(x) = x or x^T
 //   a and b have the same rank r >= 2; the leading r - 2 dims are batch dims that broadcast (each is
 //   either equal or 1 in one operand), which is what vmap_method="expand_dims" hands over. When b has
 //   no batch (all ones) and a is not transposed, every batch of a is folded into the rows of one GEMM.
+//   With a library that runs each call on one thread (MKL's sequential layer) the GEMMs are split
+//   into row (or column) blocks over XLA's intra-op thread pool; OpenBLAS threads its own calls.
 //
 // RaeNwmBlasAttention:  out[n, i, h, :] = softmax_j(q[n, i, h, :] . k[n, j, h, :] / sqrt(d)) v[n, j, h, :]
 //   q [..., Lq, H, d], k and v [..., Lk, H, d] (the same leading dims, folded into one batch); one
@@ -12,6 +15,7 @@
 //   GEMMs (no transposes: the head is a column block of ld H*d) around a vectorised row softmax, the
 //   pairs spread over XLA's intra-op thread pool.
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstdint>
@@ -20,9 +24,9 @@
 #include <mutex>
 #include <string>
 #include <thread>
+#include <utility>
 #include <vector>
 
-#include "cblas.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -30,9 +34,87 @@ namespace ffi = xla::ffi;
 namespace {
 
 constexpr int64_t kMaxBlasInt = 2147483647;
+constexpr int kRowMajor = 101, kNoTrans = 111, kTrans = 112;  // the CBLAS enum values
 
-ffi::Error Gemm(ffi::Buffer<ffi::F32> a, ffi::Buffer<ffi::F32> b, ffi::ResultBuffer<ffi::F32> out,
-                bool trans_a, bool trans_b) {
+// The library's entry points (RaeNwmBlasInit). sgemm has the CBLAS signature, enums as ints.
+using Sgemm = void (*)(int, int, int, int, int, int, float, const float*, int, const float*, int, float, float*, int);
+struct Blas {
+  Sgemm sgemm = nullptr;
+  int (*get_threads)() = nullptr;           // process-wide thread count (OpenBLAS)
+  void (*set_threads)(int) = nullptr;
+  int (*set_threads_local)(int) = nullptr;  // this thread's count, returns the previous one (MKL)
+  bool split = false;                       // one thread per call: we split GEMMs over XLA's pool
+};
+Blas blas;
+
+// body(i) for i in [0, n) on XLA's intra-op pool: helpers take indices from a shared counter and the
+// caller works too, then waits only for indices already taken, so it finishes even if no helper
+// ever starts (a late helper finds the counter spent and returns without touching body).
+template <typename Body>
+void ParallelFor(ffi::ThreadPool& pool, int64_t n, const Body& body) {
+  if (n <= 0) return;
+  struct State {
+    std::atomic<int64_t> next{0}, done{0};
+  };
+  auto state = std::make_shared<State>();
+  const Body* b = &body;
+  auto work = [state, b, n]() {
+    for (int64_t i = state->next.fetch_add(1); i < n; i = state->next.fetch_add(1)) {
+      (*b)(i);
+      state->done.fetch_add(1, std::memory_order_release);
+    }
+  };
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), n) - 1;
+  for (int64_t i = 0; i < helpers; ++i) {
+    auto task = work;
+    pool.Schedule(std::move(task));
+  }
+  work();
+  while (state->done.load(std::memory_order_acquire) < n) std::this_thread::yield();
+}
+
+// One thread for this thread's BLAS calls while alive (MKL's per-thread count; no-op otherwise).
+class LocalSingleThread {
+ public:
+  LocalSingleThread() : saved_(blas.set_threads_local ? blas.set_threads_local(1) : 0) {}
+  ~LocalSingleThread() {
+    if (blas.set_threads_local) blas.set_threads_local(saved_);
+  }
+
+ private:
+  int saved_;
+};
+
+// C[M, N] (ldc) = op(A) op(B) for one GEMM; with blas.split, in blocks of rows (or of columns when
+// there are too few rows) over the pool, each block one single-threaded call.
+void SplitGemm(ffi::ThreadPool& pool, bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A, int64_t lda,
+               const float* B, int64_t ldb, float* C, int64_t ldc) {
+  const int opa = ta ? kTrans : kNoTrans, opb = tb ? kTrans : kNoTrans;
+  const int64_t threads = blas.split ? std::max<int64_t>(pool.num_threads(), 1) : 1;
+  constexpr int64_t kMinMacs = int64_t{1} << 21, kRowBlock = 16, kColBlock = 64;
+  if (threads == 1 || M * N * K < kMinMacs || (M < threads * kRowBlock && N < threads * kColBlock)) {
+    LocalSingleThread single;
+    blas.sgemm(kRowMajor, opa, opb, M, N, K, 1.0f, A, lda, B, ldb, 0.0f, C, ldc);
+    return;
+  }
+  const bool by_rows = M >= threads * kRowBlock;
+  const int64_t extent = by_rows ? M : N, unit = by_rows ? kRowBlock : kColBlock;
+  const int64_t step = (extent / threads + unit - 1) / unit * unit;  // a multiple of unit
+  const int64_t blocks = (extent + step - 1) / step;
+  ParallelFor(pool, blocks, [&](int64_t i) {
+    const int64_t lo = i * step, len = std::min(step, extent - lo);
+    LocalSingleThread single;
+    if (by_rows) {
+      blas.sgemm(kRowMajor, opa, opb, len, N, K, 1.0f, A + (ta ? lo : lo * lda), lda, B, ldb, 0.0f, C + lo * ldc, ldc);
+    } else {
+      blas.sgemm(kRowMajor, opa, opb, M, len, K, 1.0f, A, lda, B + (tb ? lo * ldb : lo), ldb, 0.0f, C + lo, ldc);
+    }
+  });
+}
+
+ffi::Error Gemm(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> a, ffi::Buffer<ffi::F32> b,
+                ffi::ResultBuffer<ffi::F32> out, bool trans_a, bool trans_b) {
+  if (blas.sgemm == nullptr) return ffi::Error::Internal("rae_nwm_blas_gemm: RaeNwmBlasInit was not called");
   auto da = a.dimensions(), db = b.dimensions(), dout = out->dimensions();
   const int64_t rank = static_cast<int64_t>(da.size());
   if (rank < 2 || static_cast<int64_t>(db.size()) != rank || static_cast<int64_t>(dout.size()) != rank) {
@@ -66,14 +148,13 @@ ffi::Error Gemm(ffi::Buffer<ffi::F32> a, ffi::Buffer<ffi::F32> b, ffi::ResultBuf
     for (int64_t i = 0; i < batch * M * N; ++i) c[i] = 0.0f;
     return ffi::Error::Success();
   }
-  const CBLAS_TRANSPOSE ta = trans_a ? CblasTrans : CblasNoTrans, tb = trans_b ? CblasTrans : CblasNoTrans;
   const int64_t lda = da[rank - 1], ldb = db[rank - 1];
   if (batch_b == 1 && !trans_a) {  // b has no batch: every batch of a becomes rows of one GEMM
     const int64_t rows = batch * M;
     if (rows > kMaxBlasInt || N > kMaxBlasInt || K > kMaxBlasInt) {
       return ffi::Error::InvalidArgument("rae_nwm_blas_gemm: a dimension exceeds 32-bit BLAS ints");
     }
-    scipy_cblas_sgemm(CblasRowMajor, ta, tb, rows, N, K, 1.0f, a.typed_data(), lda, b.typed_data(), ldb, 0.0f, c, N);
+    SplitGemm(pool, trans_a, trans_b, rows, N, K, a.typed_data(), lda, b.typed_data(), ldb, c, N);
     return ffi::Error::Success();
   }
   if (M > kMaxBlasInt || N > kMaxBlasInt || K > kMaxBlasInt) {
@@ -88,7 +169,7 @@ ffi::Error Gemm(ffi::Buffer<ffi::F32> a, ffi::Buffer<ffi::F32> b, ffi::ResultBuf
     sa *= da[d];
     sb *= db[d];
   }
-  for (int64_t i = 0; i < batch; ++i) {
+  auto offsets = [&](int64_t i) {  // output batch i -> offsets into a and b
     int64_t rem = i, off_a = 0, off_b = 0;
     for (int64_t d = rank - 3; d >= 0; --d) {
       const int64_t idx = rem % dout[d];
@@ -96,8 +177,21 @@ ffi::Error Gemm(ffi::Buffer<ffi::F32> a, ffi::Buffer<ffi::F32> b, ffi::ResultBuf
       off_a += idx * stride_a[d];
       off_b += idx * stride_b[d];
     }
-    scipy_cblas_sgemm(CblasRowMajor, ta, tb, M, N, K, 1.0f, a.typed_data() + off_a, lda, b.typed_data() + off_b, ldb,
-                      0.0f, c + i * M * N, N);
+    return std::pair<int64_t, int64_t>(off_a, off_b);
+  };
+  if (blas.split && batch >= pool.num_threads()) {  // whole single-threaded GEMMs, one per task
+    ParallelFor(pool, batch, [&](int64_t i) {
+      const auto [off_a, off_b] = offsets(i);
+      LocalSingleThread single;
+      blas.sgemm(kRowMajor, trans_a ? kTrans : kNoTrans, trans_b ? kTrans : kNoTrans, M, N, K, 1.0f,
+                 a.typed_data() + off_a, lda, b.typed_data() + off_b, ldb, 0.0f, c + i * M * N, N);
+    });
+  } else {
+    for (int64_t i = 0; i < batch; ++i) {
+      const auto [off_a, off_b] = offsets(i);
+      SplitGemm(pool, trans_a, trans_b, M, N, K, a.typed_data() + off_a, lda, b.typed_data() + off_b, ldb,
+                c + i * M * N, N);
+    }
   }
   return ffi::Error::Success();
 }
@@ -146,24 +240,24 @@ void SoftmaxRowsInPlace(float* s, int64_t rows, int64_t cols, int64_t ld, float*
   }
 }
 
-// While any attention kernel runs with helpers, OpenBLAS runs single-threaded: its GEMMs are issued
-// from several threads at once (one (batch, head) pair each), and OpenBLAS's own pool would make
-// them contend (8x slower). scipy-openblas exports no per-thread count, so this is process-wide,
-// counted under a mutex so overlapping kernels restore the count the first one found.
+// While any attention kernel runs on several threads, a library with only a process-wide thread count
+// (OpenBLAS) runs single-threaded: its GEMMs are issued from several threads at once (one (batch,
+// head) pair each), and its own pool would make them contend (8x slower). Counted under a mutex so
+// overlapping kernels restore the count the first one found. MKL uses LocalSingleThread instead.
 class SingleThreadedBlas {
  public:
-  explicit SingleThreadedBlas(bool on) : on_(on) {
+  explicit SingleThreadedBlas(bool on) : on_(on && blas.set_threads != nullptr) {
     if (!on_) return;
     std::lock_guard<std::mutex> lock(mu_);
     if (active_++ == 0) {
-      saved_ = scipy_openblas_get_num_threads();
-      scipy_openblas_set_num_threads(1);
+      saved_ = blas.get_threads();
+      blas.set_threads(1);
     }
   }
   ~SingleThreadedBlas() {
     if (!on_) return;
     std::lock_guard<std::mutex> lock(mu_);
-    if (--active_ == 0) scipy_openblas_set_num_threads(saved_);
+    if (--active_ == 0) blas.set_threads(saved_);
   }
 
  private:
@@ -174,6 +268,7 @@ class SingleThreadedBlas {
 
 ffi::Error Attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
                      ffi::ResultBuffer<ffi::F32> out) {
+  if (blas.sgemm == nullptr) return ffi::Error::Internal("rae_nwm_blas_attention: RaeNwmBlasInit was not called");
   auto dq = q.dimensions(), dk = k.dimensions(), dv = v.dimensions();
   const int64_t rank = static_cast<int64_t>(dq.size());
   if (rank < 3 || static_cast<int64_t>(dk.size()) != rank || static_cast<int64_t>(dv.size()) != rank) {
@@ -205,44 +300,41 @@ ffi::Error Attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<
   float* op = out->typed_data();
   const float scale = 1.0f / std::sqrt(static_cast<float>(d));
 
-  struct Shared {
-    std::atomic<int64_t> next{0}, done{0};
-  };
-  auto shared = std::make_shared<Shared>();
-  auto work = [=]() {
-    int64_t p = shared->next.fetch_add(1);
-    if (p >= pairs) return;
-    std::vector<float> s(lq * lk), sums(lq);
-    for (; p < pairs; p = shared->next.fetch_add(1)) {
-      const int64_t b = p / heads, h = p % heads;
-      const float* qh = qp + b * lq * ld + h * d;
-      const float* kh = kp + b * lk * ld + h * d;
-      const float* vh = vp + b * lk * ld + h * d;
-      float* oh = op + b * lq * ld + h * d;
-      scipy_cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, lq, lk, d, scale, qh, ld, kh, ld, 0.0f, s.data(), lk);
-      SoftmaxRowsInPlace(s.data(), lq, lk, lk, sums.data());
-      scipy_cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasNoTrans, lq, d, lk, 1.0f, s.data(), lk, vh, ld, 0.0f, oh, ld);
-      for (int64_t i = 0; i < lq; ++i) {
-        const float inv = 1.0f / sums[i];
-        for (int64_t j = 0; j < d; ++j) oh[i * ld + j] *= inv;
-      }
-      shared->done.fetch_add(1);
+  SingleThreadedBlas single(std::min<int64_t>(pool.num_threads(), pairs) > 1);
+  ParallelFor(pool, pairs, [&](int64_t p) {
+    thread_local std::vector<float> scratch;  // the pool's threads live on: reused across calls
+    if (scratch.size() < static_cast<size_t>(lq * lk + lq)) scratch.resize(lq * lk + lq);
+    float* s = scratch.data();
+    float* sums = s + lq * lk;
+    const int64_t b = p / heads, h = p % heads;
+    const float* qh = qp + b * lq * ld + h * d;
+    const float* kh = kp + b * lk * ld + h * d;
+    const float* vh = vp + b * lk * ld + h * d;
+    float* oh = op + b * lq * ld + h * d;
+    LocalSingleThread one_thread;
+    blas.sgemm(kRowMajor, kNoTrans, kTrans, lq, lk, d, scale, qh, ld, kh, ld, 0.0f, s, lk);
+    SoftmaxRowsInPlace(s, lq, lk, lk, sums);
+    blas.sgemm(kRowMajor, kNoTrans, kNoTrans, lq, d, lk, 1.0f, s, lk, vh, ld, 0.0f, oh, ld);
+    for (int64_t i = 0; i < lq; ++i) {
+      const float inv = 1.0f / sums[i];
+      for (int64_t j = 0; j < d; ++j) oh[i * ld + j] *= inv;
     }
-  };
-  // Helpers take pairs from the shared counter; the caller works too and then waits only for pairs
-  // already taken, so it finishes even if no helper ever starts.
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), pairs) - 1;
-  SingleThreadedBlas single(helpers > 0);
-  for (int64_t i = 0; i < helpers; ++i) {
-    auto task = work;
-    pool.Schedule(std::move(task));
-  }
-  work();
-  while (shared->done.load() < pairs) std::this_thread::yield();
+  });
   return ffi::Error::Success();
 }
 
 }  // namespace
+
+// Called once by blas.py before any handler runs: the library's sgemm, and either a process-wide
+// thread count (get/set, OpenBLAS) or a per-thread one (set_local, MKL); split = the library runs
+// each call on one thread, so GEMMs are split over XLA's pool here.
+extern "C" void RaeNwmBlasInit(void* sgemm, void* get_threads, void* set_threads, void* set_threads_local, int split) {
+  blas.sgemm = reinterpret_cast<Sgemm>(sgemm);
+  blas.get_threads = reinterpret_cast<int (*)()>(get_threads);
+  blas.set_threads = reinterpret_cast<void (*)(int)>(set_threads);
+  blas.set_threads_local = reinterpret_cast<int (*)(int)>(set_threads_local);
+  blas.split = split != 0;
+}
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(RaeNwmBlasAttention, Attention,
                               ffi::Ffi::Bind()
@@ -254,6 +346,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(RaeNwmBlasAttention, Attention,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(RaeNwmBlasGemm, Gemm,
                               ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()

@@ -43,7 +43,7 @@ class WorldModelConfig:
     CPU, the per-head loop for large attention logits and the batched einsum otherwise
     (``nn.attention.resolve_attention``), and fused (cuDNN for bf16) attention on a GPU.
     ``matmul`` picks the library of the per-token dense layers (``nn.matmul.MATMUL_IMPLS``): ``"auto"``
-    is OpenBLAS through an FFI kernel for float32 on a single-device CPU process (``kernels.blas``),
+    is MKL or OpenBLAS through an FFI kernel for float32 on a single-device CPU process (``kernels.blas``),
     XLA's dot otherwise. Neither switch changes the parameters or the numbers beyond float rounding.
     """
 

@@ -23,7 +23,7 @@ HEADLOOP_MIN_LOGITS_BYTES = 64 * 2**20
 def resolve_attention(impl: str, dtype, logits_bytes: int | None = None) -> str:
     """The attention kernel for ``impl`` on the default backend.
 
-    ``"auto"`` on a CPU: ``"blas"`` (the OpenBLAS FFI kernel, one (batch, head) pair at a time) for
+    ``"auto"`` on a CPU: ``"blas"`` (the BLAS FFI kernel, one (batch, head) pair at a time) for
     float32 in a single-device process (``nn.matmul.use_blas``); otherwise ``"headloop"`` (one head
     at a time, so each head's logits stay in cache) when the float32 logits ``[N, H, Lq, Lk]`` take
     ``logits_bytes >= HEADLOOP_MIN_LOGITS_BYTES``, else ``"einsum"`` (the ``[N, H, L, hd]`` batched

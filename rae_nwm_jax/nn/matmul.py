@@ -1,6 +1,6 @@
 """Which library computes the dense layers' matrix products (``WorldModelConfig.matmul``).
 
-``"xla"``: XLA's dot on every backend. ``"blas"``: float32 products on a CPU through the OpenBLAS FFI
+``"xla"``: XLA's dot on every backend. ``"blas"``: float32 products on a CPU through the BLAS FFI
 kernel (``kernels.blas``; bf16 and other backends keep XLA's dot). ``"auto"``: ``"blas"`` for float32
 on a CPU process with one device and kernels that build, for products of at least ``BLAS_MIN_MACS``
 multiply-adds, else ``"xla"``. The exception is sharding: XLA cannot partition a custom call, so with
@@ -27,7 +27,7 @@ _warned: set[str] = set()
 
 
 def use_blas(impl: str, dtype, option: str) -> bool:
-    """Whether ``impl`` (``"auto"`` or ``"blas"``; anything else is False) runs the OpenBLAS kernels for
+    """Whether ``impl`` (``"auto"`` or ``"blas"``; anything else is False) runs the BLAS kernels for
     float32 on the default backend: only on a CPU; ``"auto"`` only with one local device and a kernel
     that builds (else one warning per reason, and False); an explicit ``"blas"`` whose kernels cannot
     be built raises RuntimeError naming ``option`` and the reason."""
@@ -41,10 +41,10 @@ def use_blas(impl: str, dtype, option: str) -> bool:
     if reason is None:
         return True
     if impl == "blas":
-        raise RuntimeError(f"{option}='blas' but the OpenBLAS kernels are unavailable: {reason}")
+        raise RuntimeError(f"{option}='blas' but the BLAS kernels are unavailable: {reason}")
     if reason not in _warned:
         _warned.add(reason)
-        warnings.warn(f"'auto' keeps XLA's CPU kernels (slower): the OpenBLAS kernels are unavailable: {reason}",
+        warnings.warn(f"'auto' keeps XLA's CPU kernels (slower): the BLAS kernels are unavailable: {reason}",
                       RuntimeWarning, stacklevel=3)  # fmt: skip
     return False
 
@@ -58,7 +58,7 @@ def resolve_matmul(impl: str, dtype) -> str:
 
 
 def dot_general_for(impl: str, dtype):
-    """``nn.Dense(dot_general=...)`` for ``impl``: the OpenBLAS dot (for ``"auto"`` only from
+    """``nn.Dense(dot_general=...)`` for ``impl``: the BLAS dot (for ``"auto"`` only from
     ``BLAS_MIN_MACS`` on) or None (Dense's default ``lax.dot_general``)."""
     if resolve_matmul(impl, dtype) == "xla":
         return None
