@@ -268,7 +268,7 @@ def test_each_library_matches_numpy_on_split_and_batched_gemms(library):
     assert out.stdout.startswith("OK ") and ("Math Kernel Library" if library == "mkl" else "OpenBLAS") in out.stdout
 
 
-def test_library_choice_auto_prefers_mkl_and_bad_choices_say_why(monkeypatch):
+def test_library_choice_auto_prefers_mkl_and_bad_choices_say_why(monkeypatch, tmp_path):
     assert blas.library() == ("mkl" if blas._mkl_path() is not None else "openblas")
     with pytest.raises(RuntimeError, match=r"RAE_NWM_JAX_BLAS='bogus'; choose one of \('auto', 'mkl', 'openblas'\)"):
         blas._open_library("bogus")
@@ -276,3 +276,10 @@ def test_library_choice_auto_prefers_mkl_and_bad_choices_say_why(monkeypatch):
     with pytest.raises(RuntimeError, match=r"mkl package is not installed \(pip install 'rae-nwm-jax\[mkl\]'\)"):
         blas._open_library("mkl")
     assert blas._open_library("auto")[0] == "openblas"
+    broken = tmp_path / "libmkl_rt.so.3"
+    broken.write_bytes(b"not a shared library")
+    monkeypatch.setattr(blas, "_mkl_path", lambda: broken)
+    with pytest.raises(RuntimeError, match=r"RAE_NWM_JAX_BLAS=mkl but .*libmkl_rt.so.3 does not open"):
+        blas._open_library("mkl")
+    with pytest.warns(RuntimeWarning, match=r"the CPU kernels use OpenBLAS: the installed MKL .* does not open"):
+        assert blas._open_library("auto")[0] == "openblas"

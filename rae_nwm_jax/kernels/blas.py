@@ -42,6 +42,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import jax
@@ -103,24 +104,35 @@ def _fn(lib, name: str) -> int:
     return ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
 
 
+def _open_mkl(path: Path):
+    lib = ctypes.CDLL(str(path))
+    # Sequential: the handlers split GEMMs over XLA's pool. If MKL was already in use in this process
+    # under another layer this cannot change it, and the per-thread count (set to 1 around every call)
+    # keeps the calls single-threaded all the same.
+    lib.MKL_Set_Threading_Layer.restype = ctypes.c_int
+    lib.MKL_Set_Threading_Layer(_MKL_THREADING_SEQUENTIAL)
+    buf = ctypes.create_string_buffer(256)
+    lib.MKL_Get_Version_String(buf, len(buf))
+    version = buf.value.decode(errors="replace").strip()
+    return "mkl", version, (_fn(lib, "cblas_sgemm"), None, None, _fn(lib, "MKL_Set_Num_Threads_Local"), 1)
+
+
 def _open_library(choice: str):
-    """``(name, version, init arguments)`` for ``choice`` (see :func:`library`); raises RuntimeError."""
+    """``(name, version, init arguments)`` for ``choice`` (see :func:`library`); raises RuntimeError.
+    ``auto`` falls back to OpenBLAS, with a warning, when an installed MKL does not open."""
     if choice not in LIBRARIES:
         raise RuntimeError(f"${BLAS_ENV}={choice!r}; choose one of {LIBRARIES}")
     mkl = _mkl_path() if choice in ("auto", "mkl") else None
     if choice == "mkl" and mkl is None:
         raise RuntimeError(f"${BLAS_ENV}=mkl but the mkl package is not installed (pip install 'rae-nwm-jax[mkl]')")
     if mkl is not None:
-        lib = ctypes.CDLL(str(mkl))
-        # Sequential: the handlers split GEMMs over XLA's pool. If MKL was already in use in this process
-        # under another layer this cannot change it, and the per-thread count (set to 1 around every call)
-        # keeps the calls single-threaded all the same.
-        lib.MKL_Set_Threading_Layer.restype = ctypes.c_int
-        lib.MKL_Set_Threading_Layer(_MKL_THREADING_SEQUENTIAL)
-        buf = ctypes.create_string_buffer(256)
-        lib.MKL_Get_Version_String(buf, len(buf))
-        version = buf.value.decode(errors="replace").strip()
-        return "mkl", version, (_fn(lib, "cblas_sgemm"), None, None, _fn(lib, "MKL_Set_Num_Threads_Local"), 1)
+        try:
+            return _open_mkl(mkl)
+        except (OSError, AttributeError) as e:
+            if choice == "mkl":
+                raise RuntimeError(f"${BLAS_ENV}=mkl but {mkl} does not open: {e}") from e
+            warnings.warn(f"the CPU kernels use OpenBLAS: the installed MKL ({mkl}) does not open: {e}", RuntimeWarning,
+                          stacklevel=2)  # fmt: skip
     # OpenBLAS's worker threads busy-wait ~2^28 cycles (~0.1 s) after every call by default, which
     # takes a core from the XLA ops that run between the GEMMs; 2^4 cycles lets them sleep at once.
     # Read when the library loads, i.e. at the import below.
