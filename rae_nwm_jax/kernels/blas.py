@@ -147,13 +147,10 @@ def _open_library(choice: str):
         _fn(lib, "scipy_openblas_set_num_threads"), None, 0)  # fmt: skip
 
 
-_LOADED: dict[str, str] = {}
-
-
 @functools.cache
-def _load() -> str | None:
-    """Build (once per cache key), load and register the handlers and open the library; None on
-    success, else the reason."""
+def _load() -> tuple[str | None, str | None, str | None]:
+    """Build (once per cache key), load and register the handlers and open the library:
+    ``(library, its version, None)`` on success, else ``(None, None, the reason)``."""
     try:
         import jaxlib
 
@@ -174,34 +171,33 @@ def _load() -> str | None:
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.RaeNwmBlasGemm), platform="cpu")
         jax.ffi.register_ffi_target(ATTENTION_TARGET, jax.ffi.pycapsule(lib.RaeNwmBlasAttention), platform="cpu")
     except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as e:
-        return f"{type(e).__name__}: {e}"
-    _LOADED.update(name=name, version=version)
-    return None
+        return None, None, f"{type(e).__name__}: {e}"
+    return name, version, None
 
 
 def library() -> str | None:
     """The CBLAS library the handlers call (``"mkl"`` or ``"openblas"``; None when unavailable):
     ``$RAE_NWM_JAX_BLAS`` (``auto`` | ``mkl`` | ``openblas``), ``auto`` = MKL if installed."""
-    return _LOADED.get("name") if _load() is None else None
+    return _load()[0]
 
 
 def library_version() -> str | None:
     """The library's own version string (MKL's, or OpenBLAS's build config), None when unavailable."""
-    return _LOADED.get("version") if _load() is None else None
+    return _load()[1]
 
 
 def available() -> bool:
     """Whether the BLAS handlers are built, registered and their library open (builds them on the first call)."""
-    return _load() is None
+    return _load()[2] is None
 
 
 def unavailable_reason() -> str | None:
     """Why :func:`available` is False (None when it is True)."""
-    return _load()
+    return _load()[2]
 
 
 def _require() -> None:
-    reason = _load()
+    reason = unavailable_reason()
     if reason is not None:
         raise RuntimeError(f"the BLAS kernels are unavailable: {reason}")
 

@@ -85,16 +85,22 @@ class LocalSingleThread {
   int saved_;
 };
 
-// C[M, N] (ldc) = op(A) op(B) for one GEMM; with blas.split, in blocks of rows (or of columns when
-// there are too few rows) over the pool, each block one single-threaded call.
+// C[M, N] (ldc) = op(A) op(B) in one call: single-threaded with a per-thread count (MKL); OpenBLAS
+// threads its own calls.
+void CallSgemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A, int64_t lda, const float* B,
+               int64_t ldb, float* C, int64_t ldc) {
+  LocalSingleThread single;
+  blas.sgemm(kRowMajor, ta ? kTrans : kNoTrans, tb ? kTrans : kNoTrans, M, N, K, 1.0f, A, lda, B, ldb, 0.0f, C, ldc);
+}
+
+// The same GEMM; with blas.split, in blocks of rows (or of columns when there are too few rows) over
+// the pool, each block one single-threaded call.
 void SplitGemm(ffi::ThreadPool& pool, bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A, int64_t lda,
                const float* B, int64_t ldb, float* C, int64_t ldc) {
-  const int opa = ta ? kTrans : kNoTrans, opb = tb ? kTrans : kNoTrans;
   const int64_t threads = blas.split ? std::max<int64_t>(pool.num_threads(), 1) : 1;
   constexpr int64_t kMinMacs = int64_t{1} << 21, kRowBlock = 16, kColBlock = 64;
   if (threads == 1 || M * N * K < kMinMacs || (M < threads * kRowBlock && N < threads * kColBlock)) {
-    LocalSingleThread single;
-    blas.sgemm(kRowMajor, opa, opb, M, N, K, 1.0f, A, lda, B, ldb, 0.0f, C, ldc);
+    CallSgemm(ta, tb, M, N, K, A, lda, B, ldb, C, ldc);
     return;
   }
   const bool by_rows = M >= threads * kRowBlock;
@@ -103,11 +109,10 @@ void SplitGemm(ffi::ThreadPool& pool, bool ta, bool tb, int64_t M, int64_t N, in
   const int64_t blocks = (extent + step - 1) / step;
   ParallelFor(pool, blocks, [&](int64_t i) {
     const int64_t lo = i * step, len = std::min(step, extent - lo);
-    LocalSingleThread single;
     if (by_rows) {
-      blas.sgemm(kRowMajor, opa, opb, len, N, K, 1.0f, A + (ta ? lo : lo * lda), lda, B, ldb, 0.0f, C + lo * ldc, ldc);
+      CallSgemm(ta, tb, len, N, K, A + (ta ? lo : lo * lda), lda, B, ldb, C + lo * ldc, ldc);
     } else {
-      blas.sgemm(kRowMajor, opa, opb, M, len, K, 1.0f, A, lda, B + (tb ? lo * ldb : lo), ldb, 0.0f, C + lo, ldc);
+      CallSgemm(ta, tb, M, len, K, A, lda, B + (tb ? lo * ldb : lo), ldb, C + lo, ldc);
     }
   });
 }
@@ -182,9 +187,7 @@ ffi::Error Gemm(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> a, ffi::Buffer<ffi::
   if (blas.split && batch >= pool.num_threads()) {  // whole single-threaded GEMMs, one per task
     ParallelFor(pool, batch, [&](int64_t i) {
       const auto [off_a, off_b] = offsets(i);
-      LocalSingleThread single;
-      blas.sgemm(kRowMajor, trans_a ? kTrans : kNoTrans, trans_b ? kTrans : kNoTrans, M, N, K, 1.0f,
-                 a.typed_data() + off_a, lda, b.typed_data() + off_b, ldb, 0.0f, c + i * M * N, N);
+      CallSgemm(trans_a, trans_b, M, N, K, a.typed_data() + off_a, lda, b.typed_data() + off_b, ldb, c + i * M * N, N);
     });
   } else {
     for (int64_t i = 0; i < batch; ++i) {
