@@ -11,9 +11,9 @@ YNNPACK dot, its Eigen dot with ``xla_cpu_experimental_ynn_fusion_type=""``, and
 kernel ``kernels.blas`` that ``matmul="blas"`` uses (MKL or OpenBLAS, ``$RAE_NWM_JAX_BLAS``; the
 machine line names it), vs torch's MKL) and how much is attention (``nn.attention`` kernels vs
 torch's explicit softmax, as the reference's self-attention, and ``F.scaled_dot_product_attention``,
-which ``nn.MultiheadAttention`` calls for the reference's cross-attention). Times are the minimum of interleaved rounds (one call of each kernel
-per round). ``count`` is how often the shape runs in one forward; ``share`` is its part of
-torch's summed kernel time (count x time). Prints the table and a ``BENCH_KERNELS {json}`` line.
+which ``nn.MultiheadAttention`` calls for the reference's cross-attention). Times are the minimum
+of interleaved rounds (one call of each kernel per round). ``count`` is how often the shape runs in
+one forward; ``share`` is its part of torch's summed kernel time (count x time). Prints the table and a ``BENCH_KERNELS {json}`` line.
 """
 
 from __future__ import annotations

@@ -40,8 +40,9 @@ class WorldModelConfig:
     ``dtype`` is the compute dtype ("float32" or "bfloat16"); parameters are always float32.
     ``remat`` recomputes each block's activations in the backward pass (less memory, same numbers).
     ``attention`` picks the attention kernel (``nn.attention.ATTENTION_IMPLS``): ``"auto"`` is, on a
-    CPU, the per-head loop for large attention logits and the batched einsum otherwise
-    (``nn.attention.resolve_attention``), and fused (cuDNN for bf16) attention on a GPU.
+    CPU, the BLAS FFI kernel for float32 in a single-device process, else the per-head loop for large
+    attention logits and the batched einsum otherwise (``nn.attention.resolve_attention``), and fused
+    (cuDNN for bf16) attention on a GPU.
     ``matmul`` picks the library of the per-token dense layers (``nn.matmul.MATMUL_IMPLS``): ``"auto"``
     is MKL or OpenBLAS through an FFI kernel for float32 on a single-device CPU process (``kernels.blas``),
     XLA's dot otherwise. Neither switch changes the parameters or the numbers beyond float rounding.
