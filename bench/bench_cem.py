@@ -79,8 +79,7 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--full", action="store_true", help="allow the paper size (~8 PFLOPs per iteration)")
     p.add_argument("--no-torch", action="store_true")
-    p.add_argument("--attentions", nargs="+", default=["auto"], help="WorldModelConfig.attention values to compare")
-    p.add_argument("--matmuls", nargs="+", default=["auto"], help="WorldModelConfig.matmul values to compare")
+    p.add_argument("--kernels", nargs="+", default=["xla", "blas"], help="rae_nwm_jax.kernels choices to compare")
     p.add_argument("--compile-options", nargs="+", default=["{}"], metavar="JSON",
                    help="XLA compile options per JAX variant (as in bench_forward.py)")
     a = p.parse_args(argv)
@@ -109,12 +108,12 @@ def main(argv=None) -> None:
         j_ctx, j_goal = jin[3], jin[0]
         jargs = (pair.variables, j_ctx, j_goal, jnp.asarray(mu0), jnp.asarray(sigma0), jax.random.key(0))
         fns, compiled_info = {}, {}
-        for attention, matmul, options in itertools.product(a.attentions, a.matmuls, a.compile_options):
-            cfg = dataclasses.replace(pair.cfg, dtype=a.dtype, attention=attention, matmul=matmul)
-            rollout_fn = WorldModelRollout(CDiTDH(cfg).apply, SamplerConfig(num_steps=a.evals))
+        for kernels, options in itertools.product(a.kernels, a.compile_options):
+            cfg = dataclasses.replace(pair.cfg, dtype=a.dtype)
+            rollout_fn = WorldModelRollout(CDiTDH(cfg, kernels).apply, SamplerConfig(num_steps=a.evals))
             compiled, compile_s, mem, _ = common.compile_jax(cem_plan, *jargs, rollout_fn=rollout_fn, cfg=cem_cfg,
                                                              compiler_options=json.loads(options) or None)
-            name = f"jax {attention}/{matmul}" + ("" if options == "{}" else f" {options}")
+            name = f"jax {kernels}" + ("" if options == "{}" else f" {options}")
             fns[name] = lambda compiled=compiled: common.block(compiled(*jargs))
             compiled_info[name] = (compile_s, mem)
         torch_mem = None

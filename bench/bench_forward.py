@@ -5,17 +5,17 @@ Command (from the repository root)::
     .venv/bin/python bench/bench_forward.py                      # batch 1 and 8, float32 and bfloat16
     .venv/bin/python bench/bench_forward.py --full               # adds batch 120 (GPU, or a patient CPU)
     .venv/bin/python bench/bench_forward.py --batches 8 --dtypes float32 --repeats 5
-    .venv/bin/python bench/bench_forward.py --batches 8 --dtypes float32 --matmuls xla blas
+    .venv/bin/python bench/bench_forward.py --batches 8 --dtypes float32 --kernels xla blas
 
 The PyTorch side is ``tests/torch_reference/cdit_dh.py`` (eager, ``torch.set_num_threads(2)``,
 ``inference_mode``; bfloat16 = ``torch.autocast("cpu", bfloat16)``), with every tensor random
 (``randomize_``); the JAX side gets the same weights through ``convert_state_dict`` and runs the
 jitted ``CDiTDH.apply(variables, ...)`` with the variables as an argument. JAX and torch calls are
-interleaved (one of each per round, every ``--attentions`` x ``--matmuls`` x ``--compile-options``
-variant in the same rounds) so machine load hits all alike; the table shows medians and per-round ratios.
+interleaved (one of each per round, every ``--kernels`` x ``--compile-options`` variant in the
+same rounds; ``--kernels``: ``rae_nwm_jax.kernels`` choices, default the XLA default and the BLAS opt-in) so machine load hits all alike; the table shows medians and per-round ratios.
 GFLOP/s use the analytic count of ``common.forward_flops`` (checked against XLA's cost analysis),
 and "% peak" divides by this machine's measured matmul rate of the same dtype in the same library
-(XLA's dot, or for ``matmul="blas"`` rows the BLAS FFI kernel's: MKL or OpenBLAS, see the machine line).
+(XLA's dot, or for float32 ``blas`` rows the BLAS FFI kernel's: MKL or OpenBLAS, see the machine line).
 Memory: JAX ``compiled.memory_analysis()`` (temp + output), torch peak RSS growth during one call.
 Prints the table and a ``BENCH_FORWARD {json}`` line.
 """
@@ -37,8 +37,7 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--size", choices=sorted(common.SIZES), default="paper")
     p.add_argument("--no-torch", action="store_true", help="JAX only (e.g. on a GPU machine)")
-    p.add_argument("--attentions", nargs="+", default=["auto"], help="WorldModelConfig.attention values to compare")
-    p.add_argument("--matmuls", nargs="+", default=["auto"], help="WorldModelConfig.matmul values to compare")
+    p.add_argument("--kernels", nargs="+", default=["xla", "blas"], help="rae_nwm_jax.kernels choices to compare")
     p.add_argument("--compile-options", nargs="+", default=["{}"], metavar="JSON",
                    help='XLA compile options per variant, e.g. \'{}\' \'{"xla_cpu_experimental_ynn_fusion_type": ""}\'')
     a = p.parse_args(argv)
@@ -50,7 +49,7 @@ def main(argv=None) -> None:
     import jax
 
     from rae_nwm_jax.model.world_model import CDiTDH
-    from rae_nwm_jax.nn.matmul import resolve_matmul
+    from rae_nwm_jax.nn.matmul import use_blas
 
     torch = None if a.no_torch else common.setup_torch()
     peak = common.matmul_peak(with_torch=not a.no_torch)
@@ -60,16 +59,16 @@ def main(argv=None) -> None:
     rows = []
     for dtype, n in itertools.product(a.dtypes, batches):
         tin, jin = common.random_inputs(sizes, n, with_torch=not a.no_torch)
-        # Every (attention, matmul, options) variant of this dtype and batch runs in the same
-        # interleaved rounds as torch, so variants compare with each other as fairly as with torch.
+        # Every (kernels, options) variant of this dtype and batch runs in the same interleaved
+        # rounds as torch, so variants compare with each other as fairly as with torch.
         fns, info = {}, {}
-        for key in itertools.product(a.attentions, a.matmuls, a.compile_options):
-            attention, matmul, options = key
-            cfg = dataclasses.replace(pair.cfg, dtype=dtype, attention=attention, matmul=matmul)
+        for key in itertools.product(a.kernels, a.compile_options):
+            kernels, options = key
+            cfg = dataclasses.replace(pair.cfg, dtype=dtype)
             compiled, compile_s, mem, xla_flops = common.compile_jax(
-                jax.jit(CDiTDH(cfg).apply), pair.variables, *jin, compiler_options=json.loads(options) or None)
+                jax.jit(CDiTDH(cfg, kernels).apply), pair.variables, *jin, compiler_options=json.loads(options) or None)
             fns[key] = lambda compiled=compiled: common.block(compiled(pair.variables, *jin))
-            info[key] = (compile_s, mem, xla_flops, resolve_matmul(matmul, cfg.compute_dtype))
+            info[key] = (compile_s, mem, xla_flops, "blas" if use_blas(kernels, cfg.compute_dtype) else "xla")
         torch_mem = None
         if not a.no_torch:
             ctx = torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16")
@@ -84,10 +83,10 @@ def main(argv=None) -> None:
             fns["torch"] = run_torch
         r = common.interleaved(fns, a.repeats, warmup=0)  # torch warmed by the RSS call, jax by compile
         total = flops["total"] * n
-        for (attention, matmul, options), (compile_s, mem, xla_flops, lib) in info.items():
-            rj = r[(attention, matmul, options)]
+        for (kernels, options), (compile_s, mem, xla_flops, lib) in info.items():
+            rj = r[(kernels, options)]
             row = {
-                "dtype": dtype, "attention": attention, "matmul": matmul, "matmul_lib": lib, "options": options,
+                "dtype": dtype, "kernels": kernels, "matmul_lib": lib, "options": options,
                 "batch": n, "jax_s": rj["median"], "torch_s": r["torch"]["median"] if "torch" in r else None,
                 "jax_gflops": total / rj["median"] / 1e9,
                 "jax_peak_frac": total / rj["median"] / 1e9 / peak[dtype]["jax_blas" if lib == "blas" else "jax"],
@@ -103,16 +102,16 @@ def main(argv=None) -> None:
                 row["torch_gflops"] = total / row["torch_s"] / 1e9
                 row["torch_peak_frac"] = row["torch_gflops"] / peak[dtype]["torch"]
             rows.append(row)
-            print(f"  done {dtype} {attention} {matmul} {options} batch {n}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
+            print(f"  done {dtype} {kernels} {options} batch {n}: jax {row['jax_s']:.3f}s torch {row['torch_s']}", flush=True)
 
     m = common.machine()
     print(f"\nCDiT-DH ({a.size}) velocity forward, {flops['total'] / 1e9:.1f} GFLOPs/sample "
           f"(backbone {flops['backbone'] / 1e9:.1f}, head {flops.get('head', 0) / 1e9:.1f}); "
           "matmul peak GFLOP/s " + ", ".join(f"{d} {lib} {v:.0f}" for d, libs in peak.items() for lib, v in libs.items()))
-    print(f"{'dtype':9s} {'attn':8s} {'matmul':6s} {'batch':>5s} {'jax s':>8s} {'torch s':>8s} {'jax/torch':>9s} {'per-round':>9s} {'jax GF/s':>8s} "
+    print(f"{'dtype':9s} {'kernels':8s} {'matmul':6s} {'batch':>5s} {'jax s':>8s} {'torch s':>8s} {'jax/torch':>9s} {'per-round':>9s} {'jax GF/s':>8s} "
           f"{'%peak':>6s} {'torch GF/s':>10s} {'%peak':>6s} {'compile s':>9s} {'jax mem':>8s} {'torch mem':>9s} {'xla/anal':>8s}")
     for r in rows:
-        print(f"{r['dtype']:9s} {r['attention']:8s} {r['matmul_lib']:6s} {r['batch']:5d} {r['jax_s']:8.3f} "
+        print(f"{r['dtype']:9s} {r['kernels']:8s} {r['matmul_lib']:6s} {r['batch']:5d} {r['jax_s']:8.3f} "
               f"{(r['torch_s'] or float('nan')):8.3f} {r.get('ratio', float('nan')):9.2f} {r.get('ratio_per_round', float('nan')):9.2f} {r['jax_gflops']:8.0f} "
               f"{100 * r['jax_peak_frac']:5.0f}% {r.get('torch_gflops', float('nan')):10.0f} "
               f"{100 * r.get('torch_peak_frac', float('nan')):5.0f}% {r['compile_s']:9.1f} "

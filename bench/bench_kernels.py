@@ -8,7 +8,7 @@ Command (from the repository root)::
 
 It explains ``bench_forward.py``: how much of the JAX/torch gap is the matmul library (XLA:CPU's
 YNNPACK dot, its Eigen dot with ``xla_cpu_experimental_ynn_fusion_type=""``, and the BLAS FFI
-kernel ``kernels.blas`` that ``matmul="blas"`` uses (MKL or OpenBLAS, ``$RAE_NWM_JAX_BLAS``; the
+kernel ``kernels.blas`` that the ``"blas"`` kernel choice uses (MKL or OpenBLAS, ``$RAE_NWM_JAX_BLAS``; the
 machine line names it), vs torch's MKL) and how much is attention (``nn.attention`` kernels vs
 torch's explicit softmax, as the reference's self-attention, and ``F.scaled_dot_product_attention``,
 which ``nn.MultiheadAttention`` calls for the reference's cross-attention). Times are the minimum
@@ -82,8 +82,13 @@ def main(argv=None) -> None:
     for name, n, h, lq, lk, hd, count, ref in attention_shapes(a.batch):
         q, kk, v = (rng.standard_normal(s, dtype=np.float32) for s in ((n, lq, h, hd), (n, lk, h, hd), (n, lk, h, hd)))
         fns = {}
-        for impl in ("headloop", "einsum", "xla") + (("blas",) if blas.available() else ()):
-            c = jax.jit(lambda q, k, v, impl=impl: scaled_dot_product(q, k, v, impl)).lower(q, kk, v).compile()
+        # "einsum": the model's XLA attention (kernels "xla"); "xla": jax.nn.dot_product_attention
+        variants = {"einsum": lambda q, k, v: scaled_dot_product(q, k, v, "xla"),
+                    "xla": lambda q, k, v: jax.nn.dot_product_attention(q, k, v, implementation="xla")}
+        if blas.available():
+            variants["blas"] = lambda q, k, v: scaled_dot_product(q, k, v, "blas")
+        for impl, fn in variants.items():
+            c = jax.jit(fn).lower(q, kk, v).compile()
             fns[f"jax_{impl}"] = lambda c=c: common.block(c(q, kk, v))
         tq, tk, tv = (torch.from_numpy(np.ascontiguousarray(np.swapaxes(t, 1, 2))) for t in (q, kk, v))
 
@@ -121,11 +126,11 @@ def main(argv=None) -> None:
     print(f"{'all matmuls of one forward':36s} {'':26s} {'':5s} {100 * torch_mm / total_torch:5.1f}% "
           f"{1e3 * jax_mm:8.0f} {1e3 * sum(r['count'] * r['jax_eigen_s'] for r in mm):8.0f} {1e3 * blas_mm:8.0f} "
           f"{1e3 * torch_mm:8.0f} {jax_mm / torch_mm:6.2f} {blas_mm / torch_mm:6.2f}")
-    print(f"\n{'attention':36s} {'shape':26s} {'count':>5s} {'share':>6s} {'headloop':>8s} {'einsum':>8s} {'xla':>8s} {'blas':>8s} "
+    print(f"\n{'attention':36s} {'shape':26s} {'count':>5s} {'share':>6s} {'einsum':>8s} {'xla':>8s} {'blas':>8s} "
           f"{'t-expl':>8s} {'t-sdpa':>8s} {'ref':>8s}")
     for r in [r for r in rows if r["kind"] == "attention"]:
         print(f"{r['name']:36s} {r['shape']:26s} {r['count']:5d} {100 * r['count'] * torch_time(r) / total_torch:5.1f}% "
-              f"{1e3 * r['jax_headloop_s']:8.1f} {1e3 * r['jax_einsum_s']:8.1f} {1e3 * r['jax_xla_s']:8.1f} {1e3 * r.get('jax_blas_s', nan):8.1f} "
+              f"{1e3 * r['jax_einsum_s']:8.1f} {1e3 * r['jax_xla_s']:8.1f} {1e3 * r.get('jax_blas_s', nan):8.1f} "
               f"{1e3 * r['torch_explicit_s']:8.1f} {1e3 * r['torch_sdpa_s']:8.1f} {r['reference_torch_kernel']:>8s}")
     m = common.machine()
     common.print_machine(m)

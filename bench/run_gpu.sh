@@ -31,7 +31,8 @@ run() {  # run NAME TIMEOUT_S ARGS...
 }
 
 run forward 180 bench/bench_forward.py --no-torch --batches 1 8 120 --dtypes bfloat16 --repeats 5
-run forward_attention 180 bench/bench_forward.py --no-torch --batches 120 --dtypes bfloat16 float32 --attentions auto xla einsum --repeats 3
+run forward_kernels 180 bench/bench_forward.py --no-torch --batches 120 --dtypes bfloat16 float32 --kernels xla cudnn --repeats 3
+run cudnn_check 120 bench/check_cudnn_attention.py
 run sampling 120 bench/bench_sampling.py --no-torch --size paper --batch 8 --dtypes bfloat16 --full --repeats 2
 run cem 180 bench/bench_cem.py --no-torch --sizes tiny paper --full --dtype bfloat16 --evals 49 --repeats 1
 echo "device: $(head -1 "$OUT_DIR/device.txt")" >> "$OUT_DIR/summary.md"

@@ -21,17 +21,24 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax import kernels as kernel_choice
 from rae_nwm_jax.flow.rollout import predict, predict_direct, rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.model import store
 from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig, condition_outputs, init_world_model
 
 
+def apply_fn_for(cfg: WorldModelConfig, kernels: str | None = None):
+    """One ``CDiTDH(cfg, kernels).apply`` object per config and kernel choice (None: the current one,
+    ``rae_nwm_jax.kernels``): jitted callers take it as a static argument, so reusing the same object
+    is what lets them reuse their compilation."""
+    return _apply_fn(cfg, kernel_choice.resolve(kernels))
+
+
 @functools.lru_cache(maxsize=None)
-def apply_fn_for(cfg: WorldModelConfig):
-    """One ``CDiTDH(cfg).apply`` object per config: jitted callers take it as a static argument, so
-    reusing the same object is what lets them reuse their compilation."""
-    return CDiTDH(cfg).apply
+def _apply_fn(cfg: WorldModelConfig, kernels: str):
+    return CDiTDH(cfg, kernels).apply
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -85,23 +92,25 @@ def init(cfg: WorldModelConfig, key=None) -> WorldModel:
     return WorldModel(cfg, init_world_model(cfg, jax.random.key(0) if key is None else key))
 
 
-def load_world_model(path: str | Path, weights: str = "ema") -> WorldModel:
+def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: bool = False) -> WorldModel:
     """Load a world model from a world-model folder (``config.json`` + ``variables/``, as written
     by ``rae-nwm convert raenwm``), a training workdir (its newest checkpoint), or an authors'
     PyTorch checkpoint file (``.pth.tar`` / ``.pt``, converted in memory).
 
     ``weights``: ``"ema"`` (default, what inference uses) or ``"model"`` / ``"params"`` for the raw
     trained parameters; ignored for world-model folders, which hold one set.
+    ``trust_checkpoint``: open a PyTorch file with the full unpickler, which can run code the file
+    carries (``convert.torch_io``); by default only tensors and plain containers are read.
     """
     p = Path(path)
     if not p.exists():
-        raise FileNotFoundError(f"no world model at {p}")
+        raise InputFileNotFoundError(f"no world model at {p}")
     if weights not in ("ema", "model", "params"):
-        raise ValueError(f"weights must be 'ema', 'model' or 'params', got {weights!r}")
+        raise InvalidInputError(f"weights must be 'ema', 'model' or 'params', got {weights!r}")
     if p.is_file():
         from rae_nwm_jax.convert.torch_raenwm import convert_raenwm
 
-        conv = convert_raenwm(p, weights="ema" if weights == "ema" else "model")
+        conv = convert_raenwm(p, weights="ema" if weights == "ema" else "model", trust=trust_checkpoint)
         return WorldModel(conv.cfg, conv.variables)
     if store.is_world_model_dir(p):
         return WorldModel(*store.load_world_model(p))

@@ -9,8 +9,43 @@ import argparse
 import sys
 
 
-class UserError(Exception):
-    """An error the user can act on; printed without a traceback."""
+from rae_nwm_jax.errors import InputError
+
+TRUST_HELP = ("open a PyTorch checkpoint with the full unpickler, which runs any code the file carries; "
+              "by default only tensors and plain containers are read")
+
+
+def _add_trust(p):
+    p.add_argument("--trust-checkpoint", action="store_true", help=TRUST_HELP)
+
+
+def _count(text: str) -> int:
+    """argparse type for sizes and counts: an integer >= 1 (argparse reports anything else, exit 2)."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _out_dir(text: str) -> str:
+    """argparse type for an output folder: refused up front if a file is in the way."""
+    from pathlib import Path
+
+    if Path(text).exists() and not Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+    return text
+
+
+def _out_file(text: str) -> str:
+    """argparse type for an output file: refused up front if it is a folder or its folder is missing."""
+    from pathlib import Path
+
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder; name the output file")
+    if not path.absolute().parent.is_dir():
+        raise argparse.ArgumentTypeError(f"the folder {path.absolute().parent} does not exist")
+    return text
 
 
 def _add_params(sub):
@@ -28,7 +63,7 @@ def _add_params(sub):
 def _add_convert_dinov2(conv):
     p = conv.add_parser("dinov2", help="Hugging Face DINOv2 folder -> Flax encoder folder (orbax + config.json)")
     p.add_argument("src", help="local HF folder (config.json + model.safetensors or pytorch_model.bin)")
-    p.add_argument("out", help="output folder")
+    p.add_argument("out", type=_out_dir, help="output folder")
     p.add_argument("--stats", default=None, help="RAE latent statistics (stat.pt or .npz with mean, var) to bundle")
 
     def run(a):
@@ -42,14 +77,16 @@ def _add_convert_dinov2(conv):
 def _add_convert_rae_decoder(conv):
     p = conv.add_parser("rae-decoder", help="RAE decoder model.pt (PyTorch state_dict) -> Flax decoder folder")
     p.add_argument("src", help="decoder state_dict (model.pt)")
-    p.add_argument("out", help="output folder (config.json + orbax variables/)")
+    p.add_argument("out", type=_out_dir, help="output folder (config.json + orbax variables/)")
     p.add_argument("--config", default=None, help="decoder_config.json (HF ViTMAEConfig); default: released ViT-XL")
     p.add_argument("--stats", default=None, help="RAE latent statistics stat.pt {mean, var} used to un-normalise")
+    _add_trust(p)
 
     def run(a):
         from rae_nwm_jax.convert.torch_rae_decoder import convert_rae_decoder_to_dir
 
-        conv_ = convert_rae_decoder_to_dir(a.src, a.out, config_json=a.config, stats=a.stats)
+        conv_ = convert_rae_decoder_to_dir(a.src, a.out, config_json=a.config, stats=a.stats,
+                                           trust=a.trust_checkpoint)
         print(f"{a.out}: {conv_.cfg}")
         for note in conv_.notes:
             print(f"note: {note}")
@@ -60,15 +97,17 @@ def _add_convert_rae_decoder(conv):
 def _add_convert_raenwm(conv):
     p = conv.add_parser("raenwm", help="the authors' PyTorch CDiT-DH checkpoint -> world-model folder")
     p.add_argument("src", help="training checkpoint (*.pth.tar: model, ema, args, ...) or a bare state_dict")
-    p.add_argument("out", help="output folder (config.json + orbax variables/)")
+    p.add_argument("out", type=_out_dir, help="output folder (config.json + orbax variables/)")
     p.add_argument("--weights", choices=("ema", "model"), default=None, help="which weights (default: ema if present)")
-    p.add_argument("--heads", type=int, default=None, help="backbone heads when the file does not record them")
-    p.add_argument("--head-heads", type=int, default=None, help="DDT-head heads when the file does not record them")
+    p.add_argument("--heads", type=_count, default=None, help="backbone heads when the file does not record them")
+    _add_trust(p)
+    p.add_argument("--head-heads", type=_count, default=None, help="DDT-head heads when the file does not record them")
 
     def run(a):
         from rae_nwm_jax.convert.torch_raenwm import convert_raenwm_to_dir
 
-        conv_ = convert_raenwm_to_dir(a.src, a.out, weights=a.weights, heads=a.heads, head_heads=a.head_heads)
+        conv_ = convert_raenwm_to_dir(a.src, a.out, weights=a.weights, heads=a.heads, head_heads=a.head_heads,
+                                      trust=a.trust_checkpoint)
         print(f"{a.out}: converted {a.src}")
         for note in conv_.notes:
             print(f"note: {note}")
@@ -103,11 +142,11 @@ def _add_encode(sub):
     p = sub.add_parser("encode", help="encode images into DINOv2 tokens and save them as .npy")
     p.add_argument("encoder_dir", help="converted encoder folder or Hugging Face DINOv2 folder")
     p.add_argument("images", nargs="+", help="RGB image files")
-    p.add_argument("--out", required=True, help="output .npy: [N, L, D] (rae), [N, 1+R+L, D] (hf) or [N, D] (cls)")
+    p.add_argument("--out", required=True, type=_out_file, help="output .npy: [N, L, D] (rae), [N, 1+R+L, D] (hf) or [N, D] (cls)")
     p.add_argument("--mode", choices=("rae", "hf", "cls"), default="rae")
     p.add_argument("--stats", default=None, help="RAE latent statistics (stat.pt or .npz); rae mode only")
     p.add_argument("--no-resize", action="store_true", help="keep each image's size (must be a multiple of 14)")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=_count, default=16)
 
     def run(a):
         import numpy as np
@@ -115,10 +154,11 @@ def _add_encode(sub):
         from rae_nwm_jax.encoders.dinov2 import Encoder, encode_image_files
 
         if a.stats and a.mode != "rae":
-            raise UserError(f"--stats normalizes rae tokens; it cannot be used with --mode {a.mode}")
+            raise InputError(f"--stats normalizes rae tokens; it cannot be used with --mode {a.mode}")
         encoder = Encoder.load(a.encoder_dir, stats=a.stats, image_size=None if a.no_resize else 224)
         tokens = encode_image_files(encoder, a.images, mode=a.mode, batch_size=a.batch_size)
-        np.save(a.out, tokens)
+        with open(a.out, "wb") as f:  # np.save(path) would append ".npy" to another suffix
+            np.save(f, tokens)
         print(f"{a.out}: {tokens.shape} {tokens.dtype}")
 
     p.set_defaults(func=run)
@@ -128,8 +168,8 @@ def _add_decode(sub):
     p = sub.add_parser("decode", help="decode (normalised) DINOv2 tokens .npy into PNG images with the RAE decoder")
     p.add_argument("decoder_dir", help="folder written by `rae-nwm convert rae-decoder`")
     p.add_argument("tokens", help=".npy of tokens [N, L, D] (or [L, D])")
-    p.add_argument("--out", required=True, help="output folder for 00000.png, 00001.png, ...")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--out", required=True, type=_out_dir, help="output folder for 00000.png, 00001.png, ...")
+    p.add_argument("--batch-size", type=_count, default=8)
 
     def run(a):
         from rae_nwm_jax.encoders.rae_decoder import decode_token_file
@@ -142,13 +182,13 @@ def _add_decode(sub):
 
 def _add_collect_miniworld(col):
     p = col.add_parser("miniworld", help="drive an exploring agent in MiniWorld and write NWM-format trajectories")
-    p.add_argument("--out", required=True, help="data root: writes <out>/miniworld/<traj>/ and <out>/data_splits/")
+    p.add_argument("--out", required=True, type=_out_dir, help="data root: writes <out>/miniworld/<traj>/ and <out>/data_splits/")
     p.add_argument("--env", default="OneRoom", help="MiniWorld environment, e.g. OneRoom, FourRooms, Maze")
-    p.add_argument("--trajectories", type=int, default=10)
+    p.add_argument("--trajectories", type=_count, default=10)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=200, help="frames per trajectory (4 Hz equivalent)")
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--steps", type=_count, default=200, help="frames per trajectory (4 Hz equivalent)")
+    p.add_argument("--width", type=_count, default=320)
+    p.add_argument("--height", type=_count, default=240)
 
     def run(a):
         from rae_nwm_jax.data.miniworld import collect
@@ -173,12 +213,12 @@ def _add_cache_tokens(sub):
     p = sub.add_parser("cache-tokens", help="encode every frame of an NWM-format data root once into a token cache")
     p.add_argument("--data", required=True, help="data root holding <dataset>/<traj>/{t}.jpg")
     p.add_argument("--encoder", required=True, help="converted encoder folder or Hugging Face DINOv2 folder")
-    p.add_argument("--out", required=True, help="cache directory (resumes if it already holds a partial cache)")
+    p.add_argument("--out", required=True, type=_out_dir, help="cache directory (resumes if it already holds a partial cache)")
     p.add_argument("--stats", default=None, help="RAE latent statistics (stat.pt or .npz) to normalize tokens")
     p.add_argument("--datasets", nargs="+", default=None, help="dataset folders (default: all under --data)")
     p.add_argument("--dtype", choices=("bfloat16", "float16", "float32"), default="bfloat16")
-    p.add_argument("--batch", type=int, default=32, help="frames per encoder call")
-    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--batch", type=_count, default=32, help="frames per encoder call")
+    p.add_argument("--image-size", type=_count, default=224)
     p.add_argument("--on-bad-input", choices=("error", "skip"), default="error",
                    help="stop at the first defective trajectory, or skip it and report the count at the end")
 
@@ -186,7 +226,7 @@ def _add_cache_tokens(sub):
         from rae_nwm_jax.data import token_cache
         from rae_nwm_jax.encoders.dinov2 import Encoder
 
-        encoder = Encoder.load(a.encoder, stats=a.stats, image_size=224)
+        encoder = Encoder.load(a.encoder, stats=a.stats, image_size=a.image_size)
         log = token_cache.cache_tokens(
             a.data, a.out, encoder.encode, encoder_id=token_cache.encoder_identity(a.encoder, a.stats),
             datasets=a.datasets, image_size=a.image_size, dtype=a.dtype, batch_size=a.batch,
@@ -202,14 +242,15 @@ def _add_cache_tokens(sub):
 def _add_export_raenwm(exp):
     q = exp.add_parser("raenwm", help="world-model folder -> PyTorch state_dict in the reference layout")
     q.add_argument("ckpt_dir", help="`convert raenwm` folder, or a training workdir / checkpoints/<step> (newest step)")
-    q.add_argument("out", help="output .pt (torch.save of the state_dict)")
+    q.add_argument("out", type=_out_file, help="output .pt (torch.save of the state_dict)")
     q.add_argument("--weights", choices=("ema", "model"), default="ema", help="training checkpoints: EMA or raw params")
+    _add_trust(q)
 
     def run(a):
         from rae_nwm_jax.api import load_world_model
         from rae_nwm_jax.convert.torch_raenwm import export_raenwm
 
-        wm = load_world_model(a.ckpt_dir, weights=a.weights)
+        wm = load_world_model(a.ckpt_dir, weights=a.weights, trust_checkpoint=a.trust_checkpoint)
         print(f"wrote {export_raenwm(wm.cfg, wm.variables, a.out)}")
 
     q.set_defaults(func=run)
@@ -224,14 +265,14 @@ def _add_probe(sub):
     p.add_argument("--cache", required=True, help="token cache written by `rae-nwm cache-tokens`")
     p.add_argument("--data", required=True, help="NWM-format data root (for the poses and splits)")
     p.add_argument("--dataset", required=True, help="dataset folder, e.g. recon")
-    p.add_argument("--out", required=True, help="output directory for probe_r2.{json,md,png}")
-    p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 4, 8, 16], help="horizons k in frames")
+    p.add_argument("--out", required=True, type=_out_dir, help="output directory for probe_r2.{json,md,png}")
+    p.add_argument("--ks", type=_count, nargs="+", default=[1, 2, 4, 8, 16], help="horizons k in frames")
     p.add_argument("--controls", nargs="+", default=["tokens", "spatial_shuffle", "action_shuffle"],
                    choices=("tokens", "spatial_shuffle", "action_shuffle"))
     p.add_argument("--split-root", default=None, help="data_splits folder (default: found beside --data)")
     p.add_argument("--spacing", type=float, default=None, help="metric_waypoint_spacing (m) override")
-    p.add_argument("--epochs", type=int, default=5)
-    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--epochs", type=_count, default=5)
+    p.add_argument("--batch", type=_count, default=256)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--no-a-bias", action="store_true", help="bias-free A (the paper's text) instead of the reference's")
@@ -254,26 +295,27 @@ def _add_plan(sub):
     p = sub.add_parser("plan", help="CEM planning evaluation on a split of cached tokens: ATE / RPE table")
     p.add_argument("--checkpoint", required=True,
                    help="converted world-model folder, training workdir, or the authors' .pth.tar")
+    _add_trust(p)
     p.add_argument("--weights", default="ema", help="ema | params (workdir) | model (PyTorch checkpoint)")
     p.add_argument("--cache", required=True, help="token cache written by `rae-nwm cache-tokens`")
     p.add_argument("--data", required=True, help="NWM-format data root (for the poses and splits)")
     p.add_argument("--dataset", required=True, help="dataset folder, e.g. recon")
-    p.add_argument("--out", required=True, help="output directory for plan_metrics.{json,md}")
+    p.add_argument("--out", required=True, type=_out_dir, help="output directory for plan_metrics.{json,md}")
     p.add_argument("--split", default="test")
     p.add_argument("--split-root", default=None, help="data_splits folder (default: found beside --data)")
     p.add_argument("--spacing", type=float, default=None, help="metric_waypoint_spacing (m) override")
     p.add_argument("--prior", default=None, help="CEM prior name (default: the dataset's, else 'default')")
     p.add_argument("--traj-sampler", choices=("curve", "line"), default="curve")
-    p.add_argument("--samples", type=int, default=120)
-    p.add_argument("--elites", type=int, default=3)
-    p.add_argument("--opt-steps", type=int, default=1)
-    p.add_argument("--horizon", type=int, default=8, help="frames to the goal")
-    p.add_argument("--stride", type=int, default=1, help="frames per world-model step")
-    p.add_argument("--repeats", type=int, default=1, help="rollouts averaged per candidate")
-    p.add_argument("--sampler-steps", type=int, default=49, help="Euler steps per prediction (49 = reference)")
-    p.add_argument("--every", type=int, default=8, help="frames between planning starts")
-    p.add_argument("--batch", type=int, default=8, help="planning problems per compiled call")
-    p.add_argument("--max-problems", type=int, default=None)
+    p.add_argument("--samples", type=_count, default=120)
+    p.add_argument("--elites", type=_count, default=3)
+    p.add_argument("--opt-steps", type=_count, default=1)
+    p.add_argument("--horizon", type=_count, default=8, help="frames to the goal")
+    p.add_argument("--stride", type=_count, default=1, help="frames per world-model step")
+    p.add_argument("--repeats", type=_count, default=1, help="rollouts averaged per candidate")
+    p.add_argument("--sampler-steps", type=_count, default=49, help="Euler steps per prediction (49 = reference)")
+    p.add_argument("--every", type=_count, default=8, help="frames between planning starts")
+    p.add_argument("--batch", type=_count, default=8, help="planning problems per compiled call")
+    p.add_argument("--max-problems", type=_count, default=None)
     p.add_argument("--seed", type=int, default=0)
 
     def run(a):
@@ -289,7 +331,7 @@ def _add_plan(sub):
         from rae_nwm_jax.flow.samplers import SamplerConfig
         from rae_nwm_jax.planning import CEMConfig, PRIORS, WorldModelRollout, get_prior
 
-        wm = load_world_model(a.checkpoint, weights=a.weights)
+        wm = load_world_model(a.checkpoint, weights=a.weights, trust_checkpoint=a.trust_checkpoint)
         cfg = CEMConfig(num_samples=a.samples, horizon=a.horizon, num_elites=a.elites, opt_steps=a.opt_steps,
                         sampler=a.traj_sampler, rollout_stride=a.stride, num_repeat_eval=a.repeats)
         prior = get_prior(a.prior or (a.dataset if a.dataset in PRIORS else "default"))
@@ -314,7 +356,7 @@ def _add_plan(sub):
 def _add_train(sub):
     p = sub.add_parser("train", help="train (or resume) a world model from a config; multi-host aware")
     p.add_argument("--config", required=True, help="config name in configs/ (e.g. rae_nwm_b, tiny_cpu) or a path")
-    p.add_argument("--workdir", default=None, help="checkpoints + metrics (default: runs/<config>); resumes if present")
+    p.add_argument("--workdir", default=None, type=_out_dir, help="checkpoints + metrics (default: runs/<config>); resumes if present")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config entry, e.g. --set train.lr=2e-4 --set mesh.fsdp=2 (repeatable)")
 
@@ -325,21 +367,22 @@ def _add_train(sub):
         from rae_nwm_jax.train.distributed import maybe_initialize_distributed
 
         dist = maybe_initialize_distributed()  # before anything touches the devices
+        from pathlib import Path
+
         from rae_nwm_jax.configs import load_config
-        from rae_nwm_jax.train.checkpoint import CheckpointError
         from rae_nwm_jax.train.loop import apply_overrides, train
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         config = apply_overrides(load_config(a.config), a.overrides)
         workdir = a.workdir or os.path.join("runs", os.path.splitext(os.path.basename(a.config))[0])
         logging.getLogger("rae_nwm_jax").info("distributed: %s; workdir %s", dist, workdir)
-        try:
-            out = train(config, workdir)
-        except CheckpointError as e:
-            raise UserError(str(e)) from None
+        out = train(config, workdir)
         if out["status"] == "nonfinite":
-            raise UserError(f"stopped at step {out['step'] + 1}: non-finite loss or gradient; the newest checkpoint "
-                            f"in {workdir}/checkpoints is the last good state (lower train.lr or check the data)")
+            good = sorted(int(p.name) for p in Path(workdir, "checkpoints").glob("*") if p.name.isdigit())
+            where = (f"{workdir}/checkpoints/{good[-1]} is the last good state" if good
+                     else "no checkpoint was written before it")  # fmt: skip
+            raise InputError(f"stopped at step {out['step'] + 1}: non-finite loss or gradient; {where} "
+                             "(lower train.lr, or look for NaN/inf in the data)")
         print(f"{workdir}: {out['status']} at step {out['step']}")
 
     p.set_defaults(func=run)
@@ -348,9 +391,10 @@ def _add_train(sub):
 def _add_eval(sub):
     p = sub.add_parser("eval", help="open-loop prediction: DINO distance per horizon (direct and rollout) vs copy-last-frame")
     p.add_argument("--checkpoint", required=True, help="world model: converted folder, training workdir or .pth.tar")
+    _add_trust(p)
     p.add_argument("--data", required=True, help="NWM-format data root (poses, splits, frames)")
     p.add_argument("--dataset", required=True, help="dataset folder, e.g. recon")
-    p.add_argument("--out", required=True, help="output directory: open_loop.{json,md} and PNG curves")
+    p.add_argument("--out", required=True, type=_out_dir, help="output directory: open_loop.{json,md} and PNG curves")
     p.add_argument("--cache", default=None, help="token cache (`rae-nwm cache-tokens`); else frames are encoded with --encoder")
     p.add_argument("--encoder", default=None, help="encoder folder: tokens without --cache, and re-encoding with --decoder")
     p.add_argument("--stats", default=None, help="RAE latent statistics for --encoder")
@@ -358,13 +402,13 @@ def _add_eval(sub):
     p.add_argument("--pixel-weights", default=None,
                    help="folder with torch/hub/checkpoints/*.pth and dreamsim/ (see eval.pixel_metrics); needs --decoder")
     p.add_argument("--pixel-metrics", nargs="+", default=["lpips", "dreamsim", "fid"])
-    p.add_argument("--horizons", type=int, nargs="+", default=[4, 8, 16, 32, 64], help="direct horizons, frames at 4 fps")
-    p.add_argument("--rollouts", type=int, nargs="+", default=[64, 128], help="sequential rollout lengths, frames")
+    p.add_argument("--horizons", type=_count, nargs="+", default=[4, 8, 16, 32, 64], help="direct horizons, frames at 4 fps")
+    p.add_argument("--rollouts", type=_count, nargs="+", default=[64, 128], help="sequential rollout lengths, frames")
     p.add_argument("--sampler", choices=("euler", "heun", "dino_reg"), default="euler")
-    p.add_argument("--steps", type=int, default=49, help="sampler steps per prediction (49 = reference)")
-    p.add_argument("--stride", type=int, default=16, help="frames between evaluation windows")
-    p.add_argument("--max-windows", type=int, default=256, help="windows per horizon")
-    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--steps", type=_count, default=49, help="sampler steps per prediction (49 = reference)")
+    p.add_argument("--stride", type=_count, default=16, help="frames between evaluation windows")
+    p.add_argument("--max-windows", type=_count, default=256, help="windows per horizon")
+    p.add_argument("--batch", type=_count, default=8)
     p.add_argument("--split", default="test")
     p.add_argument("--split-root", default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -377,11 +421,11 @@ def _add_eval(sub):
         from rae_nwm_jax.flow.samplers import SamplerConfig
 
         if a.cache is None and a.encoder is None:
-            raise UserError("pass --cache (a token cache) or --encoder (to encode the frames)")
+            raise InputError("pass --cache (a token cache) or --encoder (to encode the frames)")
         if a.decoder and not a.encoder:
-            raise UserError("--decoder needs --encoder to re-encode the decoded frames")
+            raise InputError("--decoder needs --encoder to re-encode the decoded frames")
         if a.pixel_weights and not a.decoder:
-            raise UserError("--pixel-weights needs --decoder (pixel metrics compare decoded frames)")
+            raise InputError("--pixel-weights needs --decoder (pixel metrics compare decoded frames)")
         encoder = decode_fn = None
         if a.encoder:
             from rae_nwm_jax.encoders.dinov2 import Encoder
@@ -397,7 +441,7 @@ def _add_eval(sub):
             from rae_nwm_jax.eval.pixel_metrics import load_metrics
 
             image_metrics, feature_fns = load_metrics(a.pixel_weights, a.pixel_metrics)
-        wm = load_world_model(a.checkpoint)
+        wm = load_world_model(a.checkpoint, trust_checkpoint=a.trust_checkpoint)
         trajs = ol.load_trajectories(a.data, a.dataset, a.split, cache=a.cache,
                                      encode_fn=encoder.encode if encoder else None, split_root=a.split_root)
         cfg = ol.PredictionConfig(horizons=tuple(a.horizons), rollout_lengths=tuple(a.rollouts),
@@ -408,7 +452,7 @@ def _add_eval(sub):
                                      image_metrics=image_metrics, feature_fns=feature_fns)
         rows = ol.prediction_rows(res)
         if not rows:
-            raise UserError("no horizon fits the test trajectories: " + "; ".join(res["skipped"]))
+            raise InputError("no horizon fits the test trajectories: " + "; ".join(res["skipped"]))
         js, md = ol.write_results(res, rows, a.out, "open_loop",
                                   f"Open-loop prediction, {a.dataset} {a.split} (DINO distance, token space)")
         pngs = ol.plot_prediction(res, a.out)
@@ -423,26 +467,27 @@ def _add_eval(sub):
 def _add_navigate(sub):
     p = sub.add_parser("navigate", help="closed-loop image-goal navigation in MiniWorld: SR / SPL of CEM vs baselines")
     p.add_argument("--checkpoint", required=True, help="world model: converted folder, training workdir or .pth.tar")
+    _add_trust(p)
     p.add_argument("--encoder", required=True, help="encoder folder (the one the world model's tokens came from)")
     p.add_argument("--stats", default=None, help="RAE latent statistics for --encoder")
-    p.add_argument("--out", required=True, help="output directory: navigation.{json,md}")
+    p.add_argument("--out", required=True, type=_out_dir, help="output directory: navigation.{json,md}")
     p.add_argument("--env", default="OneRoom", help="MiniWorld environment")
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--episodes", type=_count, default=10)
     p.add_argument("--seed", type=int, default=10_000, help="first layout seed (keep clear of the collection's)")
-    p.add_argument("--max-steps", type=int, default=40)
+    p.add_argument("--max-steps", type=_count, default=40)
     p.add_argument("--min-goal-dist", type=float, default=2.0)
     p.add_argument("--max-goal-dist", type=float, default=5.0)
     p.add_argument("--stop-distance", type=float, default=0.1, help="stop when DINO(view, goal image) <= this")
     p.add_argument("--policies", nargs="+", choices=("cem", "random", "greedy"), default=["cem", "random", "greedy"])
     p.add_argument("--prior", default="default", help="CEM prior name (planning.trajectory_samplers.PRIORS)")
-    p.add_argument("--samples", type=int, default=120)
-    p.add_argument("--elites", type=int, default=3)
-    p.add_argument("--opt-steps", type=int, default=1)
-    p.add_argument("--horizon", type=int, default=8)
-    p.add_argument("--steps", type=int, default=49, help="sampler steps per prediction (49 = reference)")
-    p.add_argument("--image-size", type=int, default=224)
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--samples", type=_count, default=120)
+    p.add_argument("--elites", type=_count, default=3)
+    p.add_argument("--opt-steps", type=_count, default=1)
+    p.add_argument("--horizon", type=_count, default=8)
+    p.add_argument("--steps", type=_count, default=49, help="sampler steps per prediction (49 = reference)")
+    p.add_argument("--image-size", type=_count, default=224)
+    p.add_argument("--width", type=_count, default=320)
+    p.add_argument("--height", type=_count, default=240)
 
     def run(a):
         import jax
@@ -462,7 +507,7 @@ def _add_navigate(sub):
         prior = get_prior(a.prior)
         policies = {}
         if "cem" in a.policies:
-            wm = load_world_model(a.checkpoint)
+            wm = load_world_model(a.checkpoint, trust_checkpoint=a.trust_checkpoint)
             cfg = nav.NavConfig(**{**cfg.__dict__, "context": wm.cfg.context})
             policies["cem"] = nav.cem_policy(WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=a.steps)),
                                              wm.variables, cem, prior, cfg.spacing)
@@ -480,7 +525,7 @@ def _add_navigate(sub):
 
 def _add_demo(sub):
     p = sub.add_parser("demo", help="the whole system end to end on the embedded MiniWorld default (CPU, no downloads)")
-    p.add_argument("--out", default="demo_out", help="output directory (re-running resumes here)")
+    p.add_argument("--out", default="demo_out", type=_out_dir, help="output directory (re-running resumes here)")
     p.add_argument("--encoder", default=None,
                    help="converted or Hugging Face DINOv2 folder (default: a randomly initialised small DINOv2)")
     p.add_argument("--config", default="demo", help="config name in configs/ or a path (default: demo)")
@@ -517,7 +562,12 @@ _BUILDERS = [
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from rae_nwm_jax import kernels
+
     parser = argparse.ArgumentParser(prog="rae-nwm", description=__doc__.splitlines()[0])
+    parser.add_argument("--kernels", choices=kernels.KERNELS, default=None,
+                        help=f"kernels for the model's layers (default ${kernels.ENV}, else xla): blas = "
+                             "MKL/OpenBLAS on a CPU for float32, cudnn = fused attention on a GPU for bf16")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
     for add in _BUILDERS:
         add(sub)
@@ -525,11 +575,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from rae_nwm_jax import kernels
+
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
-    except (UserError, FileNotFoundError, ValueError, KeyError) as e:
-        # Library code raises these with messages that name the file/key at fault.
+        with kernels.use(args.kernels or kernels.current()):
+            args.func(args)
+    except InputError as e:
+        # The project's own input-error types (errors.py) name the file/key at fault; anything
+        # else is a bug and shows its traceback.
         print(f"rae-nwm {args.command}: error: {e}", file=sys.stderr)
         return 2
     return 0

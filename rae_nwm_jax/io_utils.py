@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+
 
 def load_rgb(path: str | Path) -> np.ndarray:
     """Read an RGB image file as float32 ``[H, W, 3]`` in [0, 1].
@@ -17,15 +19,15 @@ def load_rgb(path: str | Path) -> np.ndarray:
 
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"image {path} does not exist")
+        raise InputFileNotFoundError(f"image {path} does not exist")
     try:
         with Image.open(path) as im:
             im.load()
             if im.mode != "RGB":
-                raise ValueError(
+                raise InvalidInputError(
                     f"image {path} has mode {im.mode!r}, not RGB; convert it first "
                     f"(e.g. PIL: Image.open(p).convert('RGB').save(p))"
                 )
             return np.asarray(im, np.float32) / 255.0
     except (UnidentifiedImageError, OSError, SyntaxError) as e:
-        raise ValueError(f"image {path} could not be read (corrupt or not an image): {e}") from e
+        raise InvalidInputError(f"image {path} could not be read (corrupt or not an image): {e}") from e

@@ -53,6 +53,23 @@ def test_load_world_model_gives_the_saved_network(tmp_path, source):
     assert float(jnp.abs(v - ref).max()) <= 1e-5 * scale
 
 
+def test_saved_config_holds_no_kernel_choice_and_older_ones_still_load(tmp_path):
+    """The kernel choice is a runtime switch (rae_nwm_jax.kernels): a saved config.json never holds it,
+    and a folder saved before it left the model config (with "attention"/"matmul") loads the same."""
+    import json
+
+    variables = random_variables(CFG, scale=0.3)
+    path = save_world_model(tmp_path / "wm", CFG, variables)
+    saved = json.loads((path / "config.json").read_text())
+    assert not {"attention", "matmul", "kernels"} & set(saved["model"])
+    saved["model"].update(attention="auto", matmul="auto")  # what older versions wrote
+    (path / "config.json").write_text(json.dumps(saved))
+    wm = rae_nwm_jax.load_world_model(path)
+    assert wm.cfg == CFG
+    with pytest.raises(KeyError, match="unknown model fields"):  # other unknown fields still refused
+        config_from_dict({"model": {**saved["model"], "atention": "auto"}})
+
+
 def test_missing_path_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no world model"):
         rae_nwm_jax.load_world_model(tmp_path / "nope")

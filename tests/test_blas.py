@@ -1,4 +1,4 @@
-"""The BLAS FFI GEMM and attention (kernels.blas, MKL or OpenBLAS) and the model's matmul switch (nn.matmul).
+"""The BLAS FFI GEMM and attention (kernels.blas, MKL or OpenBLAS) and the opt-in kernel choice (rae_nwm_jax.kernels).
 
 Values are compared with numpy's float64 product (tolerance 1e-5 relative to the output's scale, the
 float32 rounding of a K <= 64 sum), gradients with XLA's dot through the same function.
@@ -80,43 +80,48 @@ def test_dense_dot_general_routes_only_the_dense_contraction():
     assert "rae_nwm_blas_gemm" not in jax.jit(lambda x, w: blas.dense_dot_general(x, w, dn)).lower(*bf).as_text()
 
 
-def test_resolve_matmul_rules():
-    assert matmul_lib.resolve_matmul("xla", jnp.float32) == "xla"
-    assert matmul_lib.resolve_matmul("blas", jnp.float32) == "blas"
-    assert matmul_lib.resolve_matmul("blas", jnp.bfloat16) == "xla"  # no bf16 kernel: XLA's dot
-    # the suite runs on 8 CPU devices: "auto" keeps XLA's partitionable dot
-    assert jax.local_device_count() > 1 and matmul_lib.resolve_matmul("auto", jnp.float32) == "xla"
+def test_kernel_choice_rules(monkeypatch):
+    """XLA by default; "blas" from $RAE_NWM_JAX_KERNELS or kernels.use (innermost wins), float32 only;
+    an unknown name is refused naming the switches."""
+    from rae_nwm_jax import kernels
+
+    monkeypatch.delenv(kernels.ENV, raising=False)
+    assert kernels.current() == "xla" and not matmul_lib.use_blas(None, jnp.float32)
+    monkeypatch.setenv(kernels.ENV, "blas")
+    assert kernels.current() == "blas" and matmul_lib.use_blas(None, jnp.float32)
+    assert not matmul_lib.use_blas(None, jnp.bfloat16)  # no bf16 kernel: XLA's dot
+    with kernels.use("xla"):
+        assert not matmul_lib.use_blas(None, jnp.float32)
+        with kernels.use("blas"):
+            assert matmul_lib.use_blas(None, jnp.float32)
+        assert kernels.current() == "xla"
+    monkeypatch.setenv(kernels.ENV, "mkl")
+    with pytest.raises(ValueError, match="RAE_NWM_JAX_KERNELS"):
+        kernels.current()
     with pytest.raises(ValueError, match="choose one of"):
-        matmul_lib.resolve_matmul("mkl", jnp.float32)
-    with pytest.raises(ValueError, match="WorldModelConfig.matmul"):
-        WorldModelConfig(matmul="mkl")
+        kernels.use("mkl").__enter__()
 
 
 _NO_COMPILER = """
-import warnings, jax, jax.numpy as jnp
+import jax, jax.numpy as jnp
 from rae_nwm_jax.kernels import blas
-from rae_nwm_jax.nn.matmul import resolve_matmul
+from rae_nwm_jax.nn.matmul import use_blas
+assert not use_blas(None, jnp.float32)  # the default needs no kernel and builds none
 assert not blas.available(), "built without a compiler?"
 print("REASON", blas.unavailable_reason())
-with warnings.catch_warnings(record=True) as w:
-    warnings.simplefilter("always")
-    assert resolve_matmul("auto", jnp.float32) == "xla"
-    assert resolve_matmul("auto", jnp.float32) == "xla"
-print("WARNINGS", len(w), w[0].message if w else None)
 try:
-    resolve_matmul("blas", jnp.float32)
+    use_blas("blas", jnp.float32)
 except RuntimeError as e:
     print("RAISED", e)
 """
 
 
-def test_without_a_compiler_auto_warns_once_and_blas_raises(tmp_path):
+def test_without_a_compiler_the_default_works_and_blas_raises(tmp_path):
     env = {**os.environ, "CXX": "no-such-compiler-xyz", "RAE_NWM_JAX_CACHE": str(tmp_path), "XLA_FLAGS": ""}
     out = subprocess.run([sys.executable, "-c", _NO_COMPILER], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "REASON RuntimeError: no C++ compiler 'no-such-compiler-xyz'" in out.stdout
-    assert "WARNINGS 1 'auto' keeps XLA's CPU kernels" in out.stdout
-    assert "RAISED matmul='blas' but the BLAS kernels are unavailable: RuntimeError: no C++ compiler" in out.stdout
+    assert "RAISED kernels='blas' but the BLAS kernels are unavailable: RuntimeError: no C++ compiler" in out.stdout
     assert not list(tmp_path.glob("*.so"))
 
 
@@ -130,9 +135,10 @@ def test_kernel_is_built_once_into_the_cache(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [lib.name] and lib.stat().st_mtime_ns == mtime
 
 
-def test_world_model_blas_matches_xla_values_and_gradients():
-    """The tiny CDiT-DH with matmul="blas" vs "xla": outputs within 1e-5 of their scale, and gradients
-    of a squared loss within 1e-4 of each leaf's scale; the blas program holds the custom call."""
+def test_world_model_blas_matches_xla_values_gradients_and_jvp():
+    """The tiny CDiT-DH built with kernels="blas" vs "xla": outputs within 1e-5 of their scale,
+    gradients of a squared loss and a forward-mode derivative (jax.jvp) within 1e-4 of each leaf's
+    scale; the blas program holds the custom calls, the default one none."""
     cfg = WorldModelConfig(in_dim=16, grid=4, hidden=32, depth=1, heads=2, context=2, head_hidden=48, head_depth=1,
                            head_heads=2, fourier_dim=8)  # fmt: skip
     variables = init_world_model(cfg, jax.random.key(0))
@@ -143,25 +149,31 @@ def test_world_model_blas_matches_xla_values_and_gradients():
     inputs = (jnp.asarray(_rand(3, 16, 16)), jnp.full((3,), 0.3), jnp.ones((3, 3)), jnp.asarray(_rand(3, 2, 16, 16, seed=1)),
               jnp.ones((3,)))  # fmt: skip
 
-    def forward(impl, params):
-        model = CDiTDH(dataclasses.replace(cfg, matmul=impl))
-        return model.apply({"params": params, "constants": variables["constants"]}, *inputs)
+    def forward(impl, params, x_t=inputs[0]):
+        model = CDiTDH(cfg, kernels=impl)
+        return model.apply({"params": params, "constants": variables["constants"]}, x_t, *inputs[1:])
 
     fwd = jax.jit(forward, static_argnums=0)
-    assert "rae_nwm_blas_gemm" in fwd.lower("blas", variables["params"]).as_text()
+    assert "rae_nwm_blas_attention" in fwd.lower("blas", variables["params"]).as_text()
+    assert "custom_call" not in fwd.lower("xla", variables["params"]).as_text()
     _close(fwd("blas", variables["params"]), fwd("xla", variables["params"]))
     grad = jax.jit(jax.grad(lambda p, impl: jnp.sum(forward(impl, p) ** 2)), static_argnums=1)
     grads = {impl: grad(variables["params"], impl) for impl in ("xla", "blas")}
     for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(grads["blas"]), jax.tree.leaves(grads["xla"])):
         want = np.asarray(want)
         np.testing.assert_allclose(np.asarray(got), want, atol=1e-4 * (np.abs(want).max() + 1e-6), err_msg=str(path))
+    tangent = jnp.asarray(_rand(3, 16, 16, seed=2))
+    jvps = {impl: jax.jvp(lambda x: forward(impl, variables["params"], x), (inputs[0],), (tangent,))[1]
+            for impl in ("xla", "blas")}  # fmt: skip
+    np.testing.assert_allclose(np.asarray(jvps["blas"]), np.asarray(jvps["xla"]),
+                               atol=1e-4 * (float(jnp.abs(jvps["xla"]).max()) + 1e-6))  # fmt: skip
 
 
 def test_blas_attention_matches_xla_values_gradients_and_vmap():
     """The BLAS attention kernel vs jax.nn.dot_product_attention (XLA), float32, Lk != Lq and a
     large logit scale (the softmax's exp runs over a wide range); values within 2e-6 of the output
     scale (the kernel's exp is a polynomial, ~2 ulp), gradients (the einsum VJP) within 1e-5."""
-    from rae_nwm_jax.nn.attention import resolve_attention, scaled_dot_product
+    from rae_nwm_jax.nn.attention import scaled_dot_product
 
     k = jax.random.split(jax.random.key(0), 4)
     q = 3 * jax.random.normal(k[0], (3, 9, 4, 16))
@@ -184,9 +196,9 @@ def test_blas_attention_matches_xla_values_gradients_and_vmap():
     qs = jnp.stack([q, 0.5 * q])
     vm = jax.vmap(lambda q: scaled_dot_product(q, kk, v, "blas"))(qs)
     np.testing.assert_allclose(np.asarray(vm[1]), np.asarray(jax.nn.dot_product_attention(qs[1], kk, v)), atol=2e-6 * 4)
-    # the suite's 8 devices: "auto" keeps the partitionable XLA kernels; bf16 has no blas kernel
-    assert resolve_attention("auto", jnp.float32, logits_bytes=1 << 20) == "einsum"
-    assert resolve_attention("blas", jnp.bfloat16) == "einsum"
+    # bf16 has no blas kernel: the XLA formulation
+    bf = [a.astype(jnp.bfloat16) for a in (q, kk, v)]
+    assert "custom_call" not in jax.jit(lambda *a: scaled_dot_product(*a, "blas")).lower(*bf).as_text()
 
 
 def test_blas_attention_refuses_bad_shapes():
@@ -197,22 +209,7 @@ def test_blas_attention_refuses_bad_shapes():
         blas.attention_forward(q.astype(jnp.bfloat16), jnp.zeros((2, 7, 3, 8), jnp.bfloat16), jnp.zeros((2, 7, 3, 8), jnp.bfloat16))
 
 
-def test_auto_picks_the_blas_kernels_in_a_single_device_cpu_process(tmp_path):
-    code = (
-        "import jax, jax.numpy as jnp\n"
-        "from rae_nwm_jax.nn.attention import resolve_attention\n"
-        "from rae_nwm_jax.nn.matmul import resolve_matmul\n"
-        "assert jax.local_device_count() == 1\n"
-        "print(resolve_matmul('auto', jnp.float32), resolve_attention('auto', jnp.float32, 1 << 20),"
-        " resolve_matmul('auto', jnp.bfloat16), resolve_attention('auto', jnp.bfloat16, 1 << 20))\n"
-    )
-    env = {**os.environ, "XLA_FLAGS": ""}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["blas", "blas", "xla", "einsum"]
-
-
-def test_auto_dense_dot_keeps_xla_for_small_products():
+def test_blas_dense_dot_keeps_xla_for_small_products():
     x, w = jnp.zeros((4, 8), jnp.float32), jnp.zeros((8, 5), jnp.float32)
     dn = (((1,), (0,)), ((), ()))
     small = functools.partial(blas.dense_dot_general, min_macs=matmul_lib.BLAS_MIN_MACS)

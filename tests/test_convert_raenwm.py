@@ -163,6 +163,24 @@ def test_export_from_training_checkpoint(tmp_path):
     assert torch.equal(ema[key], sd[key]) and torch.equal(raw[key], sd[key] + 1.0)
     assert torch.equal(raw["pos_embed"], sd["pos_embed"])  # constants are not trained
 
+    # A newer step whose arrays are truncated: every loader (here `export`, as eval/plan/navigate and
+    # load_world_model) falls back to step 5 and says which step it used and why.
+    import os
+
+    ckpt = Checkpointer(str(tmp_path / "work" / "checkpoints"), async_save=False)
+    ckpt.save(6, state.replace(step=state.step + 6), iter(grain.MapDataset.range(4).to_iter_dataset()),
+              {"model": dataclasses.asdict(conv.cfg)})
+    ckpt.close()
+    for d, _, files in os.walk(tmp_path / "work" / "checkpoints" / "6" / "state"):
+        for f in files:
+            if os.path.basename(d) == "d":
+                with open(os.path.join(d, f), "r+b") as fh:
+                    fh.truncate(3)
+    with pytest.warns(RuntimeWarning, match=r"checkpoints/6 is unreadable.*using checkpoint .*checkpoints/5"):
+        assert main(["export", "raenwm", str(tmp_path / "work"), str(tmp_path / "fallback.pt")]) == 0
+    assert torch.equal(torch.load(tmp_path / "fallback.pt")[key], sd[key])
+    assert os.path.isdir(tmp_path / "work" / "checkpoints" / "6")  # a reader never moves anything
+
 
 @pytest.mark.parametrize("conditioning", ["add", "mlp", "scheduled_gate"])
 def test_ablation_models_round_trip(conditioning):
@@ -176,3 +194,40 @@ def test_ablation_models_round_trip(conditioning):
     inferred, notes = infer_config(sd)
     assert inferred == cfg and any(conditioning in n for n in notes)
     jax.tree.map(np.testing.assert_array_equal, convert_state_dict(sd, cfg)[0], variables)
+
+
+class _CreatesFile:
+    """Unpickling this object calls ``open(path, "w")``: what a crafted checkpoint could do."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_crafted_checkpoint_is_refused_by_every_loading_path(tmp_path, capsys):
+    """A pickle that would create a file when opened is refused before anything runs, by
+    `convert raenwm`, `convert rae-decoder`, `load_world_model(file)` (so eval/plan/navigate/export)
+    and the CLI (exit 2, naming --trust-checkpoint); the file is never created."""
+    from rae_nwm_jax.api import load_world_model as api_load
+    from rae_nwm_jax.convert.torch_io import UntrustedCheckpointError
+    from rae_nwm_jax.convert.torch_rae_decoder import convert_rae_decoder
+
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "crafted.pth.tar"
+    torch.save({"model": _state_dict(), "args": _CreatesFile(marker)}, bad)
+    for load in (lambda: convert_raenwm(bad), lambda: convert_rae_decoder(bad), lambda: api_load(bad)):
+        with pytest.raises(UntrustedCheckpointError, match="--trust-checkpoint"):
+            load()
+    for cmd in (["convert", "raenwm"], ["convert", "rae-decoder"], ["export", "raenwm"]):
+        assert main([*cmd, str(bad), str(tmp_path / "out")]) == 2
+        assert "refused to open" in capsys.readouterr().err
+    assert not marker.exists()
+    # The opt-in path really is the full unpickler (it runs the payload) and says so.
+    with pytest.warns(UserWarning, match="full unpickler"):
+        try:
+            convert_raenwm(bad, trust=True)
+        except Exception:
+            pass
+    assert marker.exists()

@@ -11,7 +11,7 @@ from rae_nwm_jax.demo import run_demo
 
 from helpers import miniworld_env_or_skip
 
-pytestmark = [pytest.mark.sim, pytest.mark.slow]
+pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.xdist_group("wheel")]
 
 TINY = [
     "demo.trajectories=3", "demo.steps=36", "demo.render=(64, 48)", "train.num_steps=4",
@@ -22,11 +22,13 @@ TINY = [
 
 
 @pytest.fixture(scope="module")
-def demo_dir(tmp_path_factory):
+def demo_dir(tmp_path_factory, installed):
+    """The reduced demo once, through the installed wheel's `rae-nwm demo` from an empty folder."""
     miniworld_env_or_skip(32, 24).close()
     out = tmp_path_factory.mktemp("demo")
-    metrics = run_demo(out, overrides=TINY)
-    return out, metrics
+    run = installed(["demo", "--out", str(out), *[a for item in TINY for a in ("--set", item)]])
+    assert run.returncode == 0, run.stderr[-3000:]
+    return out, json.loads((out / "metrics.json").read_text())
 
 
 def test_report_files_exist_and_agree_with_metrics(demo_dir):

@@ -197,27 +197,33 @@ def test_bf16_attention_runs_in_bf16_with_float32_softmax():
 
 
 def test_attention_kernels_agree_and_unknown_kernel_is_refused():
-    # The hand-written kernels (per-head loop = CPU default, [N, H, L, d] einsum) against
-    # jax.nn.dot_product_attention (XLA), float32, with a key/value length different from the query
-    # length (the cross-attention case); values and gradients (the training path) within 1e-5.
-    from rae_nwm_jax.nn.attention import resolve_attention, scaled_dot_product
+    # The model's XLA attention ([N, H, L, d] einsum, also the default under every kernel choice
+    # where no opt-in applies) against jax.nn.dot_product_attention (XLA), float32, with a key/value
+    # length different from the query length (the cross-attention case); values and gradients (the
+    # training path) within 1e-5. "cudnn" on a CPU and for float32 is the same program.
+    from rae_nwm_jax import kernels
+    from rae_nwm_jax.nn.attention import scaled_dot_product
 
     k = jax.random.split(jax.random.key(0), 4)
     q = jax.random.normal(k[0], (2, 5, 3, 8))
     kk = jax.random.normal(k[1], (2, 7, 3, 8))
     v = jax.random.normal(k[2], (2, 7, 3, 8))
     w = jax.random.normal(k[3], (2, 5, 3, 8))
-    outs, grads = {}, {}
-    for impl in ("einsum", "headloop", "xla"):
-        outs[impl] = scaled_dot_product(q, kk, v, impl)
-        grads[impl] = jax.grad(lambda q, kk, v: jnp.sum(w * scaled_dot_product(q, kk, v, impl)), argnums=(0, 1, 2))(q, kk, v)
-        assert outs[impl].shape == (2, 5, 3, 8)
-    for impl in ("einsum", "headloop"):
-        assert float(jnp.abs(outs[impl] - outs["xla"]).max()) < 1e-5, impl
-        for g, g_ref in zip(grads[impl], grads["xla"]):
-            assert float(jnp.abs(g - g_ref).max()) < 1e-5, impl
-    if jax.default_backend() == "cpu":  # the per-head loop only for big logits tensors
-        assert resolve_attention("auto", jnp.float32, logits_bytes=1 << 20) == "einsum"
-        assert resolve_attention("auto", jnp.float32, logits_bytes=100 << 20) == "headloop"
-    with pytest.raises(ValueError, match="attention implementation"):
-        resolve_attention("flash3", jnp.float32)
+
+    def ref(q, kk, v):
+        return jax.nn.dot_product_attention(q, kk, v, implementation="xla")
+
+    for fn in (lambda *a: scaled_dot_product(*a, "xla"), lambda *a: scaled_dot_product(*a, "cudnn"), ref):
+        assert fn(q, kk, v).shape == (2, 5, 3, 8)
+    got = scaled_dot_product(q, kk, v, "xla")
+    assert float(jnp.abs(got - ref(q, kk, v)).max()) < 1e-5
+    grads = [jax.grad(lambda *a: jnp.sum(w * f(*a)), argnums=(0, 1, 2))(q, kk, v)
+             for f in (lambda *a: scaled_dot_product(*a, "xla"), ref)]  # fmt: skip
+    for g, g_ref in zip(*grads):
+        assert float(jnp.abs(g - g_ref).max()) < 1e-5
+    text = jax.jit(lambda *a: scaled_dot_product(*a, "cudnn")).lower(q, kk, v).as_text()
+    assert "custom_call" not in text  # float32 on a CPU: no fused kernel
+    with pytest.raises(ValueError, match="choose one of"):
+        scaled_dot_product(q, kk, v, "flash3")
+    with pytest.raises(ValueError, match="RAE_NWM_JAX_KERNELS"):
+        kernels.check("headloop")

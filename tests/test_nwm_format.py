@@ -141,6 +141,32 @@ def test_malformed_pickle_variants(tmp_path):
     assert nf.read_traj_data(d)[1].shape == (4,)
 
 
+class _CreatesFile:
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):  # unpickling calls open(path, "w")
+        return (open, (self.path, "w"))
+
+
+def test_traj_data_unpickler_admits_arrays_only(tmp_path):
+    """A crafted traj_data.pkl that would create a file is refused (malformed_traj_data, naming the
+    class) and the file is not created; float32/float64 arrays, lists and OrderedDicts still load."""
+    import collections
+
+    d = tmp_path / "t"
+    d.mkdir()
+    marker = tmp_path / "pwned"
+    _pickle(d / nf.TRAJ_DATA, {"position": np.zeros((4, 2)), "yaw": _CreatesFile(marker)})
+    with pytest.raises(DataError, match=r"refused to load io\.open") as info:
+        nf.read_traj_data(d)
+    assert info.value.kind == "malformed_traj_data" and not marker.exists()
+    ok = collections.OrderedDict(position=np.ones((3, 2), np.float32).tolist(), yaw=np.float64([0.1, 0.2, 0.3]))
+    _pickle(d / nf.TRAJ_DATA, ok)
+    pos, yaw = nf.read_traj_data(d)
+    assert pos.shape == (3, 2) and np.allclose(yaw, [0.1, 0.2, 0.3])
+
+
 @pytest.mark.parametrize("payload", [b"garbage bytes", "truncated"])
 def test_corrupt_jpeg_names_file(tmp_path, payload):
     path = tmp_path / "0.jpg"

@@ -63,17 +63,55 @@ def test_sigterm_saves_and_resume_continues_the_sequence(tmp_path, uninterrupted
     _assert_same_state(second["state"], uninterrupted["state"])
 
 
-def test_crash_resumes_from_the_last_periodic_checkpoint(tmp_path, uninterrupted):
+def _records(workdir, name="metrics.jsonl"):
+    return [json.loads(line)["step"] for line in open(workdir / name)]
+
+
+def test_crash_resumes_from_the_last_periodic_checkpoint(tmp_path, uninterrupted, capsys):
+    """A kill after step 5's metrics were written but before its checkpoint (the last one is 4): the
+    resume says where it starts, replays 5..8 exactly, and metrics.jsonl then holds each step once
+    (the orphaned record of step 5 moves to metrics.dropped.jsonl)."""
+
     def crash(step, metrics):
-        if step == 5:
+        if step == 6:
             raise RuntimeError("simulated node failure")
 
     with pytest.raises(RuntimeError, match="simulated node failure"):
         _run(tmp_path, hooks=[crash])
-    assert _steps(tmp_path)[-1] == 4
+    assert _steps(tmp_path)[-1] == 4 and _records(tmp_path) == [1, 2, 3, 4, 5]
+    capsys.readouterr()
     resumed = _run(tmp_path)
+    assert f"resumed from {tmp_path / 'checkpoints'}/4" in capsys.readouterr().out
     np.testing.assert_allclose(resumed["losses"], uninterrupted["losses"][4:], rtol=1e-6)
     _assert_same_state(resumed["state"], uninterrupted["state"])
+    assert _records(tmp_path) == list(range(1, STEPS + 1))
+    assert _records(tmp_path, "metrics.dropped.jsonl") == [5]
+
+
+def test_model_mismatch_on_resume_touches_nothing(tmp_path, capsys):
+    """Resuming with another model width is refused with what differs and what to do, before any
+    checkpoint is read or renamed; the right config then resumes from the newest step."""
+    from rae_nwm_jax.train.checkpoint import CheckpointError
+
+    _run(tmp_path, **{"train.num_steps": 4})
+    before = sorted(os.listdir(tmp_path / "checkpoints"))
+    config = standin_config(**{"train.num_steps": 6, "train.checkpoint_every": 2, "model.hidden": 64})
+    with pytest.raises(CheckpointError, match=r"model\.hidden: saved 32, requested 64.*new --workdir"):
+        train(config, str(tmp_path), model=standin_model(config), devices=jax.devices()[:1])
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == before and not any("corrupt" in d for d in before)
+    out = _run(tmp_path, **{"train.num_steps": 6})
+    assert out["step"] == 6 and len(out["losses"]) == 2
+
+
+def test_new_run_in_a_workdir_with_history_says_so(tmp_path, capsys):
+    import shutil
+
+    _run(tmp_path, **{"train.num_steps": 2})
+    shutil.rmtree(tmp_path / "checkpoints")
+    capsys.readouterr()
+    out = _run(tmp_path, **{"train.num_steps": 2})
+    assert "no checkpoint: starting a new run at step 0" in capsys.readouterr().out and out["step"] == 2
+    assert _records(tmp_path) == [1, 2] and _records(tmp_path, "metrics.dropped.jsonl") == [1, 2]
 
 
 def _data_with_nan_batch(bad_batch):

@@ -130,14 +130,55 @@ def test_cache_tokens_cli_with_a_tiny_dinov2(tmp_path):
     transformers.Dinov2WithRegistersModel(config).save_pretrained(tmp_path / "enc")
     nf.write_synthetic_dataset(tmp_path / "data", "recon", 2, 5, image_hw=(24, 32), num_test=1)
     argv = ["cache-tokens", "--data", str(tmp_path / "data"), "--encoder", str(tmp_path / "enc"),
-            "--out", str(tmp_path / "cache"), "--dtype", "float32", "--batch", "4", "--image-size", "32"]
+            "--out", str(tmp_path / "cache"), "--dtype", "float32", "--batch", "4", "--image-size", "56"]
     assert cli.main(argv) == 0
     cache = token_cache.TokenCache(tmp_path / "cache")
-    assert cache.token_shape == (256, 32) and set(cache.index["datasets"]["recon"]) == {"traj_0", "traj_1"}
-    assert cache.index["encoder"]["config_sha256"] is not None
+    # --image-size reaches the encoder: 56 px frames are 4x4 patches of 14 px, not upsampled to 224
+    assert cache.token_shape == (16, 32) and set(cache.index["datasets"]["recon"]) == {"traj_0", "traj_1"}
+    assert cache.index["encoder"]["config_sha256"] is not None and cache.index["encoder"]["weights_sha256"]
     traj = nf.load_trajectory(tmp_path / "data", "recon", "traj_1")
-    frames = np.stack([nf.load_frame(traj.frame_path(t), 32) for t in range(5)])
-    want = np.asarray(Encoder.load(tmp_path / "enc").encode(nf.to_encoder_range(nf.to_model_range(frames))))
+    frames = np.stack([nf.load_frame(traj.frame_path(t), 56) for t in range(5)])
+    enc = Encoder.load(tmp_path / "enc", image_size=56)
+    want = np.asarray(enc.encode(nf.to_encoder_range(nf.to_model_range(frames))))
     # Same encoder, same frames; batches of 4 (padded) vs 5: float32 reassociation only.
     np.testing.assert_allclose(cache.tokens("recon", "traj_1"), want, atol=1e-4)
     assert cli.main(argv) == 0  # a finished cache resumes to a no-op
+    # Other weights under the same path and config: refused instead of mixing two encoders' tokens.
+    transformers.Dinov2WithRegistersModel(config).save_pretrained(tmp_path / "enc")
+    assert cli.main(argv) == 2
+
+
+def test_cache_inputs_are_checked_and_damaged_entries_repaired(root, tmp_path):
+    """A trajectory folder without traj_data.pkl is counted (skip) or named (error); a truncated
+    .npy behind a .done marker is named when read and re-encoded by the next run; NaN tokens from
+    the encoder or in a cached file are refused naming the file."""
+    import shutil
+
+    shutil.copytree(root / "toy" / "traj_2", root / "toy" / "traj_9")
+    (root / "toy" / "traj_9" / nf.TRAJ_DATA).unlink()
+    with pytest.raises(DataError, match="traj_9") as info:
+        _cache(root, tmp_path / "e")
+    assert info.value.kind == "missing_traj_data"
+    log = _cache(root, tmp_path / "c", policy="skip")
+    assert log.counts == {"missing_traj_data": 1}
+    npy = tmp_path / "c" / "toy" / "traj_1.npy"
+    good = np.load(npy).copy()
+    with open(npy, "r+b") as f:
+        f.truncate(npy.stat().st_size // 2)
+    with pytest.raises(DataError, match="traj_1.npy") as info:
+        token_cache.TokenCache(tmp_path / "c").tokens("toy", "traj_1")
+    assert info.value.kind == "corrupt_tokens"
+    again = Counting()
+    _cache(root, tmp_path / "c", again, policy="skip")
+    assert again.calls == 3  # only traj_1 (10 frames at batch 4) was redone
+    np.testing.assert_array_equal(np.load(npy), good)
+    nan_fn = lambda images: np.full((images.shape[0], 16, 8), np.nan, np.float32)  # noqa: E731
+    log = _cache(root, tmp_path / "n", nan_fn, policy="skip")
+    assert log.counts == {"missing_traj_data": 1, "nonfinite_tokens": 3} and "NaN" in log.report()
+    bad = np.load(npy)
+    bad[3] = np.uint16(0x7FC0)  # a bfloat16 NaN in frame 3
+    np.save(npy, bad)
+    traj = nf.load_trajectory(root, "toy", "traj_1")
+    with pytest.raises(DataError, match="traj_1.npy") as info:
+        token_cache.TokenCache(tmp_path / "c").frames(traj, [2, 3])
+    assert info.value.kind == "nonfinite_tokens"

@@ -195,6 +195,31 @@ def test_overrides_parse_literals_and_reject_unknown_keys():
         apply_overrides(config, ["train.lr"])
 
 
+def test_overrides_are_cast_to_the_type_they_replace_and_ranges_checked_up_front():
+    from rae_nwm_jax.errors import ConfigError
+    from rae_nwm_jax.train.loop import check_train_config
+
+    config = load_config("rae_nwm_b")
+    out = apply_overrides(config, ["train.num_steps=12", "train.lr=1", "data.datasets=recon", "train.progress=false",
+                                   "train.seed=3.0"])  # fmt: skip
+    assert out["train"]["num_steps"] == 12 and out["train"]["lr"] == 1.0 and isinstance(out["train"]["lr"], float)
+    assert out["data"]["datasets"] == ["recon"] and out["train"]["progress"] is False  # not the string 'recon'
+    assert apply_overrides(config, ["data.datasets=('recon', 'scand')"])["data"]["datasets"] == ["recon", "scand"]
+    assert out["train"]["seed"] == 3 and isinstance(out["train"]["seed"], int)
+    for bad, needle in [("train.num_steps=abc", "train.num_steps takes an integer"),
+                        ("train.lr=fast", "train.lr takes a number"),
+                        ("train.progress=maybe", "train.progress takes True or False"),
+                        ("train=3", "a section")]:  # fmt: skip
+        with pytest.raises(ConfigError, match=needle):
+            apply_overrides(config, [bad])
+    for bad, needle in [("train.checkpoint_every=0", "train.checkpoint_every=0: must be >= 1"),
+                        ("train.global_batch=0", "train.global_batch=0: must be >= 1"),
+                        ("train.lr=-1e-4", "train.lr=-0.0001: must be > 0")]:  # fmt: skip
+        with pytest.raises(ConfigError, match=needle):
+            check_train_config(apply_overrides(config, [bad]))
+    check_train_config(config)
+
+
 def test_cli_train_on_tiny_cdit_dh_writes_metrics_and_tensorboard(tmp_path, capsys):
     """`rae-nwm train` with the real tiny CDiT-DH (one block, to compile faster) on all 8 devices: two
     steps, JSONL metrics with the gate statistics, TensorBoard events, a final checkpoint; a second

@@ -25,6 +25,7 @@ import numpy as np
 
 from rae_nwm_jax.encoders import dinov2, latent_stats
 from rae_nwm_jax.encoders.dinov2 import DinoV2Config
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 WEIGHT_FILES = (
     "model.safetensors",
@@ -115,7 +116,7 @@ def hf_to_flax(state: dict[str, np.ndarray], cfg: DinoV2Config, where: str = "ch
     if missing or unexpected or wrong:
         parts = [f"{label} ({len(items)}): {_listing(items)}" for label, items in
                  (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", wrong)) if items]
-        raise ValueError(
+        raise InvalidInputError(
             f"{where} does not match its config.json ({cfg.model_type}, hidden {cfg.hidden_size}, "
             f"{cfg.num_hidden_layers} layers): " + "; ".join(parts)
         )
@@ -143,7 +144,7 @@ def read_state_dict(folder: str | Path) -> dict[str, np.ndarray]:
     found = [f for f in WEIGHT_FILES if (folder / f).is_file()]
     if not found:
         present = sorted(p.name for p in folder.iterdir()) if folder.is_dir() else []
-        raise FileNotFoundError(
+        raise InputFileNotFoundError(
             f"{folder} has no weights: expected one of {', '.join(WEIGHT_FILES)}; found {present or 'nothing'}"
         )
     name = found[0]
@@ -151,7 +152,7 @@ def read_state_dict(folder: str | Path) -> dict[str, np.ndarray]:
         try:
             shards = sorted(set(json.loads((folder / name).read_text())["weight_map"].values()))
         except (json.JSONDecodeError, KeyError) as e:
-            raise ValueError(f"{folder / name} is not a valid checkpoint index: {e}") from e
+            raise InvalidInputError(f"{folder / name} is not a valid checkpoint index: {e}") from e
         state = {}
         for shard in shards:
             state.update(_read_file(folder / shard))
@@ -172,7 +173,7 @@ def convert_dinov2(src: str | Path, out: str | Path, stats: str | Path | None = 
     """
     src, out = Path(src), Path(out)
     if not src.is_dir():
-        raise FileNotFoundError(f"source folder {src} does not exist")
+        raise InputFileNotFoundError(f"source folder {src} does not exist")
     if (src / dinov2.CONVERTED_MARKER).is_file():
         _, params = dinov2.load_converted(src)
         if stats is None and (src / "stats.npz").is_file():
@@ -203,7 +204,7 @@ def _flax_path(key: str) -> tuple[tuple[str, ...], str | None]:
         m = re.fullmatch(pattern, key)
         if m:
             return tuple(template.format(*m.groups()).split("/")), layout
-    raise ValueError(f"no Flax name for checkpoint key {key}")  # unreachable for keys in expected_hf_shapes
+    raise InvalidInputError(f"no Flax name for checkpoint key {key}")  # unreachable for keys in expected_hf_shapes
 
 
 def _listing(items: list[str]) -> str:
@@ -213,7 +214,7 @@ def _listing(items: list[str]) -> str:
 
 def _read_file(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint shard {path} is listed in the index but does not exist")
+        raise InputFileNotFoundError(f"checkpoint shard {path} is listed in the index but does not exist")
     if path.suffix == ".safetensors":
         from safetensors import SafetensorError
         from safetensors.numpy import load_file
@@ -221,7 +222,7 @@ def _read_file(path: Path) -> dict[str, np.ndarray]:
         try:  # bfloat16 reads as ml_dtypes.bfloat16 once jax is imported
             return {k: v.astype(np.float32) for k, v in load_file(path).items()}
         except SafetensorError as e:
-            raise ValueError(f"could not read {path} as safetensors: {e}") from e
+            raise InvalidInputError(f"could not read {path} as safetensors: {e}") from e
         except TypeError:  # a dtype numpy lacks (bfloat16): read through torch
             return _read_torch(path, safetensors=True)
     return _read_torch(path)
@@ -231,7 +232,7 @@ def _read_torch(path: Path, safetensors: bool = False) -> dict[str, np.ndarray]:
     try:
         import torch
     except ImportError as e:
-        raise ValueError(f"reading {path} needs torch (pip install torch); or save the model as float32 safetensors") from e
+        raise InvalidInputError(f"reading {path} needs torch (pip install torch); or save the model as float32 safetensors") from e
     try:
         if safetensors:
             from safetensors.torch import load_file
@@ -240,5 +241,5 @@ def _read_torch(path: Path, safetensors: bool = False) -> dict[str, np.ndarray]:
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for a corrupt file
-        raise ValueError(f"could not read checkpoint {path}: {e}") from e
+        raise InvalidInputError(f"could not read checkpoint {path}: {e}") from e
     return {k: v.float().numpy() for k, v in state.items()}

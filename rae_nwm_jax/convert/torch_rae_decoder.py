@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from rae_nwm_jax.convert.torch_io import load_torch_file, to_numpy
 from rae_nwm_jax.encoders.latent_stats import load_stats, to_token_layout
 from rae_nwm_jax.encoders.rae_decoder import RAEDecoderConfig, save_rae_decoder
+from rae_nwm_jax.errors import InvalidInputError
 
 # Flax sub-path -> torch name inside ``decoder_layers.i``: HF ViTMAELayer names as used by the RAE
 # code (transformers < 5), and the transformers-5 names of the same tensors.
@@ -49,39 +51,18 @@ class DecoderConversion:
     notes: list[str]
 
 
-def load_torch_file(path: str | Path, what: str):
-    """``torch.load`` on CPU with an actionable message for missing, truncated or foreign files."""
-    import torch
-
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{what}: no such file {p}")
-    try:
-        return torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:  # torch raises RuntimeError/EOFError/UnpicklingError for damaged files
-        raise ValueError(
-            f"{what}: could not read {p} with torch.load ({type(e).__name__}: {e}); "
-            "the file may be truncated (re-download it) or not a PyTorch checkpoint"
-        ) from e
-
-
-def to_numpy(t) -> np.ndarray:
-    """A torch tensor (any float dtype, any device) -> float32 numpy."""
-    return t.detach().cpu().float().numpy() if hasattr(t, "detach") else np.asarray(t, np.float32)
-
-
 def _decoder_state_dict(obj, src: str) -> dict[str, np.ndarray]:
     sd = obj
     for k in ("model", "state_dict", "ema"):
         if isinstance(sd, dict) and "decoder_embed.weight" not in sd and isinstance(sd.get(k), dict):
             sd = sd[k]
     if not isinstance(sd, dict):
-        raise ValueError(f"{src}: expected a state_dict (a dict of tensors), got {type(obj).__name__}")
+        raise InvalidInputError(f"{src}: expected a state_dict (a dict of tensors), got {type(obj).__name__}")
     sd = {k.replace("_orig_mod.", ""): v for k, v in sd.items()}
     if "decoder_embed.weight" not in sd and "decoder.decoder_embed.weight" in sd:
         sd = {k.removeprefix("decoder."): v for k, v in sd.items()}
     if "decoder_embed.weight" not in sd:
-        raise ValueError(
+        raise InvalidInputError(
             f"{src}: no 'decoder_embed.weight' key, so this is not an RAE/ViT-MAE decoder state_dict "
             f"(first keys: {sorted(sd)[:8]})"
         )
@@ -125,7 +106,7 @@ def _infer_config(sd: dict[str, np.ndarray], overrides: dict, src: str) -> RAEDe
         inferred["grid"] = int(round((sd["decoder_pos_embed"].shape[-2] - 1) ** 0.5))
     clash = {k: (v, inferred[k]) for k, v in overrides.items() if k in inferred and inferred[k] != v}
     if clash:
-        raise ValueError(
+        raise InvalidInputError(
             f"{src}: the decoder config disagrees with the weights' shapes (field: config vs weights): {clash}"
         )
     return dataclasses.replace(default, **{**overrides, **inferred})
@@ -178,7 +159,7 @@ def convert_decoder_state_dict(sd: dict[str, np.ndarray], cfg: RAEDecoderConfig,
     linear("decoder_pred", "decoder_pred", hd, pp)
 
     if missing or misshaped:
-        raise ValueError(
+        raise InvalidInputError(
             f"{src}: cannot build the RAE decoder ({cfg.depth} layers, hidden {hd}):"
             + (f"\n  missing keys: {missing}" if missing else "")
             + (f"\n  mis-shaped keys: {misshaped}" if misshaped else "")
@@ -190,7 +171,7 @@ def convert_decoder_state_dict(sd: dict[str, np.ndarray], cfg: RAEDecoderConfig,
     if pos is not None:
         used.add("decoder_pos_embed")
         if pos.shape != (1, n_pos, hd):
-            raise ValueError(f"{src}: decoder_pos_embed has shape {pos.shape}, expected {(1, n_pos, hd)}")
+            raise InvalidInputError(f"{src}: decoder_pos_embed has shape {pos.shape}, expected {(1, n_pos, hd)}")
     else:
         pos = mae_sincos_pos_embed(hd, cfg.grid)[None]
     ignored = sorted(set(sd) - used)
@@ -207,10 +188,13 @@ def load_latent_stats(path: str | Path, grid: int, dim: int) -> dict[str, np.nda
 
 
 def convert_rae_decoder(
-    src: str | Path, config_json: str | Path | None = None, stats: str | Path | None = None
+    src: str | Path, config_json: str | Path | None = None, stats: str | Path | None = None,
+    trust: bool = False,
 ) -> DecoderConversion:
-    """Read ``model.pt`` (+ optional ``decoder_config.json`` and ``stat.pt``) into Flax variables."""
-    sd = _decoder_state_dict(load_torch_file(src, "RAE decoder"), str(src))
+    """Read ``model.pt`` (+ optional ``decoder_config.json`` and ``stat.pt``) into Flax variables.
+
+    ``trust``: open ``src`` with the full unpickler (``convert.torch_io``); off by default."""
+    sd = _decoder_state_dict(load_torch_file(src, "RAE decoder", trust=trust), str(src))
     overrides = config_from_json(config_json) if config_json else {}
     cfg = _infer_config(sd, overrides, str(src))
     variables, ignored = convert_decoder_state_dict(sd, cfg, str(src))
@@ -226,8 +210,8 @@ def convert_rae_decoder(
     return DecoderConversion(cfg, variables, ignored, notes)
 
 
-def convert_rae_decoder_to_dir(src, out_dir, config_json=None, stats=None) -> DecoderConversion:
+def convert_rae_decoder_to_dir(src, out_dir, config_json=None, stats=None, trust=False) -> DecoderConversion:
     """``rae-nwm convert rae-decoder``: convert and write ``OUT_DIR/{config.json, variables/}``."""
-    conv = convert_rae_decoder(src, config_json, stats)
+    conv = convert_rae_decoder(src, config_json, stats, trust=trust)
     save_rae_decoder(out_dir, conv.cfg, conv.variables)
     return conv

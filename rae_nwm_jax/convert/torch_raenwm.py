@@ -14,16 +14,16 @@ and ``final_cond_proj`` are only reported.
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from rae_nwm_jax.convert.torch_rae_decoder import load_torch_file, to_numpy
+from rae_nwm_jax.convert.torch_io import load_torch_file, to_numpy
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.model.store import save_world_model
-from rae_nwm_jax.model.world_model import WorldModelConfig, abstract_variables, config_from_dict
+from rae_nwm_jax.model.world_model import WorldModelConfig, abstract_variables
 from rae_nwm_jax.nn.rope import rope_2d_tables
 from rae_nwm_jax.nn.swiglu import swiglu_hidden
 
@@ -97,17 +97,18 @@ def expected_torch_shapes(cfg: WorldModelConfig) -> dict[str, tuple[str, tuple[s
 # ------------------------------------------------------------------------------ reading checkpoints
 
 
-def read_state_dict(src: str | Path, weights: str | None = None) -> tuple[dict[str, np.ndarray], object, list[str]]:
+def read_state_dict(src: str | Path, weights: str | None = None, trust: bool = False) -> tuple[dict[str, np.ndarray], object, list[str]]:
     """Load ``src`` -> ``(state_dict as numpy, args or None, notes)``.
 
     Accepts the reference training checkpoint (``{"model", "ema", "opt", "args", ...}``; ``weights``
     picks ``"ema"`` or ``"model"``, default ``ema`` when present) or a bare ``state_dict``; strips
-    ``_orig_mod.`` (torch.compile) and ``module.`` (DDP) prefixes.
+    ``_orig_mod.`` (torch.compile) and ``module.`` (DDP) prefixes. ``trust``: open ``src`` with the
+    full unpickler (``convert.torch_io``); off by default.
     """
-    obj = load_torch_file(src, "RAE-NWM checkpoint")
+    obj = load_torch_file(src, "RAE-NWM checkpoint", trust=trust)
     notes: list[str] = []
     if not isinstance(obj, dict):
-        raise ValueError(f"{src}: expected a checkpoint dict or a state_dict, got a {type(obj).__name__}")
+        raise InvalidInputError(f"{src}: expected a checkpoint dict or a state_dict, got a {type(obj).__name__}")
     is_bare = all(hasattr(v, "shape") for v in obj.values())
     args = None if is_bare else obj.get("args")
     if is_bare:
@@ -117,18 +118,18 @@ def read_state_dict(src: str | Path, weights: str | None = None) -> tuple[dict[s
     else:
         present = [k for k in ("ema", "model") if isinstance(obj.get(k), dict)]
         if not present:
-            raise ValueError(
+            raise InvalidInputError(
                 f"{src}: a checkpoint dict without 'ema' or 'model' weights (keys: {sorted(obj)}); "
                 "pass the training checkpoint (*.pth.tar) or a state_dict"
             )
         choice = weights or present[0]
         if choice not in present:
-            raise ValueError(f"{src}: has no '{choice}' weights; it holds {present} (choose with --weights)")
+            raise InvalidInputError(f"{src}: has no '{choice}' weights; it holds {present} (choose with --weights)")
         sd = obj[choice]
         notes.append(f"weights: '{choice}'" + (f" (epoch {obj['epoch']})" if "epoch" in obj else ""))
     sd = {re.sub(r"^(_orig_mod\.|module\.)+", "", k).replace("._orig_mod.", "."): v for k, v in sd.items()}
     if "x_embedder.proj.weight" not in sd or "blocks.0.adaLN_modulation.1.weight" not in sd:
-        raise ValueError(
+        raise InvalidInputError(
             f"{src}: not a CDiT-DH (RAE-NWM) checkpoint: 'x_embedder.proj.weight' or "
             f"'blocks.0.adaLN_modulation.1.weight' is missing (first keys: {sorted(sd)[:6]})"
         )
@@ -143,7 +144,7 @@ def _mlp_ratio(dim: int, hidden: int, where: str) -> float:
     for ratio in sorted({round(1.5 * hidden / dim * 8 + d) / 8 for d in (-1, 0, 1)}):
         if ratio > 0 and swiglu_hidden(dim, ratio) == hidden:
             return ratio
-    raise ValueError(f"{where}: SwiGLU hidden width {hidden} fits no mlp_ratio for width {dim}")
+    raise InvalidInputError(f"{where}: SwiGLU hidden width {hidden} fits no mlp_ratio for width {dim}")
 
 
 def _heads_from_args(args) -> int | None:
@@ -166,14 +167,14 @@ def infer_config(sd: dict[str, np.ndarray], args=None, heads: int | None = None,
     def shape(key: str, ndim: int) -> tuple:
         if key not in sd or sd[key].ndim != ndim:
             got = sd[key].shape if key in sd else "missing"
-            raise ValueError(f"checkpoint tensor {key} ({got}) is needed with {ndim} dims to infer the model size")
+            raise InvalidInputError(f"checkpoint tensor {key} ({got}) is needed with {ndim} dims to infer the model size")
         return sd[key].shape
 
     hidden, in_dim = shape("x_embedder.proj.weight", 4)[:2]
     context_plus_1, tokens, _ = shape("pos_embed", 3)
     grid = int(round(tokens**0.5))
     if grid * grid != tokens:
-        raise ValueError(f"pos_embed has {tokens} tokens per frame, not a square grid")
+        raise InvalidInputError(f"pos_embed has {tokens} tokens per frame, not a square grid")
 
     def n_heads(override, rope_key, width, from_args, default_hd, what):
         if override:
@@ -184,7 +185,7 @@ def infer_config(sd: dict[str, np.ndarray], args=None, heads: int | None = None,
             notes.append(f"{what} heads {from_args} taken from the checkpoint's args")
             return from_args
         if width % default_hd:
-            raise ValueError(
+            raise InvalidInputError(
                 f"the checkpoint does not record the {what} heads and width {width} is not a multiple of the "
                 f"reference head width {default_hd}: pass --{'head-' if what == 'DDT head' else ''}heads"
             )
@@ -224,7 +225,7 @@ def convert_state_dict(sd: dict[str, np.ndarray], cfg: WorldModelConfig, src: st
     rope = sorted(k for k in extra if k in ROPE_BUFFERS)
     unknown = sorted(extra - set(unused) - set(rope))
     if missing or misshaped or unknown:
-        raise ValueError(
+        raise InvalidInputError(
             f"{src} does not match the CDiT-DH inferred from its shapes ({_describe(cfg)}):"
             + (f"\n  missing keys ({len(missing)}): {missing}" if missing else "")
             + (f"\n  mis-shaped keys ({len(misshaped)}): {misshaped}" if misshaped else "")
@@ -238,7 +239,7 @@ def convert_state_dict(sd: dict[str, np.ndarray], cfg: WorldModelConfig, src: st
         width = cfg.head_hidden // cfg.head_heads if prefix else cfg.hidden // cfg.heads
         ours = rope_2d_tables(cfg.grid, width, cfg.rope_theta)[0 if key.endswith("cos") else 1]
         if sd[key].shape != ours.shape or np.abs(sd[key] - ours).max() > 1e-5:
-            raise ValueError(f"{src}: RoPE buffer {key} differs from the recomputed 2D RoPE table (theta {cfg.rope_theta})")
+            raise InvalidInputError(f"{src}: RoPE buffer {key} differs from the recomputed 2D RoPE table (theta {cfg.rope_theta})")
     variables: dict = {"params": {}, "constants": {}}
     for key, (collection, path, _) in expected.items():
         node = variables[collection]
@@ -253,17 +254,19 @@ def _describe(cfg: WorldModelConfig) -> str:
     return f"depth {cfg.depth}, hidden {cfg.hidden}, {cfg.heads} heads, context {cfg.context}, grid {cfg.grid}{head}"
 
 
-def convert_raenwm(src, weights: str | None = None, heads: int | None = None, head_heads: int | None = None) -> Conversion:
-    """Read the authors' checkpoint ``src`` into ``(cfg, variables, notes)``."""
-    sd, args, notes = read_state_dict(src, weights)
+def convert_raenwm(src, weights: str | None = None, heads: int | None = None, head_heads: int | None = None,
+                   trust: bool = False) -> Conversion:
+    """Read the authors' checkpoint ``src`` into ``(cfg, variables, notes)``; ``trust`` as in
+    ``read_state_dict``."""
+    sd, args, notes = read_state_dict(src, weights, trust)
     cfg, cfg_notes = infer_config(sd, args, heads, head_heads)
     variables, map_notes = convert_state_dict(sd, cfg, str(src))
     return Conversion(cfg, variables, [*notes, *cfg_notes, *map_notes, f"model: {_describe(cfg)}"])
 
 
-def convert_raenwm_to_dir(src, out_dir, weights=None, heads=None, head_heads=None) -> Conversion:
+def convert_raenwm_to_dir(src, out_dir, weights=None, heads=None, head_heads=None, trust=False) -> Conversion:
     """``rae-nwm convert raenwm``: convert ``src`` and write the folder."""
-    conv = convert_raenwm(src, weights, heads, head_heads)
+    conv = convert_raenwm(src, weights, heads, head_heads, trust)
     save_world_model(out_dir, conv.cfg, conv.variables, source=str(Path(src).absolute()), notes=conv.notes)
     return conv
 
@@ -284,7 +287,7 @@ def export_state_dict(cfg: WorldModelConfig, variables: dict) -> dict[str, np.nd
             node = node[p]
         sd[key] = to_torch(key, np.asarray(node, np.float32))
         if sd[key].shape != shape:
-            raise ValueError(f"variables {collection}/{'/'.join(path)} has shape {np.shape(node)}; the config needs {shape}")
+            raise InvalidInputError(f"variables {collection}/{'/'.join(path)} has shape {np.shape(node)}; the config needs {shape}")
     cos, sin = rope_2d_tables(cfg.grid, cfg.hidden // cfg.heads, cfg.rope_theta)
     sd["feat_rope.freqs_cos"], sd["feat_rope.freqs_sin"] = cos, sin
     if cfg.use_ddt_head:

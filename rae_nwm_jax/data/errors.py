@@ -7,7 +7,9 @@ catches it through ``BadInputLog.handle`` instead, which counts it (by kind) and
 
 Kinds of defect (``DataError.kind``): ``missing_image``, ``corrupt_image``, ``missing_traj_data``,
 ``malformed_traj_data``, ``length_mismatch``, ``nan_pose``, ``too_short``, ``missing_trajectory``
-(named in a split file but absent on disk), ``missing_tokens`` (absent from a token cache).
+(named in a split file but absent on disk), ``missing_tokens`` (absent from a token cache),
+``corrupt_tokens`` (a cached token file that does not open), ``nonfinite_tokens`` (NaN/inf tokens,
+from the encoder or in a cached file).
 """
 
 from __future__ import annotations
@@ -16,13 +18,15 @@ import collections
 import logging
 from typing import Literal
 
+from rae_nwm_jax.errors import InvalidInputError
+
 Policy = Literal["error", "skip"]
 POLICIES = ("error", "skip")
 
 _log = logging.getLogger(__name__)
 
 
-class DataError(ValueError):
+class DataError(InvalidInputError):
     """A defect in one input file. ``path`` names the file, ``kind`` the defect (module docstring)."""
 
     def __init__(self, kind: str, path, message: str):
@@ -33,7 +37,7 @@ class DataError(ValueError):
 
 def check_policy(policy: str) -> Policy:
     if policy not in POLICIES:
-        raise ValueError(f"bad-input policy must be one of {POLICIES}, got {policy!r}")
+        raise InvalidInputError(f"bad-input policy must be one of {POLICIES}, got {policy!r}")
     return policy  # type: ignore[return-value]
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from rae_nwm_jax.data import nwm_format
+from rae_nwm_jax.errors import InvalidInputError
 
 DATASET = "miniworld"
 STEP = nwm_format.DATASETS[DATASET].metric_waypoint_spacing
@@ -45,7 +46,7 @@ def make_env(name: str = "OneRoom", width: int = 320, height: int = 240, seed: i
         env = gymnasium.make(env_id(name), obs_width=width, obs_height=height, render_mode="rgb_array")
     except gymnasium.error.Error as e:
         known = sorted(k for k in gymnasium.registry if k.startswith("MiniWorld-"))
-        raise ValueError(f"unknown MiniWorld environment {name!r} ({e}); known: {known}") from None
+        raise InvalidInputError(f"unknown MiniWorld environment {name!r} ({e}); known: {known}") from None
     env.reset(seed=seed)
     return env.unwrapped
 
@@ -125,7 +126,7 @@ def collect(out, env_name: str = "OneRoom", trajectories: int = 10, seed: int = 
     from tqdm import tqdm
 
     if trajectories < 1 or steps < 2:
-        raise ValueError(f"need trajectories >= 1 and steps >= 2, got {trajectories} and {steps}")
+        raise InvalidInputError(f"need trajectories >= 1 and steps >= 2, got {trajectories} and {steps}")
     out = Path(out)
     env = make_env(env_name, width, height, seed)
     names, spacings = [], []

@@ -32,6 +32,7 @@ import numpy as np
 from PIL import Image
 
 from rae_nwm_jax.data.errors import BadInputLog, DataError
+from rae_nwm_jax.errors import InputFileNotFoundError, UnknownKeyError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +64,7 @@ def spacing_for(dataset: str, spacing: float | None = None) -> float:
     if spacing is not None:
         return float(spacing)
     if dataset not in DATASETS:
-        raise KeyError(
+        raise UnknownKeyError(
             f"no metric_waypoint_spacing known for dataset {dataset!r} (known: {sorted(DATASETS)}); "
             "pass spacing= for it"
         )
@@ -137,6 +138,25 @@ class Trajectory:
         return self.path / f"{t}.jpg"
 
 
+# What a ``traj_data.pkl`` may reference: numpy arrays, dtypes and scalars (both numpy module
+# layouts), and plain containers. Anything else would let a crafted file run code when read.
+_PICKLE_ALLOWED = {
+    (mod, name)
+    for mod in ("numpy.core.multiarray", "numpy._core.multiarray")
+    for name in ("_reconstruct", "scalar")
+} | {("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "OrderedDict"), ("builtins", "list"),
+     ("builtins", "dict"), ("builtins", "tuple"), ("builtins", "float"), ("builtins", "int")}
+
+
+class _ArraysOnlyUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        if (module, name) in _PICKLE_ALLOWED:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(
+            f"refused to load {module}.{name}: traj_data.pkl may hold only numpy arrays and plain containers"
+        )
+
+
 def read_traj_data(traj_dir) -> tuple[np.ndarray, np.ndarray]:
     """Load and validate ``traj_dir/traj_data.pkl``: ``(positions [T, 2] float64, yaws [T] float64)``.
 
@@ -148,7 +168,7 @@ def read_traj_data(traj_dir) -> tuple[np.ndarray, np.ndarray]:
         raise DataError("missing_traj_data", path, "traj_data.pkl is missing")
     try:
         with open(path, "rb") as f:
-            data = pickle.load(f)
+            data = _ArraysOnlyUnpickler(f).load()
         positions = np.asarray(data["position"], np.float64)
         yaws = np.asarray(data["yaw"], np.float64)
     except Exception as e:  # unpickling arbitrary bytes can raise nearly anything
@@ -203,7 +223,7 @@ def default_split_root(data_root) -> Path:
     for cand in (root / SPLITS_DIR, root.parent / SPLITS_DIR):
         if cand.is_dir():
             return cand
-    raise FileNotFoundError(
+    raise InputFileNotFoundError(
         f"no {SPLITS_DIR}/ found in {root} or {root.parent}; pass the split root explicitly"
     )
 
@@ -212,7 +232,7 @@ def read_split(split_root, dataset: str, split: str) -> list[str]:
     """Trajectory names in ``<split_root>/<dataset>/<split>/traj_names.txt`` (blank lines ignored)."""
     path = Path(split_root) / dataset / split / "traj_names.txt"
     if not path.is_file():
-        raise FileNotFoundError(f"split file {path} is missing (expected one trajectory name per line)")
+        raise InputFileNotFoundError(f"split file {path} is missing (expected one trajectory name per line)")
     return [line.strip() for line in path.read_text().splitlines() if line.strip()]
 
 
@@ -244,7 +264,7 @@ def list_trajectories(data_root, dataset: str) -> list[str]:
     """Names of all trajectory directories (those holding ``traj_data.pkl``) of ``dataset``, sorted."""
     d = Path(data_root) / dataset
     if not d.is_dir():
-        raise FileNotFoundError(f"dataset directory {d} does not exist")
+        raise InputFileNotFoundError(f"dataset directory {d} does not exist")
     return sorted(p.name for p in d.iterdir() if (p / TRAJ_DATA).is_file())
 
 

@@ -32,6 +32,7 @@ from rae_nwm_jax.data import actions as actions_lib
 from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data import token_cache as token_cache_lib
 from rae_nwm_jax.data.errors import BadInputLog, DataError
+from rae_nwm_jax.errors import InvalidInputError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +90,7 @@ class NavigationSource:
             rows = [np.stack(np.broadcast_arrays(i, np.arange(c - 1, len(tr) - h)), axis=1)
                     for i, tr in enumerate(trajs)]
             if not rows:
-                raise ValueError(
+                raise InvalidInputError(
                     f"dataset {self.names[d]!r} has no usable trajectory "
                     f"(each needs >= {self.cfg.min_length} frames){self._skips()}"
                 )
@@ -128,7 +129,7 @@ def open_source(
         store = token_cache if isinstance(token_cache, token_cache_lib.TokenCache) \
             else token_cache_lib.TokenCache(token_cache)
         if store.index["image_size"] != cfg.image_size:
-            raise ValueError(
+            raise InvalidInputError(
                 f"token cache {store.root} was encoded from {store.index['image_size']}px frames but "
                 f"SamplingConfig.image_size is {cfg.image_size}; rebuild the cache or match the config"
             )

@@ -27,13 +27,15 @@ from tqdm import tqdm
 
 from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data.errors import BadInputLog, DataError
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 INDEX = "index.json"
 DTYPES = {"bfloat16": np.uint16, "float16": np.float16, "float32": np.float32}
 
 
 def encoder_identity(encoder_dir, stats=None) -> dict:
-    """Identity of an encoder for the index: folder path, sha256 of its config.json and of its stats.
+    """Identity of an encoder for the index: folder path and sha256 digests of its config.json, of
+    its weights (every other file under the folder, by relative path) and of its stats.
 
     ``stats``: the RAE latent statistics file used (default: the folder's ``stats.npz``, if any).
     """
@@ -42,8 +44,22 @@ def encoder_identity(encoder_dir, stats=None) -> dict:
     def digest(path):
         return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path and Path(path).is_file() else None
 
+    weights = hashlib.sha256()
+    for f in sorted(p for p in d.rglob("*") if p.is_file() and p.name not in ("config.json", "stats.npz")):
+        weights.update(str(f.relative_to(d)).encode() + b"\0")
+        with open(f, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 24), b""):
+                weights.update(chunk)
     stats = stats if stats is not None else d / "stats.npz"
-    return {"path": str(d.resolve()), "config_sha256": digest(d / "config.json"), "stats_sha256": digest(stats)}
+    return {"path": str(d.resolve()), "config_sha256": digest(d / "config.json"), "weights_sha256": weights.hexdigest(),
+            "stats_sha256": digest(stats)}
+
+
+def _same_encoder(saved, want) -> bool:
+    # Caches indexed before the weights digest existed carry no "weights_sha256"; the rest must agree.
+    if not isinstance(saved, dict) or not isinstance(want, dict):
+        return saved == want
+    return all(saved.get(k) == v for k, v in want.items() if k in saved or k != "weights_sha256")
 
 
 def _write_json(path: Path, obj) -> None:
@@ -93,7 +109,7 @@ def cache_tokens(
     Returns: the ``BadInputLog`` of what was skipped.
     """
     if dtype not in DTYPES:
-        raise ValueError(f"token dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        raise InvalidInputError(f"token dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     data_root, out = Path(data_root), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = BadInputLog(policy)
@@ -101,20 +117,26 @@ def cache_tokens(
     index_path = out / INDEX
     index = json.loads(index_path.read_text()) if index_path.is_file() else {**meta, "datasets": {}}
     for key, want in meta.items():
-        if index.get(key) != want:
-            raise ValueError(
+        if not (_same_encoder(index.get(key), want) if key == "encoder" else index.get(key) == want):
+            raise InvalidInputError(
                 f"{index_path} was built with {key}={index.get(key)!r}, not {want!r}; "
                 "use a new --out directory or delete this cache"
             )
     names = list(datasets) if datasets is not None else _datasets_under(data_root)
     todo = []
     for ds in names:
-        for name in nwm_format.list_trajectories(data_root, ds):
-            if not (out / ds / f"{name}.done").is_file():
-                try:
-                    todo.append(nwm_format.load_trajectory(data_root, ds, name))
-                except DataError as e:
-                    log.handle(e)
+        for folder in sorted(p for p in (data_root / ds).iterdir() if p.is_dir()):
+            if not (folder / nwm_format.TRAJ_DATA).is_file():
+                if any(folder.glob("*.jpg")):  # frames without poses: a trajectory that cannot be used
+                    log.handle(DataError("missing_traj_data", folder / nwm_format.TRAJ_DATA, "traj_data.pkl is missing"))
+                continue
+            name = folder.name
+            if (out / ds / f"{name}.done").is_file() and _complete(out / ds / f"{name}.npy", index, ds, name, dtype):
+                continue
+            try:
+                todo.append(nwm_format.load_trajectory(data_root, ds, name))
+            except DataError as e:
+                log.handle(e)
     bar = tqdm(total=sum(len(tr) for tr in todo), unit="frame", desc="cache-tokens", disable=not progress)
     for traj in todo:
         try:
@@ -127,6 +149,17 @@ def cache_tokens(
     bar.close()
     _write_json(index_path, index)
     return log
+
+
+def _complete(path: Path, index: dict, dataset: str, name: str, dtype: str) -> bool:
+    """Whether a marked trajectory's ``.npy`` is really whole: it opens, and holds the indexed number
+    of frames of the cache's token shape and dtype. A truncated or damaged file is redone."""
+    try:
+        arr = np.load(path, mmap_mode="r")
+    except (ValueError, OSError):
+        return False
+    n = index.get("datasets", {}).get(dataset, {}).get(name)
+    return arr.shape == (n, *index.get("token_shape", arr.shape[1:])) and arr.dtype == DTYPES[dtype]
 
 
 def _cache_trajectory(traj, out, encode_fn, index, image_size, dtype, batch_size, bar) -> int:
@@ -145,10 +178,14 @@ def _cache_trajectory(traj, out, encode_fn, index, image_size, dtype, batch_size
                 images = np.concatenate([images, np.zeros((pad, *images.shape[1:]), images.dtype)])
             tokens = np.asarray(encode_fn(images))[: len(times)]
             if tokens.ndim != 3:
-                raise ValueError(f"encode_fn must return tokens [B, L, D], got shape {tokens.shape}")
+                raise InvalidInputError(f"encode_fn must return tokens [B, L, D], got shape {tokens.shape}")
+            if not np.isfinite(tokens).all():
+                bad = [t for t, ok in zip(times, np.isfinite(tokens).all(axis=(1, 2))) if not ok]
+                raise DataError("nonfinite_tokens", traj.frame_path(bad[0]),
+                                f"the encoder returned NaN/inf tokens for frames {bad}")
             shape = list(tokens.shape[1:])
             if index.setdefault("token_shape", shape) != shape:
-                raise ValueError(f"encode_fn returned tokens [B, {shape}] but the cache holds {index['token_shape']}")
+                raise InvalidInputError(f"encode_fn returned tokens [B, {shape}] but the cache holds {index['token_shape']}")
             if arr is None:
                 arr = np.lib.format.open_memmap(partial, mode="w+", dtype=DTYPES[dtype], shape=(len(traj), *shape))
             arr[start:start + len(times)] = _to_storage(tokens, dtype)
@@ -174,7 +211,7 @@ class TokenCache:
         self.root = Path(root)
         index_path = self.root / INDEX
         if not index_path.is_file():
-            raise FileNotFoundError(f"{index_path} is missing: build the cache with `rae-nwm cache-tokens`")
+            raise InputFileNotFoundError(f"{index_path} is missing: build the cache with `rae-nwm cache-tokens`")
         self.index = json.loads(index_path.read_text())
         self.dtype = self.index["dtype"]
         self.out_dtype = out_dtype
@@ -203,9 +240,16 @@ class TokenCache:
             path = self.root / dataset / f"{name}.npy"
             if not path.is_file():
                 raise DataError("missing_tokens", path, "token file is missing; run cache-tokens again")
-            self._maps[key] = _from_storage(np.load(path, mmap_mode="r"), self.dtype)
+            try:
+                self._maps[key] = _from_storage(np.load(path, mmap_mode="r"), self.dtype)
+            except (ValueError, OSError) as e:
+                raise DataError("corrupt_tokens", path, f"token file is unreadable or truncated ({e}); run "
+                                "cache-tokens again to re-encode it") from None
         return self._maps[key]
 
     def frames(self, traj, times) -> np.ndarray:
         out = np.asarray(self.tokens(traj.dataset, traj.name)[np.asarray(times)])
+        if not np.isfinite(out.astype(np.float32, copy=False)).all():
+            raise DataError("nonfinite_tokens", self.root / traj.dataset / f"{traj.name}.npy",
+                            f"frames {list(np.asarray(times).ravel())} hold NaN/inf tokens; re-encode the trajectory")
         return out if self.out_dtype is None else out.astype(self.out_dtype)

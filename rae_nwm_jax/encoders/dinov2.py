@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rae_nwm_jax.encoders import latent_stats
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -67,11 +68,11 @@ class DinoV2Config:
 
     def __post_init__(self):
         if self.model_type not in ("dinov2", "dinov2_with_registers"):
-            raise ValueError(f"model_type {self.model_type!r} is not 'dinov2' or 'dinov2_with_registers'")
+            raise InvalidInputError(f"model_type {self.model_type!r} is not 'dinov2' or 'dinov2_with_registers'")
         if self.hidden_size % self.num_attention_heads:
-            raise ValueError(f"hidden_size {self.hidden_size} is not divisible by {self.num_attention_heads} heads")
+            raise InvalidInputError(f"hidden_size {self.hidden_size} is not divisible by {self.num_attention_heads} heads")
         if self.hidden_act not in _ACTIVATIONS:
-            raise ValueError(f"hidden_act {self.hidden_act!r} is not supported; use one of {sorted(_ACTIVATIONS)}")
+            raise InvalidInputError(f"hidden_act {self.hidden_act!r} is not supported; use one of {sorted(_ACTIVATIONS)}")
 
     @property
     def antialias_pos_embed(self) -> bool:
@@ -90,7 +91,7 @@ class DinoV2Config:
         c = hf_config if isinstance(hf_config, dict) else hf_config.to_dict()
         model_type = c.get("model_type")
         if model_type not in ("dinov2", "dinov2_with_registers"):
-            raise ValueError(f"config model_type is {model_type!r}; expected 'dinov2' or 'dinov2_with_registers'")
+            raise InvalidInputError(f"config model_type is {model_type!r}; expected 'dinov2' or 'dinov2_with_registers'")
         patch = _square(c["patch_size"], "patch_size")
         image = _square(c["image_size"], "image_size")
         return cls(
@@ -116,13 +117,13 @@ def load_hf_config(folder: str | Path) -> DinoV2Config:
     """Read ``folder/config.json`` (a transformers config; no network) into a ``DinoV2Config``."""
     path = Path(folder) / "config.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{folder} has no config.json: pass a Hugging Face DINOv2 folder or a converted one")
+        raise InputFileNotFoundError(f"{folder} has no config.json: pass a Hugging Face DINOv2 folder or a converted one")
     try:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON: {e}") from e
+        raise InvalidInputError(f"{path} is not valid JSON: {e}") from e
     if raw.get("model_type") not in ("dinov2", "dinov2_with_registers"):
-        raise ValueError(
+        raise InvalidInputError(
             f"{path}: model_type is {raw.get('model_type')!r}, expected 'dinov2' or 'dinov2_with_registers'"
         )
     from transformers import AutoConfig  # fills the defaults that save_pretrained leaves out
@@ -130,13 +131,13 @@ def load_hf_config(folder: str | Path) -> DinoV2Config:
     try:
         return DinoV2Config.from_hf(AutoConfig.for_model(**raw))
     except (KeyError, ValueError, TypeError) as e:
-        raise ValueError(f"{path} is not a DINOv2 config: {e}") from e
+        raise InvalidInputError(f"{path} is not a DINOv2 config: {e}") from e
 
 
 def _square(v, name: str) -> int:
     if isinstance(v, (list, tuple)):
         if len(set(v)) != 1:
-            raise ValueError(f"non-square {name} {v} is not supported")
+            raise InvalidInputError(f"non-square {name} {v} is not supported")
         v = v[0]
     return int(v)
 
@@ -329,7 +330,7 @@ class DinoV2(nn.Module):
             return final_norm(x)
         if mode == "cls":
             return final_norm(x)[:, 0]
-        raise ValueError(f"mode {mode!r} is not one of {MODES}")
+        raise InvalidInputError(f"mode {mode!r} is not one of {MODES}")
 
 
 def param_shapes(cfg: DinoV2Config) -> dict:
@@ -355,7 +356,7 @@ def check_params(params: dict, cfg: DinoV2Config, where: str) -> None:
     problems = (("missing", missing), ("unexpected", unexpected), ("wrong shape", shapes))
     if missing or unexpected or shapes:
         listed = "; ".join(f"{label}: {', '.join(items)}" for label, items in problems if items)
-        raise ValueError(f"parameters in {where} do not fit its config.json: {listed}")
+        raise InvalidInputError(f"parameters in {where} do not fit its config.json: {listed}")
 
 
 def _flatten(tree: dict, prefix: tuple = ()) -> dict:
@@ -413,7 +414,7 @@ class Encoder:
         matmul_precision: str = "highest",
     ):
         if image_size is not None and image_size % cfg.patch_size:
-            raise ValueError(f"image_size {image_size} is not a multiple of the patch size {cfg.patch_size}")
+            raise InvalidInputError(f"image_size {image_size} is not a multiple of the patch size {cfg.patch_size}")
         self.cfg = cfg
         self.params = jax.device_put(params)
         self.image_size = image_size
@@ -443,7 +444,7 @@ class Encoder:
         """
         path = Path(path)
         if not path.is_dir():
-            raise FileNotFoundError(f"encoder folder {path} does not exist")
+            raise InputFileNotFoundError(f"encoder folder {path} does not exist")
         if (path / CONVERTED_MARKER).is_file():
             cfg, params = load_converted(path)
         else:
@@ -464,15 +465,15 @@ class Encoder:
         Compiled once per (input shape, mode) and reused.
         """
         if mode not in MODES:
-            raise ValueError(f"mode {mode!r} is not one of {MODES}")
+            raise InvalidInputError(f"mode {mode!r} is not one of {MODES}")
         shape = tuple(np.shape(images))
         if len(shape) != 4 or shape[-1] != 3:
-            raise ValueError(f"images must be RGB [B, H, W, 3], got shape {shape}")
+            raise InvalidInputError(f"images must be RGB [B, H, W, 3], got shape {shape}")
         if not jnp.issubdtype(getattr(images, "dtype", np.float32), jnp.floating):
-            raise ValueError(f"images must be float in [0, 1], got dtype {images.dtype}; divide uint8 images by 255")
+            raise InvalidInputError(f"images must be float in [0, 1], got dtype {images.dtype}; divide uint8 images by 255")
         size = shape[1:3] if self.image_size is None else (self.image_size, self.image_size)
         if size[0] % self.patch_size or size[1] % self.patch_size:
-            raise ValueError(
+            raise InvalidInputError(
                 f"image size {size[0]}x{size[1]} is not a multiple of the patch size {self.patch_size}; "
                 "resize the images (or let the encoder resize them)"
             )
@@ -515,7 +516,7 @@ def load_converted(folder: str | Path) -> tuple[DinoV2Config, dict]:
     folder = Path(folder).absolute()
     cfg = load_hf_config(folder)
     if not (folder / "params").is_dir():
-        raise FileNotFoundError(
+        raise InputFileNotFoundError(
             f"converted encoder folder {folder} has no params/ checkpoint; re-run rae-nwm convert dinov2"
         )
     params = ocp.StandardCheckpointer().restore(folder / "params")
@@ -532,10 +533,10 @@ def encode_image_files(encoder: Encoder, paths, mode: str = "rae", batch_size: i
     from rae_nwm_jax.io_utils import load_rgb
 
     if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        raise InvalidInputError(f"batch_size must be >= 1, got {batch_size}")
     images = [load_rgb(p) for p in paths]
     if not images:
-        raise ValueError("no images were given")
+        raise InvalidInputError("no images were given")
     groups: dict[tuple[int, int], list[int]] = {}
     for i, im in enumerate(images):
         groups.setdefault(im.shape[:2], []).append(i)
@@ -548,12 +549,12 @@ def encode_image_files(encoder: Encoder, paths, mode: str = "rae", batch_size: i
             try:
                 out = np.asarray(encoder.encode(batch, mode=mode))
             except ValueError as e:
-                raise ValueError(f"{paths[chunk[0]]} ({w}x{h}): {e}") from e
+                raise InvalidInputError(f"{paths[chunk[0]]} ({w}x{h}): {e}") from e
             for j, i in enumerate(chunk):
                 results[i] = out[j]
     shapes = {r.shape for r in results}
     if len(shapes) > 1:
-        raise ValueError(
+        raise InvalidInputError(
             f"the images give tokens of different shapes {sorted(shapes)} (sizes differ and resizing is off); "
             "encode same-sized images together"
         )

@@ -14,6 +14,8 @@ import einops
 import jax.numpy as jnp
 import numpy as np
 
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+
 RAE_EPS = 1e-5
 
 
@@ -25,21 +27,21 @@ def load_stats(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"latent statistics file {path} does not exist")
+        raise InputFileNotFoundError(f"latent statistics file {path} does not exist")
     if path.suffix == ".npz":
         with np.load(path) as f:
             stats = {k: np.asarray(f[k]) for k in f.files}
     else:
         stats = _load_torch_stats(path)
     if "var" not in stats:
-        raise ValueError(f"latent statistics file {path} has no 'var' entry (found: {sorted(stats)})")
+        raise InvalidInputError(f"latent statistics file {path} has no 'var' entry (found: {sorted(stats)})")
     var = _squeeze_leading(np.asarray(stats["var"], np.float32))
     mean = stats.get("mean")
     mean = np.zeros_like(var) if mean is None else _squeeze_leading(np.asarray(mean, np.float32))
     if mean.shape != var.shape:
-        raise ValueError(f"latent statistics file {path}: mean {mean.shape} and var {var.shape} differ in shape")
+        raise InvalidInputError(f"latent statistics file {path}: mean {mean.shape} and var {var.shape} differ in shape")
     if np.any(var < 0) or not np.all(np.isfinite(var)):
-        raise ValueError(f"latent statistics file {path}: var must be finite and non-negative")
+        raise InvalidInputError(f"latent statistics file {path}: var must be finite and non-negative")
     return mean, var
 
 
@@ -54,7 +56,7 @@ def to_token_layout(stat: np.ndarray, grid: tuple[int, int], dim: int) -> np.nda
     if stat.shape in ((dim,), (dim, 1, 1)):
         return stat.reshape(1, dim)
     if stat.shape != (dim, h, w):
-        raise ValueError(
+        raise InvalidInputError(
             f"latent statistics have shape {stat.shape}, but the encoder gives a {h}x{w} grid of {dim} channels: "
             f"expected ({dim}, {h}, {w}) or ({dim},). Encode at the image size the statistics were computed at, "
             "or recompute them with compute_stats."
@@ -82,12 +84,12 @@ def compute_stats(token_batches, grid: tuple[int, int]) -> tuple[np.ndarray, np.
     for z in token_batches:
         z = np.asarray(z, np.float64)
         if z.ndim != 3 or z.shape[1] != grid[0] * grid[1]:
-            raise ValueError(f"compute_stats: expected tokens [B, {grid[0] * grid[1]}, D], got {z.shape}")
+            raise InvalidInputError(f"compute_stats: expected tokens [B, {grid[0] * grid[1]}, D], got {z.shape}")
         total = z.sum(0) if total is None else total + z.sum(0)
         total_sq = (z * z).sum(0) if total_sq is None else total_sq + (z * z).sum(0)
         count += z.shape[0]
     if count == 0:
-        raise ValueError("compute_stats: no tokens were given")
+        raise InvalidInputError("compute_stats: no tokens were given")
     mean = total / count
     var = np.maximum(total_sq / count - mean * mean, 0.0)
     as_authors = lambda a: einops.rearrange(a, "(h w) d -> d h w", h=grid[0], w=grid[1]).astype(np.float32)
@@ -104,13 +106,13 @@ def _load_torch_stats(path: Path) -> dict:
     try:
         import torch
     except ImportError as e:
-        raise ValueError(
+        raise InvalidInputError(
             f"reading {path} needs torch (pip install torch), or save the statistics as .npz with keys mean, var"
         ) from e
     try:
         stats = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for a corrupt or non-torch file
-        raise ValueError(f"could not read latent statistics {path} as a torch file: {e}") from e
+        raise InvalidInputError(f"could not read latent statistics {path} as a torch file: {e}") from e
     if not isinstance(stats, dict):
-        raise ValueError(f"latent statistics {path} hold a {type(stats).__name__}, expected a dict with mean, var")
+        raise InvalidInputError(f"latent statistics {path} hold a {type(stats).__name__}, expected a dict with mean, var")
     return {k: v.float().numpy() for k, v in stats.items() if v is not None and hasattr(v, "numpy")}

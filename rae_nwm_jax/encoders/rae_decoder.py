@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rae_nwm_jax.encoders.latent_stats import denormalize
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -47,11 +48,11 @@ class RAEDecoderConfig:
 
     def __post_init__(self):
         if self.hidden % self.heads:
-            raise ValueError(f"RAEDecoderConfig: hidden={self.hidden} is not divisible by heads={self.heads}")
+            raise InvalidInputError(f"RAEDecoderConfig: hidden={self.hidden} is not divisible by heads={self.heads}")
         if self.hidden % 4:
-            raise ValueError(f"RAEDecoderConfig: hidden={self.hidden} must be divisible by 4 (2D sin-cos table)")
+            raise InvalidInputError(f"RAEDecoderConfig: hidden={self.hidden} must be divisible by 4 (2D sin-cos table)")
         if self.hidden_act not in _ACTIVATIONS:
-            raise ValueError(f"RAEDecoderConfig: hidden_act={self.hidden_act!r}; supported: {sorted(_ACTIVATIONS)}")
+            raise InvalidInputError(f"RAEDecoderConfig: hidden_act={self.hidden_act!r}; supported: {sorted(_ACTIVATIONS)}")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -61,7 +62,7 @@ class RAEDecoderConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"RAEDecoderConfig: unknown fields {unknown}; known: {sorted(known)}")
+            raise InvalidInputError(f"RAEDecoderConfig: unknown fields {unknown}; known: {sorted(known)}")
         return cls(**d)
 
 
@@ -143,7 +144,7 @@ def unpatchify(patches: jax.Array, grid: int, patch: int, channels: int = 3) -> 
 def decode_unclamped(cfg: RAEDecoderConfig, variables: dict, tokens: jax.Array) -> jax.Array:
     """:func:`decode` without the final clamp, ``[B, H, W, 3]``."""
     if tokens.ndim != 3 or tokens.shape[1:] != (cfg.grid * cfg.grid, cfg.in_dim):
-        raise ValueError(
+        raise InvalidInputError(
             f"decode: tokens must be [B, {cfg.grid * cfg.grid}, {cfg.in_dim}] (channels-last), got {tuple(tokens.shape)}"
         )
     consts = variables.get("constants", {})
@@ -188,7 +189,7 @@ def load_rae_decoder(ckpt_dir: str | Path) -> tuple[RAEDecoderConfig, dict]:
 
     d = Path(ckpt_dir).absolute()
     if not (d / "config.json").is_file() or not (d / "variables").is_dir():
-        raise FileNotFoundError(
+        raise InputFileNotFoundError(
             f"{d} is not a converted RAE decoder (needs config.json and variables/); "
             "create one with `rae-nwm convert rae-decoder model.pt OUT_DIR`"
         )
@@ -209,7 +210,7 @@ def decode_token_file(decoder_dir: str | Path, tokens_path: str | Path, out_dir:
     tokens = np.load(tokens_path)
     tokens = tokens[None] if tokens.ndim == 2 else tokens
     if tokens.ndim != 3:
-        raise ValueError(f"{tokens_path}: expected tokens [N, L, D] or [L, D], got shape {tokens.shape}")
+        raise InvalidInputError(f"{tokens_path}: expected tokens [N, L, D] or [L, D], got shape {tokens.shape}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from rae_nwm_jax.errors import InvalidInputError
+
 
 def _psd_sqrt(s: np.ndarray) -> np.ndarray:
     """Symmetric square root of a symmetric PSD matrix ``[F, F]``."""
@@ -29,7 +31,7 @@ def frechet_distance(mu1, sigma1, mu2, sigma2) -> float:
     s1, s2 = np.asarray(sigma1, np.float64), np.asarray(sigma2, np.float64)
     f = mu1.shape[0]
     if mu1.shape != (f,) or mu2.shape != (f,) or s1.shape != (f, f) or s2.shape != (f, f):
-        raise ValueError(f"frechet_distance: expected means [F] and covariances [F, F], got "
+        raise InvalidInputError(f"frechet_distance: expected means [F] and covariances [F, F], got "
                          f"{mu1.shape}, {s1.shape}, {mu2.shape}, {s2.shape}")
     r1 = _psd_sqrt(s1)
     m = r1 @ s2 @ r1
@@ -42,7 +44,7 @@ def gaussian_stats(features) -> tuple[np.ndarray, np.ndarray]:
     """Mean ``[F]`` and unbiased covariance ``[F, F]`` of ``features [N, F]`` (N >= 2)."""
     x = np.asarray(features, np.float64)
     if x.ndim != 2 or x.shape[0] < 2:
-        raise ValueError(f"gaussian_stats: expected features [N >= 2, F], got {x.shape}")
+        raise InvalidInputError(f"gaussian_stats: expected features [N >= 2, F], got {x.shape}")
     return x.mean(axis=0), np.cov(x, rowvar=False).reshape(x.shape[1], x.shape[1])
 
 

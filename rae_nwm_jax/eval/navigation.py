@@ -50,6 +50,7 @@ from rae_nwm_jax import geometry
 from rae_nwm_jax.data import actions as actions_lib
 from rae_nwm_jax.data import miniworld as mw
 from rae_nwm_jax.data import nwm_format
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval import plots
 from rae_nwm_jax.planning import trajectory_samplers as ts
 from rae_nwm_jax.planning.cem import CEMConfig, plan_sharded
@@ -110,7 +111,7 @@ def sample_episode(env, seed: int, cfg: NavConfig) -> Episode:
         if cfg.min_goal_dist <= np.linalg.norm(goal - start) <= cfg.max_goal_dist and _free(env, goal):
             return Episode(seed, tuple(map(float, start)), yaw, tuple(map(float, goal)),
                            float(rng.uniform(-math.pi, math.pi)))
-    raise ValueError(f"no free goal {cfg.min_goal_dist}..{cfg.max_goal_dist} m from the start in {cfg.env} "
+    raise InvalidInputError(f"no free goal {cfg.min_goal_dist}..{cfg.max_goal_dist} m from the start in {cfg.env} "
                      f"(seed {seed}); widen the goal-distance range")
 
 

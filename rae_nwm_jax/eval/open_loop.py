@@ -29,6 +29,7 @@ import numpy as np
 
 from rae_nwm_jax.data import actions as actions_lib
 from rae_nwm_jax.data import nwm_format
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval import frechet, plots, trajectory_metrics
 from rae_nwm_jax.flow.rollout import predict, rel_time, rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
@@ -73,12 +74,12 @@ def load_trajectories(data_root, dataset: str, split: str = "test", *, cache=Non
     from rae_nwm_jax.data.token_cache import TokenCache
 
     if cache is None and encode_fn is None:
-        raise ValueError("load_trajectories needs a token cache (cache=) or an encoder (encode_fn=)")
+        raise InvalidInputError("load_trajectories needs a token cache (cache=) or an encoder (encode_fn=)")
     store = TokenCache(cache) if cache is not None else None
     spacing = nwm_format.spacing_for(dataset)
     trajs = nwm_format.load_split(data_root, dataset, split, split_root=split_root)
     if not trajs:
-        raise ValueError(f"no {split} trajectories for dataset {dataset!r} under {data_root}")
+        raise InvalidInputError(f"no {split} trajectories for dataset {dataset!r} under {data_root}")
     out = []
     for tr in trajs[:max_trajectories]:
         if store is not None:
@@ -214,7 +215,7 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[EvalTrajectory], ke
     Returns a JSON-able dict ``{"direct": {frames: metrics}, "rollout_<R>": {...}, "skipped": [...]}``.
     """
     if decode_fn is not None and encode_fn is None:
-        raise ValueError("evaluate_prediction: decode_fn needs encode_fn to re-encode the decoded frames")
+        raise InvalidInputError("evaluate_prediction: decode_fn needs encode_fn to re-encode the decoded frames")
     make_dec = None if decode_fn is None else (lambda: _Decoded(decode_fn, encode_fn, image_metrics, feature_fns))
     c, bs = cfg.context, cfg.batch_size
     results: dict = {"direct": {}, "skipped": []}

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 from rae_nwm_jax.eval.frechet import frechet_distance_from_features
 
 # torchvision's AlexNet checkpoint, which lpips.LPIPS(net="alex") loads through torch.hub.
@@ -30,7 +31,7 @@ FID_INCEPTION_FILE = "pt_inception-2015-12-05-6726825d.pth"
 DREAMSIM_DIR = "ensemble_lora"
 
 
-class MissingWeightsError(FileNotFoundError):
+class MissingWeightsError(InputFileNotFoundError):
     """A pretrained-weight file the user has to supply is not where it was looked for."""
 
 
@@ -59,7 +60,7 @@ def _to_torch(images, scale_to_signed: bool, device):
 
     x = np.asarray(images, np.float32)
     if x.ndim != 4 or x.shape[-1] != 3:
-        raise ValueError(f"images must be [B, H, W, 3] in [0, 1], got shape {x.shape}")
+        raise InvalidInputError(f"images must be [B, H, W, 3] in [0, 1], got shape {x.shape}")
     x = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2))).to(device)
     return x * 2 - 1 if scale_to_signed else x
 
@@ -147,7 +148,7 @@ def load_metrics(weights_dir, names=("lpips", "dreamsim", "fid"), device: str = 
     root = Path(weights_dir)
     unknown = set(names) - {"lpips", "dreamsim", "fid"}
     if unknown:
-        raise ValueError(f"unknown pixel metrics {sorted(unknown)}; choose from lpips, dreamsim, fid")
+        raise InvalidInputError(f"unknown pixel metrics {sorted(unknown)}; choose from lpips, dreamsim, fid")
     image_metrics, feature_fns = {}, {}
     if "lpips" in names:
         image_metrics["lpips"] = lpips_metric(root / "torch", device)

@@ -7,12 +7,14 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from rae_nwm_jax.errors import InvalidInputError
+
 
 def markdown_table(rows: Mapping[str, Mapping[str, float]], first_col: str = "",
                    digits: int = 3) -> str:
     """One row per name (dataset, method, k, ...), one column per metric."""
     if not rows:
-        raise ValueError("markdown_table: no rows to write")
+        raise InvalidInputError("markdown_table: no rows to write")
     cols = list(next(iter(rows.values())))
     lines = [f"| {first_col} | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, vals in rows.items():

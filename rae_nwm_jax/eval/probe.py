@@ -30,6 +30,7 @@ import optax
 
 from rae_nwm_jax import geometry
 from rae_nwm_jax.data.actions import normalize_action
+from rae_nwm_jax.errors import InvalidInputError
 
 CONTROLS = ("tokens", "spatial_shuffle", "action_shuffle")
 
@@ -110,12 +111,12 @@ def probe_pairs(trajectories: Sequence[TokenTrajectory], k: int, spacing: float)
     ``a = normalize(relative_pose(pose_i, pose_{i+k}) / spacing)``: goal pose in frame i (section 7).
     """
     if k < 1:
-        raise ValueError(f"probe horizon k must be >= 1, got {k}")
+        raise InvalidInputError(f"probe horizon k must be >= 1, got {k}")
     trajs, srcs, acts = [], [], []
     for j, tr in enumerate(trajectories):
         n = len(tr.yaws)
         if len(tr.tokens) != n or len(tr.positions) != n:
-            raise ValueError(f"probe trajectory {j}: {len(tr.tokens)} token frames, {len(tr.positions)} "
+            raise InvalidInputError(f"probe trajectory {j}: {len(tr.tokens)} token frames, {len(tr.positions)} "
                              f"positions and {n} yaws; they must match")
         if n <= k:
             continue
@@ -125,7 +126,7 @@ def probe_pairs(trajectories: Sequence[TokenTrajectory], k: int, spacing: float)
         srcs.append(np.arange(n - k))
         acts.append(normalize_action(rel))
     if not trajs:
-        raise ValueError(f"no trajectory is longer than k={k} frames: nothing to probe")
+        raise InvalidInputError(f"no trajectory is longer than k={k} frames: nothing to probe")
     src = np.concatenate(srcs)
     return ProbePairs(list(tr.tokens for tr in trajectories), np.concatenate(trajs), src, src + k,
                       np.concatenate(acts).astype(np.float32))
@@ -232,7 +233,7 @@ def probe_r2_curve(train: Sequence[TokenTrajectory], test: Sequence[TokenTraject
     """
     bad = set(controls) - set(CONTROLS)
     if bad:
-        raise ValueError(f"unknown probe controls {sorted(bad)}; choose from {CONTROLS}")
+        raise InvalidInputError(f"unknown probe controls {sorted(bad)}; choose from {CONTROLS}")
     key = jax.random.key(0) if key is None else key
     results: dict[int, dict[str, float]] = {}
     for k in ks:
@@ -286,7 +287,7 @@ def load_token_split(cache_dir, data_root, dataset: str, split: str, *, split_ro
         cache.check(traj)
         out.append(TokenTrajectory(cache.tokens(dataset, traj.name), traj.positions, traj.yaws))
     if not out:
-        raise ValueError(f"{dataset}/{split}: the split lists no usable trajectories")
+        raise InvalidInputError(f"{dataset}/{split}: the split lists no usable trajectories")
     return out
 
 

@@ -15,12 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.geometry import relative_pose, wrap_angle
 
 
 def _check(pred, gt, name):
     if pred.shape != gt.shape or pred.shape[-1] != 2:
-        raise ValueError(f"{name}: expected pred and gt positions of the same shape [..., T, 2], "
+        raise InvalidInputError(f"{name}: expected pred and gt positions of the same shape [..., T, 2], "
                          f"got {pred.shape} and {gt.shape}")
 
 
@@ -37,7 +38,7 @@ def rpe(pred, gt):
     """
     _check(pred, gt, "rpe")
     if pred.shape[-2] < 2:
-        raise ValueError(f"rpe: needs at least 2 poses per trajectory, got T={pred.shape[-2]}")
+        raise InvalidInputError(f"rpe: needs at least 2 poses per trajectory, got T={pred.shape[-2]}")
     err = jnp.diff(pred, axis=-2) - jnp.diff(gt, axis=-2)
     return jnp.sqrt(jnp.mean(jnp.sum(err ** 2, axis=-1), axis=-1))
 
@@ -76,7 +77,7 @@ def planning_starts(lengths: Sequence[int], horizon: int, context: int, every: i
     """``[M, 2]`` (trajectory, t) planning starts: ``t`` in ``[context - 1, T - horizon)`` every ``every``."""
     starts = [(j, t) for j, n in enumerate(lengths) for t in range(context - 1, n - horizon, every)]
     if not starts:
-        raise ValueError(f"no trajectory has the {context + horizon} frames a planning problem needs "
+        raise InvalidInputError(f"no trajectory has the {context + horizon} frames a planning problem needs "
                          f"(context {context} + horizon {horizon})")
     return np.asarray(starts)
 

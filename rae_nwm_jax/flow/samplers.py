@@ -14,6 +14,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.flow.path import T_MAX, shift_factor, shift_time
 
 VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -37,9 +38,9 @@ class SamplerConfig:
 
     def __post_init__(self):
         if self.method not in METHODS:
-            raise ValueError(f"sampler method must be one of {METHODS}, got {self.method!r}")
+            raise InvalidInputError(f"sampler method must be one of {METHODS}, got {self.method!r}")
         if self.num_steps < 1:
-            raise ValueError(f"sampler num_steps must be >= 1, got {self.num_steps}")
+            raise InvalidInputError(f"sampler num_steps must be >= 1, got {self.num_steps}")
 
     @property
     def num_evaluations(self) -> int:
@@ -106,7 +107,7 @@ def heun_sample(velocity: VelocityFn, x1, grid):
 def sample(velocity: VelocityFn, x1, config: SamplerConfig):
     """Integrate ``velocity`` from noise ``x1 [N, L, D]`` with ``config`` (euler or heun)."""
     if config.method == "dino_reg":
-        raise ValueError("SamplerConfig(method='dino_reg') has no ODE to integrate; use rollout.predict")
+        raise InvalidInputError("SamplerConfig(method='dino_reg') has no ODE to integrate; use rollout.predict")
     _, l, d = x1.shape
     shift = config.shift if config.shift is not None else shift_factor(l, d)
     grid = time_grid(config.num_steps, shift)

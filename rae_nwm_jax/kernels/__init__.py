@@ -1,1 +1,53 @@
-"""Hand-written kernels the model can route to in place of XLA's own (see ``nn.matmul``)."""
+"""Which kernels compute the model's dense layers and attention: a runtime choice, never a config field.
+
+``"xla"`` (the default): XLA's own dot and the einsum attention (``nn.attention``), on every platform.
+``"blas"``: on a CPU, float32 products and attention through the BLAS FFI kernels (``kernels.blas``:
+MKL or OpenBLAS); ``"cudnn"``: on a GPU, cuDNN's fused attention for 16-bit inputs. Each opt-in
+applies only where it fits, chosen per lowering platform with ``jax.lax.platform_dependent``, so
+one function still lowers for cpu, cuda and tpu, and everything else keeps XLA's kernels.
+
+The choice is, from strongest to weakest: an explicit ``CDiTDH(cfg, kernels=...)``, the innermost
+``with kernels.use("blas"):`` block, ``$RAE_NWM_JAX_KERNELS``, ``"xla"``. It is read when a model is
+built (``api.apply_fn_for``), so a compiled function keeps the kernels it was traced with. The
+choice never changes parameters, checkpoints or saved configs; the numbers agree to float rounding.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+from rae_nwm_jax.errors import ConfigError
+
+KERNELS = ("xla", "blas", "cudnn")
+ENV = "RAE_NWM_JAX_KERNELS"
+
+_stack: list[str] = []
+
+
+def check(choice: str) -> str:
+    if choice not in KERNELS:
+        raise ConfigError(f"kernels {choice!r}; choose one of {KERNELS} (--kernels, ${ENV} or kernels.use)")
+    return choice
+
+
+def current() -> str:
+    """The kernels in effect here (see the module docstring)."""
+    if _stack:
+        return _stack[-1]
+    return check(os.environ.get(ENV, "xla") or "xla")
+
+
+def resolve(choice: str | None) -> str:
+    """``choice`` checked, or :func:`current` for None."""
+    return current() if choice is None else check(choice)
+
+
+@contextlib.contextmanager
+def use(choice: str):
+    """Build models with ``choice`` inside the block: ``with kernels.use("blas"): wm.predict(...)``."""
+    _stack.append(check(choice))
+    try:
+        yield
+    finally:
+        _stack.pop()

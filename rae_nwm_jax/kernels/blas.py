@@ -20,15 +20,16 @@ The handlers are compiled on first use with the system C++ compiler (``$CXX``, e
 jaxlib's FFI headers (no BLAS is linked: the library's entry points are handed over at load time),
 cached under ``$RAE_NWM_JAX_CACHE`` (default ``~/.cache/rae_nwm_jax``) keyed by the source and the
 jaxlib version, and registered for the CPU platform. When it cannot be built or the library cannot be
-loaded, :func:`available` is False and :func:`unavailable_reason` says why; ``nn.matmul`` then keeps
-XLA's dot (with one warning) unless ``"blas"`` was asked for.
+loaded, :func:`available` is False and :func:`unavailable_reason` says why, and choosing
+``"blas"`` raises with that reason.
 
-:func:`matmul` ``x [..., K] @ w [K, N]`` has a custom VJP (both gradients are GEMMs through the same
-handler) and batches under ``vmap`` (``vmap_method="expand_dims"``; the handler broadcasts batch
-dims, and folds a batched ``x`` against an unbatched ``w`` into one GEMM). It has no forward-mode
-(JVP) rule, and XLA's SPMD partitioner cannot split the custom call, so ``nn.matmul`` uses it only
-where the process has a single CPU device unless told otherwise. :func:`attention_forward` has no
-derivative rule of its own; ``nn.attention`` wraps it with a VJP from its XLA formulation.
+:func:`matmul` ``x [..., K] @ w [K, N]`` has a custom JVP whose tangents are XLA dots (so forward
+and reverse mode both work) and batches under ``vmap`` (``vmap_method="expand_dims"``; the handler
+broadcasts batch dims, and folds a batched ``x`` against an unbatched ``w`` into one GEMM). XLA's
+SPMD partitioner cannot split the custom call (it gathers the operands), so the kernels are for
+single-device CPU processes. :func:`attention_forward` has no derivative rule of its own;
+``nn.attention`` gives it the JVP of its XLA formulation. Nothing here runs unless the kernel
+choice (``rae_nwm_jax.kernels``) is ``"blas"``.
 """
 
 from __future__ import annotations
@@ -228,25 +229,18 @@ def gemm(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = Fals
     return call(a, b, trans_a=bool(trans_a), trans_b=bool(trans_b))
 
 
-@jax.custom_vjp
+@jax.custom_jvp
 def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     """``x [..., K] @ w [K, N] -> [..., N]`` in float32 through the BLAS library (:func:`library`)."""
     return gemm(x.reshape(-1, x.shape[-1]), w).reshape(*x.shape[:-1], w.shape[-1])
 
 
-def _matmul_fwd(x, w):
-    return matmul(x, w), (x, w)
-
-
-def _matmul_bwd(res, g):
-    x, w = res
-    x2, g2 = x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1])
-    dx = gemm(g2, w, trans_b=True).reshape(x.shape)
-    dw = gemm(x2, g2, trans_a=True)
-    return dx, dw
-
-
-matmul.defvjp(_matmul_fwd, _matmul_bwd)
+@matmul.defjvp
+def _matmul_jvp(primals, tangents):
+    # Tangents through XLA's dot: linear, so JAX transposes them for reverse mode too (the backward
+    # products are XLA's; the kernels speed up the forward, which planning runs).
+    (x, w), (dx, dw) = primals, tangents
+    return matmul(x, w), dx @ w + x @ dw
 
 
 def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None, min_macs: int = 0,

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from rae_nwm_jax.nn.adaln import modulate
 from rae_nwm_jax.nn.attention import CrossAttention, SelfAttention
 from rae_nwm_jax.nn.init import linear_init, zero_init
-from rae_nwm_jax.nn.matmul import dot_general_for
+from rae_nwm_jax.nn.matmul import dense_dot_general
 from rae_nwm_jax.nn.norms import RMSNorm
 from rae_nwm_jax.nn.swiglu import SwiGLU
 
@@ -27,11 +27,11 @@ class TokenEmbedder(nn.Module):
 
     features: int
     dtype: jnp.dtype = jnp.float32
-    matmul: str = "auto"
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        dot = dot_general_for(self.matmul, self.dtype)
+        dot = dense_dot_general(self.dtype, self.kernels)
         return nn.Dense(self.features, dtype=self.dtype, dot_general=dot, name="proj", **linear_init())(x)
 
 
@@ -45,8 +45,7 @@ class CDiTBlock(nn.Module):
     heads: int
     mlp_hidden: int
     dtype: jnp.dtype = jnp.float32
-    attention: str = "auto"
-    matmul: str = "auto"
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, c: jax.Array, ctx: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
@@ -55,11 +54,11 @@ class CDiTBlock(nn.Module):
         m = dict(zip(BLOCK_CHUNKS, jnp.split(mod[:, None, :], len(BLOCK_CHUNKS), axis=-1)))
 
         h = modulate(RMSNorm(name="norm1")(x), m["shift_msa"], m["scale_msa"])
-        x = x + m["gate_msa"] * SelfAttention(self.heads, self.dtype, self.attention, self.matmul, name="attn")(h, rope)
+        x = x + m["gate_msa"] * SelfAttention(self.heads, self.dtype, self.kernels, name="attn")(h, rope)
 
         ctx = modulate(RMSNorm(name="norm_cond")(ctx), m["shift_ca_xcond"], m["scale_ca_xcond"])
         h = modulate(RMSNorm(name="norm2")(x), m["shift_ca_x"], m["scale_ca_x"])
-        x = x + m["gate_ca_x"] * CrossAttention(self.heads, self.dtype, self.attention, self.matmul, name="cttn")(h, ctx)
+        x = x + m["gate_ca_x"] * CrossAttention(self.heads, self.dtype, self.kernels, name="cttn")(h, ctx)
 
         h = modulate(RMSNorm(name="norm3")(x), m["shift_mlp"], m["scale_mlp"])
-        return x + m["gate_mlp"] * SwiGLU(self.mlp_hidden, self.dtype, self.matmul, name="mlp")(h)
+        return x + m["gate_mlp"] * SwiGLU(self.mlp_hidden, self.dtype, self.kernels, name="mlp")(h)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from rae_nwm_jax.nn.adaln import modulate
 from rae_nwm_jax.nn.attention import SelfAttention
 from rae_nwm_jax.nn.init import zero_init
-from rae_nwm_jax.nn.matmul import dot_general_for
+from rae_nwm_jax.nn.matmul import dense_dot_general
 from rae_nwm_jax.nn.norms import RMSNorm, layer_norm_no_affine
 from rae_nwm_jax.nn.swiglu import SwiGLU
 
@@ -25,19 +25,18 @@ class HeadBlock(nn.Module):
     heads: int
     mlp_hidden: int
     dtype: jnp.dtype = jnp.float32
-    attention: str = "auto"
-    matmul: str = "auto"
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, h: jax.Array, z: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
         dim = h.shape[-1]
-        dot = dot_general_for(self.matmul, self.dtype)
+        dot = dense_dot_general(self.dtype, self.kernels)
         mod = nn.Dense(6 * dim, dtype=self.dtype, dot_general=dot, name="adaLN_modulation_1", **zero_init())(nn.silu(z))
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = jnp.split(mod, 6, axis=-1)
         a = modulate(RMSNorm(name="norm1")(h), shift_msa, scale_msa)
-        h = h + gate_msa * SelfAttention(self.heads, self.dtype, self.attention, self.matmul, name="attn")(a, rope)
+        h = h + gate_msa * SelfAttention(self.heads, self.dtype, self.kernels, name="attn")(a, rope)
         a = modulate(RMSNorm(name="norm2")(h), shift_mlp, scale_mlp)
-        return h + gate_mlp * SwiGLU(self.mlp_hidden, self.dtype, self.matmul, name="mlp")(a)
+        return h + gate_mlp * SwiGLU(self.mlp_hidden, self.dtype, self.kernels, name="mlp")(a)
 
 
 class FinalLayer(nn.Module):
@@ -49,11 +48,11 @@ class FinalLayer(nn.Module):
 
     out_dim: int
     dtype: jnp.dtype = jnp.float32
-    matmul: str = "auto"
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, h: jax.Array, cond: jax.Array) -> jax.Array:
-        dot = dot_general_for(self.matmul, self.dtype)
+        dot = dense_dot_general(self.dtype, self.kernels)
         mod = nn.Dense(2 * h.shape[-1], dtype=self.dtype, dot_general=dot, name="adaLN_modulation_1", **zero_init())(nn.silu(cond))
         shift, scale = jnp.split(mod, 2, axis=-1)
         h = modulate(layer_norm_no_affine(h, 1e-6), shift, scale)

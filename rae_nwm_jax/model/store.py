@@ -13,6 +13,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from rae_nwm_jax.errors import InputFileNotFoundError
 from rae_nwm_jax.model.world_model import WorldModelConfig, abstract_variables, config_from_dict
 
 
@@ -39,7 +40,7 @@ def load_world_model(ckpt_dir: str | Path) -> tuple[WorldModelConfig, dict]:
 
     d = Path(ckpt_dir).absolute()
     if not is_world_model_dir(d):
-        raise FileNotFoundError(
+        raise InputFileNotFoundError(
             f"{d} is not a world-model folder (needs config.json and variables/); "
             "create one with `rae-nwm convert raenwm SRC.pth.tar OUT_DIR`"
         )

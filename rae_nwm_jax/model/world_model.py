@@ -20,13 +20,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from rae_nwm_jax import kernels as kernel_choice
+from rae_nwm_jax.errors import InvalidInputError, UnknownKeyError
 from rae_nwm_jax.model import conditioning as cond_lib
 from rae_nwm_jax.model.cdit import CDiTBlock, TokenEmbedder
 from rae_nwm_jax.model.ddt_head import FinalLayer, HeadBlock
-from rae_nwm_jax.nn.attention import ATTENTION_IMPLS
 from rae_nwm_jax.nn.embeddings import GaussianFourierEmbedder, sincos_2d_table
 from rae_nwm_jax.nn.init import linear_init
-from rae_nwm_jax.nn.matmul import MATMUL_IMPLS, dot_general_for
+from rae_nwm_jax.nn.matmul import dense_dot_general
 from rae_nwm_jax.nn.rope import rope_2d_tables
 from rae_nwm_jax.nn.swiglu import swiglu_hidden
 
@@ -39,13 +40,7 @@ class WorldModelConfig:
 
     ``dtype`` is the compute dtype ("float32" or "bfloat16"); parameters are always float32.
     ``remat`` recomputes each block's activations in the backward pass (less memory, same numbers).
-    ``attention`` picks the attention kernel (``nn.attention.ATTENTION_IMPLS``): ``"auto"`` is, on a
-    CPU, the BLAS FFI kernel for float32 in a single-device process, else the per-head loop for large
-    attention logits and the batched einsum otherwise (``nn.attention.resolve_attention``), and fused
-    (cuDNN for bf16) attention on a GPU.
-    ``matmul`` picks the library of the per-token dense layers (``nn.matmul.MATMUL_IMPLS``): ``"auto"``
-    is MKL or OpenBLAS through an FFI kernel for float32 on a single-device CPU process (``kernels.blas``),
-    XLA's dot otherwise. Neither switch changes the parameters or the numbers beyond float rounding.
+    Which kernels run the layers is not part of the model: see ``rae_nwm_jax.kernels``.
     """
 
     in_dim: int = 768
@@ -65,26 +60,20 @@ class WorldModelConfig:
     rope_theta: float = 1e4
     dtype: str = "float32"
     remat: bool = False
-    attention: str = "auto"
-    matmul: str = "auto"
 
     def __post_init__(self):
         if self.conditioning not in cond_lib.CONDITIONING_KINDS:
-            raise ValueError(f"WorldModelConfig.conditioning={self.conditioning!r}; choose one of {cond_lib.CONDITIONING_KINDS}")
-        if self.attention not in ATTENTION_IMPLS:
-            raise ValueError(f"WorldModelConfig.attention={self.attention!r}; choose one of {ATTENTION_IMPLS}")
-        if self.matmul not in MATMUL_IMPLS:
-            raise ValueError(f"WorldModelConfig.matmul={self.matmul!r}; choose one of {MATMUL_IMPLS}")
+            raise InvalidInputError(f"WorldModelConfig.conditioning={self.conditioning!r}; choose one of {cond_lib.CONDITIONING_KINDS}")
         if self.dtype not in DTYPES:
-            raise ValueError(f"WorldModelConfig.dtype={self.dtype!r}; choose one of {tuple(DTYPES)}")
+            raise InvalidInputError(f"WorldModelConfig.dtype={self.dtype!r}; choose one of {tuple(DTYPES)}")
         for width, heads, what in [(self.hidden, self.heads, ""), (self.head_hidden, self.head_heads, "head_")]:
             if width % heads or (width // heads) % 4:
-                raise ValueError(
+                raise InvalidInputError(
                     f"WorldModelConfig.{what}hidden={width} with {what}heads={heads}: the head width must be an "
                     "integer divisible by 4 (2D RoPE rotates pairs along two axes)"
                 )
         if self.hidden % 4:
-            raise ValueError(f"WorldModelConfig.hidden={self.hidden} must be divisible by 4 (2D sin-cos table)")
+            raise InvalidInputError(f"WorldModelConfig.hidden={self.hidden} must be divisible by 4 (2D sin-cos table)")
 
     @property
     def tokens(self) -> int:
@@ -96,17 +85,22 @@ class WorldModelConfig:
 
 
 class CDiTDH(nn.Module):
-    """Conditional DiT backbone with cross-attention to the context, plus the DDT head."""
+    """Conditional DiT backbone with cross-attention to the context, plus the DDT head.
+
+    ``kernels``: ``rae_nwm_jax.kernels`` choice, fixed when the module is built (None: the current one).
+    """
 
     cfg: WorldModelConfig
+    kernels: str | None = None
 
     def setup(self):
         cfg, dt = self.cfg, self.cfg.compute_dtype
+        kn = kernel_choice.resolve(self.kernels)
         table = sincos_2d_table(cfg.hidden, cfg.grid)
         self.pos_embed = self.variable(
             "constants", "pos_embed", lambda: jnp.broadcast_to(jnp.asarray(table), (cfg.context + 1, cfg.tokens, cfg.hidden))
         )
-        self.x_embedder = TokenEmbedder(cfg.hidden, dt, cfg.matmul)
+        self.x_embedder = TokenEmbedder(cfg.hidden, dt, kn)
         self.t_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, dt)
         self.time_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, dt)
         self.y_embedder = cond_lib.ActionEmbedder(cfg.hidden, cfg.fourier_dim, dt)
@@ -119,15 +113,15 @@ class CDiTDH(nn.Module):
             self.cond_mlp_1 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
             self.cond_mlp_3 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
         block_cls, head_cls = (nn.remat(CDiTBlock), nn.remat(HeadBlock)) if cfg.remat else (CDiTBlock, HeadBlock)
-        self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), dt, cfg.attention, cfg.matmul) for _ in range(cfg.depth)]
+        self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), dt, kn) for _ in range(cfg.depth)]
         if cfg.use_ddt_head:
-            self.x_embedder_head = TokenEmbedder(cfg.head_hidden, dt, cfg.matmul)
-            self.head_projector = nn.Dense(cfg.head_hidden, dtype=dt, dot_general=dot_general_for(cfg.matmul, dt), **linear_init())
+            self.x_embedder_head = TokenEmbedder(cfg.head_hidden, dt, kn)
+            self.head_projector = nn.Dense(cfg.head_hidden, dtype=dt, dot_general=dense_dot_general(dt, kn), **linear_init())
             self.head_blocks = [
-                head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), dt, cfg.attention, cfg.matmul)
+                head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), dt, kn)
                 for _ in range(cfg.head_depth)
             ]
-        self.final_layer = FinalLayer(cfg.in_dim, dt, cfg.matmul)
+        self.final_layer = FinalLayer(cfg.in_dim, dt, kn)
 
     def condition(self, t: jax.Array, y: jax.Array, rel_t: jax.Array) -> cond_lib.GlobalCondition:
         """``t [N]``, ``y [N, 3]``, ``rel_t [N]`` -> ``GlobalCondition`` (t_emb, c_dyn, g, c), each ``[N, D]``."""
@@ -169,7 +163,7 @@ class CDiTDH(nn.Module):
 
 def condition_outputs(cfg: WorldModelConfig, variables: dict, t, y, rel_t) -> cond_lib.GlobalCondition:
     """Gate analysis (supplement D): ``(t_emb, c_dyn, g, c)``, each ``[N, D]``, for ``t, rel_t [N]``, ``y [N, 3]``."""
-    return CDiTDH(cfg).apply(variables, t, y, rel_t, method="condition")
+    return CDiTDH(cfg, "xla").apply(variables, t, y, rel_t, method="condition")
 
 
 def check_inputs(cfg: WorldModelConfig, x_t, t, y, x_cond, rel_t) -> None:
@@ -184,7 +178,7 @@ def check_inputs(cfg: WorldModelConfig, x_t, t, y, x_cond, rel_t) -> None:
     }
     for name, (arr, shape) in expected.items():
         if tuple(arr.shape) != shape:
-            raise ValueError(
+            raise InvalidInputError(
                 f"CDiTDH input {name} has shape {tuple(arr.shape)}, expected {shape} "
                 f"(N={n}, L=grid*grid={cfg.tokens}, D=in_dim={cfg.in_dim}, C=context={cfg.context}; tokens channels-last)"
             )
@@ -203,7 +197,7 @@ def dummy_inputs(cfg: WorldModelConfig, n: int = 1) -> tuple[jax.Array, ...]:
 
 def init_world_model(cfg: WorldModelConfig, key: jax.Array) -> dict:
     """Reference initialization -> ``{"params": ..., "constants": ...}`` (the untrained model gives v = 0)."""
-    variables = jax.jit(CDiTDH(cfg).init)(key, *dummy_inputs(cfg))
+    variables = jax.jit(CDiTDH(cfg, "xla").init)(key, *dummy_inputs(cfg))
     return {"params": variables["params"], "constants": variables["constants"]}
 
 
@@ -249,14 +243,19 @@ def unused_reference_parameters(cfg: WorldModelConfig) -> int:
     return 2 * (cfg.head_hidden * cfg.hidden + cfg.head_hidden) if cfg.use_ddt_head else 0
 
 
+LEGACY_FIELDS = ("attention", "matmul")
+
+
 def config_from_dict(config: dict, source: str = "config") -> WorldModelConfig:
     """``WorldModelConfig(**config["model"])`` with an error that names the source and the bad keys."""
     if "model" not in config:
-        raise KeyError(f"{source} has no 'model' entry (found {sorted(config)})")
-    unknown = set(config["model"]) - {f.name for f in dataclasses.fields(WorldModelConfig)}
+        raise UnknownKeyError(f"{source} has no 'model' entry (found {sorted(config)})")
+    # Configs saved before the kernel choice left the model carry these; they never changed the numbers.
+    model = {k: v for k, v in config["model"].items() if k not in LEGACY_FIELDS}
+    unknown = set(model) - {f.name for f in dataclasses.fields(WorldModelConfig)}
     if unknown:
-        raise KeyError(f"{source}: unknown model fields {sorted(unknown)}")
-    return WorldModelConfig(**config["model"])
+        raise UnknownKeyError(f"{source}: unknown model fields {sorted(unknown)}")
+    return WorldModelConfig(**model)
 
 
 def print_param_count(config_name: str) -> None:

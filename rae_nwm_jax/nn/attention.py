@@ -6,66 +6,29 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from rae_nwm_jax import kernels as kernel_choice
 from rae_nwm_jax.nn.init import linear_init
-from rae_nwm_jax.nn.matmul import dot_general_for, matmul, use_blas
+from rae_nwm_jax.nn.matmul import dense_dot_general, matmul, use_blas
 from rae_nwm_jax.nn.rope import apply_rope
 
 
-ATTENTION_IMPLS = ("auto", "blas", "einsum", "headloop", "xla", "cudnn")
-
-
-# On a CPU, "auto" loops over heads once the full logits tensor reaches this size (bench/RESULTS.md:
-# the paper-size cross-attention at batch 8, 100 MB, is 1.33x faster per head; the 25-33 MB
-# self-attentions and everything at the tiny size, e.g. CEM's many small calls, are faster in one piece).
-HEADLOOP_MIN_LOGITS_BYTES = 64 * 2**20
-
-
-def resolve_attention(impl: str, dtype, logits_bytes: int | None = None) -> str:
-    """The attention kernel for ``impl`` on the default backend.
-
-    ``"auto"`` on a CPU: ``"blas"`` (the BLAS FFI kernel, one (batch, head) pair at a time) for
-    float32 in a single-device process (``nn.matmul.use_blas``); otherwise ``"headloop"`` (one head
-    at a time, so each head's logits stay in cache) when the float32 logits ``[N, H, Lq, Lk]`` take
-    ``logits_bytes >= HEADLOOP_MIN_LOGITS_BYTES``, else ``"einsum"`` (the ``[N, H, L, hd]`` batched
-    products); on a GPU ``"cudnn"`` (fused flash attention) for 16-bit inputs and ``"xla"`` otherwise
-    (cuDNN's fused kernel needs bf16/f16); ``"xla"`` elsewhere. An explicit ``"blas"`` falls back to
-    ``"einsum"`` where it does not apply (bf16, other backends).
-    """
-    if impl not in ATTENTION_IMPLS:
-        raise ValueError(f"attention implementation {impl!r}; choose one of {ATTENTION_IMPLS}")
-    if impl in ("auto", "blas") and use_blas(impl, dtype, "attention"):
-        return "blas"
-    if impl == "blas":
-        return "einsum"
-    if impl != "auto":
-        return impl
-    backend = jax.default_backend()
-    if backend == "cpu":
-        big = logits_bytes is not None and logits_bytes >= HEADLOOP_MIN_LOGITS_BYTES
-        return "headloop" if big else "einsum"
-    return "cudnn" if backend == "gpu" and jnp.dtype(dtype).itemsize == 2 else "xla"
-
-
-def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, impl: str = "einsum") -> jax.Array:
+def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, kernels: str | None = None) -> jax.Array:
     """``softmax(q k^T / sqrt(hd)) v`` with q ``[N, Lq, H, hd]``, k, v ``[N, Lk, H, hd]`` -> ``[N, Lq, H, hd]``.
 
-    ``impl`` (see :func:`resolve_attention`): ``"einsum"`` moves heads next to the batch
-    (``[N, H, L, hd]``) so both products are plain batched matmuls; ``"headloop"`` computes the same
-    one head at a time (``lax.map`` over heads, the whole batch per head): XLA:CPU otherwise writes
-    the whole ``[N, H, Lq, Lk]`` logits tensor to memory between the two products (100 MB per
-    cross-attention at batch 8), one head's logits stay cache-sized, and a batch sharded over
-    devices stays sharded. Both use :func:`_attend`. ``"blas"``: :func:`_blas_attention`.
-    ``"xla"`` / ``"cudnn"`` call ``jax.nn.dot_product_attention``.
+    XLA (every choice, every platform it does not override): heads move next to the batch
+    (``[N, H, L, hd]``) so both products are plain batched matmuls (:func:`_attend`). The opt-ins
+    (``rae_nwm_jax.kernels``) replace it only where they apply, per lowering platform:
+    ``"blas"`` on a CPU for float32 (``kernels.blas.attention_forward``, one (batch, head) pair at a
+    time so its logits stay in cache); ``"cudnn"`` on a GPU for 16-bit inputs
+    (``jax.nn.dot_product_attention(implementation="cudnn")``, which needs bf16/f16).
     """
-    n, lq, heads, _ = q.shape
-    impl = resolve_attention(impl, q.dtype, logits_bytes=4 * n * heads * lq * k.shape[1])
-    if impl == "blas":
-        return _blas_attention(q, k, v)
-    if impl == "einsum":
-        return _einsum_attention(q, k, v)
-    if impl == "headloop":
-        return jnp.moveaxis(jax.lax.map(lambda qkv: _attend(*qkv), tuple(jnp.moveaxis(a, 2, 0) for a in (q, k, v))), 0, 2)
-    return jax.nn.dot_product_attention(q, k, v, implementation=impl)
+    choice = kernel_choice.resolve(kernels)
+    if use_blas(choice, q.dtype):
+        return jax.lax.platform_dependent(q, k, v, cpu=_blas_attention, default=_einsum_attention)
+    if choice == "cudnn" and jnp.dtype(q.dtype).itemsize == 2:
+        fused = lambda q, k, v: jax.nn.dot_product_attention(q, k, v, implementation="cudnn")  # noqa: E731
+        return jax.lax.platform_dependent(q, k, v, cuda=fused, default=_einsum_attention)
+    return _einsum_attention(q, k, v)
 
 
 def _attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -82,28 +45,22 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     return (out / jnp.sum(e, axis=-1, keepdims=True)).astype(v.dtype)
 
 
-@jax.custom_vjp
+def _einsum_attention(q, k, v):
+    return jnp.swapaxes(_attend(*(jnp.swapaxes(a, 1, 2) for a in (q, k, v))), 1, 2)
+
+
+@jax.custom_jvp
 def _blas_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """``kernels.blas.attention_forward`` (``[N, L, H, hd]`` in and out) with the gradient of the
-    ``"einsum"`` formulation, recomputed from q, k, v in the backward pass."""
+    """``kernels.blas.attention_forward`` (``[N, L, H, hd]`` in and out). Its derivatives (forward and,
+    by transposition, reverse mode) are those of the XLA formulation, recomputed from q, k, v."""
     from rae_nwm_jax.kernels import blas
 
     return blas.attention_forward(q, k, v)
 
 
-def _einsum_attention(q, k, v):
-    return jnp.swapaxes(_attend(*(jnp.swapaxes(a, 1, 2) for a in (q, k, v))), 1, 2)
-
-
-def _blas_attention_fwd(q, k, v):
-    return _blas_attention(q, k, v), (q, k, v)
-
-
-def _blas_attention_bwd(res, g):
-    return jax.vjp(_einsum_attention, *res)[1](g)
-
-
-_blas_attention.defvjp(_blas_attention_fwd, _blas_attention_bwd)
+@_blas_attention.defjvp
+def _blas_attention_jvp(primals, tangents):
+    return _blas_attention(*primals), jax.jvp(_einsum_attention, primals, tangents)[1]
 
 
 def split_heads(x: jax.Array, heads: int) -> jax.Array:
@@ -120,17 +77,16 @@ class SelfAttention(nn.Module):
 
     heads: int
     dtype: jnp.dtype = jnp.float32
-    attention: str = "auto"
-    matmul: str = "auto"
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
         n, length, dim = x.shape
-        dot = dot_general_for(self.matmul, self.dtype)
+        dot = dense_dot_general(self.dtype, self.kernels)
         qkv = nn.Dense(3 * dim, dtype=self.dtype, dot_general=dot, name="qkv", **linear_init())(x)
         q, k, v = jnp.moveaxis(qkv.reshape(n, length, 3, self.heads, dim // self.heads), 2, 0)
         q, k = apply_rope(q, *rope), apply_rope(k, *rope)
-        out = scaled_dot_product(q, k, v, self.attention).reshape(n, length, dim)
+        out = scaled_dot_product(q, k, v, self.kernels).reshape(n, length, dim)
         return nn.Dense(dim, dtype=self.dtype, dot_general=dot, name="proj", **linear_init())(out)
 
 
@@ -141,7 +97,7 @@ class PackedInProjection(nn.Module):
     """
 
     dtype: jnp.dtype = jnp.float32
-    matmul: str = "auto"
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, ctx: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -151,9 +107,9 @@ class PackedInProjection(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (3 * dim,), jnp.float32)
         kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
         x, ctx = x.astype(self.dtype), ctx.astype(self.dtype)
-        q = matmul(x, kernel[:, :dim], self.matmul) + bias[:dim]
-        k = matmul(ctx, kernel[:, dim : 2 * dim], self.matmul) + bias[dim : 2 * dim]
-        v = matmul(ctx, kernel[:, 2 * dim :], self.matmul) + bias[2 * dim :]
+        q = matmul(x, kernel[:, :dim], self.kernels) + bias[:dim]
+        k = matmul(ctx, kernel[:, dim : 2 * dim], self.kernels) + bias[dim : 2 * dim]
+        v = matmul(ctx, kernel[:, 2 * dim :], self.kernels) + bias[2 * dim :]
         return q, k, v
 
 
@@ -168,8 +124,7 @@ class CrossAttention(nn.Module):
 
     heads: int
     dtype: jnp.dtype = jnp.float32
-    attention: str = "auto"
-    matmul: str = "auto"
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, ctx: jax.Array) -> jax.Array:
@@ -178,10 +133,10 @@ class CrossAttention(nn.Module):
         kv_init = nn.initializers.normal(dim**-0.5)
         bias_k = self.param("bias_k", kv_init, (1, 1, dim), jnp.float32)
         bias_v = self.param("bias_v", kv_init, (1, 1, dim), jnp.float32)
-        q, k, v = PackedInProjection(self.dtype, self.matmul, name="in_proj")(x, ctx)
+        q, k, v = PackedInProjection(self.dtype, self.kernels, name="in_proj")(x, ctx)
         k = jnp.concatenate([k, jnp.broadcast_to(bias_k, (n, 1, dim)).astype(k.dtype)], axis=1)
         v = jnp.concatenate([v, jnp.broadcast_to(bias_v, (n, 1, dim)).astype(v.dtype)], axis=1)
         q, k, v = (split_heads(a, self.heads) for a in (q, k, v))
-        out = scaled_dot_product(q, k, v, self.attention).reshape(n, lq, dim)
-        dot = dot_general_for(self.matmul, self.dtype)
+        out = scaled_dot_product(q, k, v, self.kernels).reshape(n, lq, dim)
+        dot = dense_dot_general(self.dtype, self.kernels)
         return nn.Dense(dim, dtype=self.dtype, dot_general=dot, name="out_proj", **linear_init())(out)

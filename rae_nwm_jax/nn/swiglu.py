@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from rae_nwm_jax.nn.init import linear_init
-from rae_nwm_jax.nn.matmul import dot_general_for
+from rae_nwm_jax.nn.matmul import dense_dot_general
 
 
 def swiglu_hidden(dim: int, mlp_ratio: float) -> int:
@@ -20,10 +20,10 @@ class SwiGLU(nn.Module):
 
     hidden: int
     dtype: jnp.dtype = jnp.float32
-    matmul: str = "auto"
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        dot = dot_general_for(self.matmul, self.dtype)
+        dot = dense_dot_general(self.dtype, self.kernels)
         a, b = jnp.split(nn.Dense(2 * self.hidden, dtype=self.dtype, dot_general=dot, name="w12", **linear_init())(x), 2, axis=-1)
         return nn.Dense(x.shape[-1], dtype=self.dtype, dot_general=dot, name="w3", **linear_init())(nn.silu(a) * b)

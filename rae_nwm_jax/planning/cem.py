@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.flow.rollout import rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.planning import trajectory_samplers as ts
@@ -60,12 +61,12 @@ class CEMConfig:
     def __post_init__(self):
         ts.num_control_points(self.sampler)  # validates the name
         if not 2 <= self.num_elites <= self.num_samples:
-            raise ValueError(f"CEMConfig: num_elites={self.num_elites} must be in [2, num_samples="
+            raise InvalidInputError(f"CEMConfig: num_elites={self.num_elites} must be in [2, num_samples="
                              f"{self.num_samples}] (the unbiased std needs two elites)")
         if self.opt_steps < 1 or self.num_repeat_eval < 1:
-            raise ValueError("CEMConfig: opt_steps and num_repeat_eval must be >= 1")
+            raise InvalidInputError("CEMConfig: opt_steps and num_repeat_eval must be >= 1")
         if self.rollout_stride < 1 or self.horizon % self.rollout_stride:
-            raise ValueError(f"CEMConfig: horizon={self.horizon} must be a positive multiple of "
+            raise InvalidInputError(f"CEMConfig: horizon={self.horizon} must be a positive multiple of "
                              f"rollout_stride={self.rollout_stride}")
 
     @property
@@ -126,7 +127,7 @@ def _score_candidates(variables, context, goal, ctrl, key, rollout_fn, cfg: CEMC
     pred = rollout_fn(variables, ctx, actions, cfg.rollout_stride, key)
     expected = (reps * m, cfg.rollout_steps, *context.shape[1:])
     if pred.shape != expected:
-        raise ValueError(f"rollout_fn returned shape {pred.shape}, expected {expected} "
+        raise InvalidInputError(f"rollout_fn returned shape {pred.shape}, expected {expected} "
                          "([N, T, L, D] predicted tokens for every step)")
     return dino_distance(pred[:, -1], goal).reshape(reps, m).mean(axis=0)
 
@@ -158,12 +159,12 @@ def _plan_one(variables, context, goal, mu0, sigma0, key, rollout_fn, cfg: CEMCo
 def _check_inputs(context, goal, mu0, sigma0, cfg: CEMConfig):
     if context.ndim != 4 or goal.ndim != 3 or context.shape[0] != goal.shape[0] \
             or context.shape[2:] != goal.shape[1:]:
-        raise ValueError(f"cem_plan: expected context [N, C, L, D] and goal [N, L, D], got "
+        raise InvalidInputError(f"cem_plan: expected context [N, C, L, D] and goal [N, L, D], got "
                          f"{context.shape} and {goal.shape}")
     want = (cfg.num_control_points, 3)
     for name, a in (("mu0", mu0), ("sigma0", sigma0)):
         if a.shape[-2:] != want or a.ndim not in (2, 3):
-            raise ValueError(f"cem_plan: {name} has shape {a.shape}; the {cfg.sampler!r} sampler "
+            raise InvalidInputError(f"cem_plan: {name} has shape {a.shape}; the {cfg.sampler!r} sampler "
                              f"needs [{want[0]}, 3] or [N, {want[0]}, 3] (see Prior.arrays)")
 
 

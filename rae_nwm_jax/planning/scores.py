@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from rae_nwm_jax.errors import InvalidInputError
+
 _NORM_EPS = 1e-12  # as torch.nn.functional.normalize: divide by max(|z|, eps)
 
 
@@ -16,7 +18,7 @@ def dino_distance(pred, goal):
       ``[...]``: per-frame distance in [0, 2]; 0 when every position points the same way.
     """
     if pred.shape[-2:] != goal.shape[-2:]:
-        raise ValueError(f"dino_distance: token shapes differ, pred {pred.shape} vs goal {goal.shape} "
+        raise InvalidInputError(f"dino_distance: token shapes differ, pred {pred.shape} vs goal {goal.shape} "
                          "(expected [..., L, D] for both)")
     pred = pred.astype(jnp.float32)
     goal = goal.astype(jnp.float32)

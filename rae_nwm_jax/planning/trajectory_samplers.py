@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rae_nwm_jax.data.actions import unnormalize_xy
+from rae_nwm_jax.errors import InvalidInputError, UnknownKeyError
 
 SAMPLER_CONTROL_POINTS = {"curve": 3, "line": 1}
 
@@ -45,7 +46,7 @@ PRIORS = {
 def get_prior(dataset: str) -> Prior:
     """The planning prior for ``dataset``; unknown names get an error listing the known ones."""
     if dataset not in PRIORS:
-        raise KeyError(f"no CEM prior for dataset {dataset!r}; known: {sorted(PRIORS)} "
+        raise UnknownKeyError(f"no CEM prior for dataset {dataset!r}; known: {sorted(PRIORS)} "
                        "(use 'default' or pass a Prior)")
     return PRIORS[dataset]
 
@@ -53,7 +54,7 @@ def get_prior(dataset: str) -> Prior:
 def num_control_points(sampler: str) -> int:
     """Control points per candidate for ``sampler`` ("curve" -> 3, "line" -> 1)."""
     if sampler not in SAMPLER_CONTROL_POINTS:
-        raise ValueError(f"unknown trajectory sampler {sampler!r}; choose one of "
+        raise InvalidInputError(f"unknown trajectory sampler {sampler!r}; choose one of "
                          f"{sorted(SAMPLER_CONTROL_POINTS)}")
     return SAMPLER_CONTROL_POINTS[sampler]
 

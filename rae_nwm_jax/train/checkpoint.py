@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +26,12 @@ import jax
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from rae_nwm_jax.errors import InputError, InputFileNotFoundError, InvalidInputError
+
 log = logging.getLogger(__name__)
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(InputError, RuntimeError):
     """No readable checkpoint although step directories exist."""
 
 
@@ -61,12 +64,16 @@ class Checkpointer:
         """Block until pending async saves are on disk (before exiting or inspecting files)."""
         self.manager.wait_until_finished()
 
-    def restore(self, abstract_state, data_iterator=None, step: int | None = None) -> tuple[int, Any] | None:
+    def restore(self, abstract_state, data_iterator=None, step: int | None = None,
+                config: dict | None = None) -> tuple[int, Any] | None:
         """Restore the newest readable checkpoint (or exactly ``step``) onto ``abstract_state``'s shardings.
 
         ``abstract_state``: TrainState of ``jax.ShapeDtypeStruct`` with ``sharding`` set (the target mesh).
         ``data_iterator`` (optional) is restored in place; it needs a checkpoint written by the same
-        number of processes. Returns ``(step, state)`` or ``None`` when there is no checkpoint. Raises
+        number of processes. ``config`` (optional): the run's config; a checkpoint saved with another
+        ``model`` section raises ``CheckpointError`` naming the differences before anything is read
+        or moved. Only an unreadable step is moved aside (``<step>.corrupt``) before trying the one
+        before it. Returns ``(step, state)`` or ``None`` when there is no checkpoint. Raises
         ``CheckpointError`` when checkpoints exist but none is readable.
         """
         steps = self.all_steps()
@@ -78,6 +85,15 @@ class Checkpointer:
         for s in reversed(steps):
             if data_iterator is not None:
                 self._check_data_topology(s)
+            saved = _saved_config(Path(self.directory) / str(s))
+            if config is not None and saved is not None:
+                diff = model_differences(saved, config)
+                if diff:
+                    raise CheckpointError(
+                        f"checkpoint {self.directory}/{s} was trained with another model config ({'; '.join(diff)}). "
+                        "Nothing was changed. To resume it, run with the model config it was saved with; to train "
+                        "this config, pass a new --workdir"
+                    )
             try:
                 state = self.manager.restore(s, args=ocp.args.Composite(
                     state=ocp.args.StandardRestore(abstract_state)))["state"]
@@ -131,15 +147,35 @@ class Checkpointer:
         self.close()
 
 
-def _newest_step_dir(d: Path) -> Path | None:
-    """``d`` itself, or the newest ``<step>`` under ``d`` or ``d/checkpoints``, holding ``state/`` + ``config/``."""
+def _saved_config(step_dir: Path) -> dict | None:
+    """The config saved with a checkpoint step, or None when it cannot be read."""
+    try:
+        return json.loads((step_dir / "config" / "metadata").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def model_differences(saved: dict, requested: dict) -> list[str]:
+    """``"model.<key>: saved X, requested Y"`` for each model field that differs (the fields that
+    decide the parameter shapes and the network); empty when the two agree."""
+    from rae_nwm_jax.model.world_model import LEGACY_FIELDS
+
+    a = {k: v for k, v in saved.get("model", {}).items() if k not in LEGACY_FIELDS}
+    b = {k: v for k, v in requested.get("model", {}).items() if k not in LEGACY_FIELDS}
+    norm = lambda v: list(v) if isinstance(v, tuple) else v  # noqa: E731 - JSON turns tuples into lists
+    return [f"model.{k}: saved {a.get(k)!r}, requested {b.get(k)!r}"
+            for k in sorted(set(a) | set(b)) if norm(a.get(k)) != norm(b.get(k))]  # fmt: skip
+
+
+def _step_dirs(d: Path) -> list[Path]:
+    """``[d]`` when ``d`` is one step, else the ``<step>`` folders under ``d/checkpoints`` or ``d``, newest first."""
     if (d / "state").is_dir() and (d / "config").is_dir():
-        return d
+        return [d]
     for root in (d / "checkpoints", d):
-        steps = sorted((int(p.name), p) for p in root.glob("*") if p.name.isdigit() and (p / "state").is_dir())
+        steps = sorted(((int(p.name), p) for p in root.glob("*") if p.name.isdigit() and p.is_dir()), reverse=True)
         if steps:
-            return steps[-1][1]
-    return None
+            return [p for _, p in steps]
+    return []
 
 
 def load_trained_world_model(workdir, weights: str = "ema"):
@@ -149,13 +185,26 @@ def load_trained_world_model(workdir, weights: str = "ema"):
     from rae_nwm_jax.model.world_model import config_from_dict
 
     if weights not in ("ema", "params"):
-        raise ValueError(f"weights must be 'ema' or 'params' for a training checkpoint, got {weights!r}")
+        raise InvalidInputError(f"weights must be 'ema' or 'params' for a training checkpoint, got {weights!r}")
     d = Path(workdir).absolute()
-    step = _newest_step_dir(d)
-    if step is None:
-        raise FileNotFoundError(f"{d} is neither a world-model folder (config.json + variables/) nor a training "
+    steps = _step_dirs(d)
+    if not steps:
+        raise InputFileNotFoundError(f"{d} is neither a world-model folder (config.json + variables/) nor a training "
                                 "workdir (checkpoints/<step>/state + config)")
-    cfg = config_from_dict(json.loads((step / "config" / "metadata").read_text()), str(step / "config"))
-    with ocp.StandardCheckpointer() as ckptr:
-        state = ckptr.restore(step / "state")
-    return cfg, {"params": state["ema_params" if weights == "ema" else "params"], "constants": state["constants"]}
+    failures = []
+    for step in steps:
+        try:
+            saved = _saved_config(step)
+            if saved is None:
+                raise InvalidInputError(f"{step / 'config' / 'metadata'} is missing or not JSON")
+            cfg = config_from_dict(saved, str(step / "config"))
+            with ocp.StandardCheckpointer() as ckptr:
+                state = ckptr.restore(step / "state")
+            leaves = {"params": state["ema_params" if weights == "ema" else "params"], "constants": state["constants"]}
+        except Exception as e:  # noqa: BLE001 - any read failure means this step is unusable; try the previous
+            failures.append(f"{step} is unreadable ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})")
+            continue
+        if failures:
+            warnings.warn("; ".join(failures) + f"; using checkpoint {step}", RuntimeWarning, stacklevel=2)
+        return cfg, leaves
+    raise CheckpointError(f"no readable checkpoint in {d}:\n  " + "\n  ".join(failures))

@@ -17,6 +17,8 @@ import os
 
 import jax
 
+from rae_nwm_jax.errors import InvalidInputError
+
 _ENV_COORD = "RAE_NWM_COORDINATOR"
 _ENV_NPROC = "RAE_NWM_NUM_PROCESSES"
 _ENV_PID = "RAE_NWM_PROCESS_ID"
@@ -25,11 +27,11 @@ _ENV_PID = "RAE_NWM_PROCESS_ID"
 def _int_env(name: str) -> int:
     value = os.environ.get(name)
     if value is None:
-        raise ValueError(f"{_ENV_COORD} is set but {name} is not: set both {_ENV_NPROC} and {_ENV_PID}")
+        raise InvalidInputError(f"{_ENV_COORD} is set but {name} is not: set both {_ENV_NPROC} and {_ENV_PID}")
     try:
         return int(value)
     except ValueError:
-        raise ValueError(f"environment variable {name}={value!r} must be an integer") from None
+        raise InvalidInputError(f"environment variable {name}={value!r} must be an integer") from None
 
 
 def _is_multitask_slurm() -> bool:
@@ -53,10 +55,10 @@ def maybe_initialize_distributed() -> dict:
     if _ENV_COORD in os.environ:
         coord = os.environ[_ENV_COORD]
         if ":" not in coord:
-            raise ValueError(f"{_ENV_COORD}={coord!r} must be host:port, e.g. 127.0.0.1:12355")
+            raise InvalidInputError(f"{_ENV_COORD}={coord!r} must be host:port, e.g. 127.0.0.1:12355")
         nproc, pid = _int_env(_ENV_NPROC), _int_env(_ENV_PID)
         if not 0 <= pid < nproc:
-            raise ValueError(f"{_ENV_PID}={pid} must be in [0, {_ENV_NPROC}={nproc})")
+            raise InvalidInputError(f"{_ENV_PID}={pid} must be in [0, {_ENV_NPROC}={nproc})")
         _set_cpu_collectives()
         jax.distributed.initialize(coordinator_address=coord, num_processes=nproc, process_id=pid)
         return _describe("explicit")

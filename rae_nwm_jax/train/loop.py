@@ -28,6 +28,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from rae_nwm_jax.errors import ConfigError, InvalidInputError, UnknownKeyError
 from rae_nwm_jax.train import sharding as shd
 from rae_nwm_jax.train.checkpoint import Checkpointer
 from rae_nwm_jax.train.metrics import MetricWriter
@@ -45,28 +46,102 @@ def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:
     """``["train.lr=2e-4", "mesh.fsdp=2"]`` -> a copy of ``config`` with those leaves replaced.
 
     Values are Python literals (numbers, strings, tuples, None, True); anything else is kept as a
-    string. Only existing keys can be set, so a typo fails loudly instead of being ignored.
+    string. Only existing keys can be set, so a typo fails loudly instead of being ignored, and each
+    value is cast to the type of the value it replaces (:func:`cast_override`).
     """
     config = copy.deepcopy(config)
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"override {item!r} must look like section.key=value")
+            raise ConfigError(f"override {item!r} must look like section.key=value")
         dotted, raw = item.split("=", 1)
         *parents, leaf = dotted.strip().split(".")
         node = config
         for i, p in enumerate(parents):
             if not isinstance(node.get(p), dict):
-                raise KeyError(f"override {item!r}: {'.'.join(parents[:i + 1])!r} is not a config section; "
+                raise UnknownKeyError(f"override {item!r}: {'.'.join(parents[:i + 1])!r} is not a config section; "
                                f"sections here: {sorted(k for k, v in node.items() if isinstance(v, dict))}")
             node = node[p]
         if leaf not in node:
-            raise KeyError(f"override {item!r}: no key {leaf!r} under {'.'.join(parents) or 'the top level'}; "
+            raise UnknownKeyError(f"override {item!r}: no key {leaf!r} under {'.'.join(parents) or 'the top level'}; "
                            f"keys there: {sorted(node)}")
-        try:
-            node[leaf] = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
-            node[leaf] = raw
+        node[leaf] = cast_override(dotted.strip(), raw, node[leaf])
     return config
+
+
+def cast_override(key: str, raw: str, current):
+    """``raw`` (the text after ``=``) as a value of ``current``'s type, or ``ConfigError`` naming ``key``.
+
+    bool keys take True/False/true/false/1/0; int keys integers; float keys any number; tuple and
+    list keys a literal sequence, a bare word becoming a one-element one (``data.datasets=recon``);
+    str keys the text itself; keys whose value is None take any literal (else the text).
+    """
+    try:
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        value = raw
+    want = type(current)
+
+    def bad(what):
+        return ConfigError(f"--set {key}={raw}: {key} takes {what} (it is {current!r}), got {raw!r}")
+
+    if isinstance(current, dict):
+        raise bad("a section, not a value")
+    if current is None:
+        return value
+    if isinstance(current, bool):
+        if isinstance(value, bool) or value in (0, 1):
+            return bool(value)
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise bad("True or False")
+    if isinstance(current, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise bad("an integer")
+    if isinstance(current, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise bad("a number")
+    if isinstance(current, (tuple, list)):
+        if isinstance(value, str):
+            value = (value,)
+        if not isinstance(value, (tuple, list)):
+            raise bad("a sequence, e.g. (a, b)")
+        return want(value)
+    if isinstance(current, str):
+        return raw if not isinstance(value, str) else value
+    return value
+
+
+# Range checks made before anything is built or compiled: (section, key, predicate, what it must be).
+_RANGES = [
+    ("train", "num_steps", lambda v: v >= 0, ">= 0"),
+    ("train", "global_batch", lambda v: v >= 1, ">= 1"),
+    ("train", "log_every", lambda v: v >= 1, ">= 1"),
+    ("train", "checkpoint_every", lambda v: v >= 1, ">= 1"),
+    ("train", "keep_checkpoints", lambda v: v >= 1, ">= 1"),
+    ("train", "eval_every", lambda v: v >= 0, ">= 0 (0 = no evaluation)"),
+    ("train", "eval_batches", lambda v: v >= 1, ">= 1"),
+    ("train", "lr", lambda v: v > 0, "> 0"),
+    ("train", "ema_decay", lambda v: 0 <= v <= 1, "in [0, 1]"),
+    ("train", "grad_clip", lambda v: v is None or v > 0, "> 0 or None"),
+    ("data", "goals_per_obs", lambda v: v >= 1, ">= 1"),
+]
+
+
+def check_train_config(config: dict) -> None:
+    """``ConfigError`` naming the first out-of-range value of :data:`_RANGES` present in ``config``."""
+    for section, key, ok, what in _RANGES:
+        if key in config.get(section, {}):
+            value = config[section][key]
+            try:
+                fine = ok(value)
+            except TypeError:
+                fine = False
+            if not fine:
+                raise ConfigError(f"{section}.{key}={value!r}: must be {what}")
 
 
 # ------------------------------------------------------------------------------------------- data
@@ -100,7 +175,7 @@ def synthetic_iterator(config: dict, process_index: int, process_count: int, spl
 
 def _per_host_batch(global_batch: int, process_count: int) -> int:
     if global_batch % process_count:
-        raise ValueError(f"train.global_batch={global_batch} is not divisible by the {process_count} processes")
+        raise InvalidInputError(f"train.global_batch={global_batch} is not divisible by the {process_count} processes")
     return global_batch // process_count
 
 
@@ -110,7 +185,7 @@ def nwm_iterator(config: dict, process_index: int, process_count: int, split: st
 
     m, d, t = config["model"], config["data"], config["train"]
     if d["token_cache"] is None:
-        raise ValueError("data.token_cache is required for training: build it with the token-cache command "
+        raise InvalidInputError("data.token_cache is required for training: build it with the token-cache command "
                          "(the model is trained on encoder tokens, not images)")
     sampling = pipeline.SamplingConfig(context=m["context"], goals_per_obs=d["goals_per_obs"],
                                        max_horizon=d["max_horizon"], image_size=d["image_size"])
@@ -134,7 +209,7 @@ def make_data_iterator(config: dict, split: str = "train"):
     """
     source = config["data"]["source"]
     if source not in _SOURCES:
-        raise ValueError(f"data.source must be one of {sorted(_SOURCES)}, got {source!r}")
+        raise InvalidInputError(f"data.source must be one of {sorted(_SOURCES)}, got {source!r}")
     return _SOURCES[source](config, jax.process_index(), jax.process_count(), split)
 
 
@@ -183,6 +258,12 @@ class _Preemption:
         signal.signal(signal.SIGTERM, self._previous)
 
 
+def _say(message: str) -> None:
+    """A line the user should always see (process 0), whatever the logging configuration."""
+    if jax.process_index() == 0:
+        print(message, flush=True)
+
+
 def _scalar_metrics(metrics) -> dict:
     return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
@@ -222,6 +303,7 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Ca
     Returns ``{"status": "done"|"preempted"|"nonfinite", "step": int, "losses": [float, ...] (this call's
     steps), "state": TrainState}``.
     """
+    check_train_config(config)
     tcfg, mcfg = config["train"], config["mesh"]
     mesh = shd.make_mesh(mcfg, devices)
     init_fn, apply_fn, condition_fn = model or build_world_model(config)
@@ -239,16 +321,23 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Ca
     data_iter = data_fn(config, "train")
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=int(tcfg["keep_checkpoints"]),
                         async_save=bool(tcfg["async_checkpointing"]))
-    restored = ckpt.restore(shd.with_shardings(abstract, state_sh), data_iter)
+    restored = ckpt.restore(shd.with_shardings(abstract, state_sh), data_iter, config=config)
+    history = os.path.exists(os.path.join(workdir, "metrics.jsonl"))
     if restored is None:
         state = jax.jit(init_state, out_shardings=state_sh)(init_key)
         start = 0
+        if history:
+            _say(f"{workdir} holds metrics.jsonl from an earlier run but no checkpoint: starting a new run at "
+                 "step 0 (its old records move to metrics.dropped.jsonl)")
     else:
         start, state = restored
-        log.info("resumed from %s/%d", ckpt.directory, start)
+        _say(f"resumed from {ckpt.directory}/{start}")
 
     num_steps = int(tcfg["num_steps"])
-    writer = MetricWriter(workdir, tensorboard=bool(tcfg["tensorboard"]))
+    writer = MetricWriter(workdir, tensorboard=bool(tcfg["tensorboard"]), resume_step=start if history else None)
+    if writer.dropped and restored is not None:
+        _say(f"moved {writer.dropped} metrics records after step {start} (written after that checkpoint, about "
+             "to be replayed) to metrics.dropped.jsonl")
     losses, status = [], "done"
     if start >= num_steps:
         ckpt.close()
@@ -281,8 +370,12 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Ca
                 steps_since += 1
                 progress.update(1)
                 if not m.pop("finite"):
-                    log.error("step %d: loss=%s grad_norm=%s is not finite; stopping. The newest checkpoint in %s "
-                              "is the last good state.", step, m["loss"], m["grad_norm"], ckpt.directory)
+                    ckpt.wait()
+                    good = ckpt.all_steps()
+                    where = (f"checkpoint {ckpt.directory}/{good[-1]} is the last good state" if good else
+                             "no checkpoint was written yet")
+                    log.error("step %d: loss=%s grad_norm=%s is not finite; stopping (%s). Look for NaN or inf in "
+                              "the data (e.g. the token cache) before resuming.", step, m["loss"], m["grad_norm"], where)
                     writer.write(step, m)
                     status = "nonfinite"
                     break

@@ -9,6 +9,8 @@ from __future__ import annotations
 import jax
 import optax
 
+from rae_nwm_jax.errors import InvalidInputError
+
 
 def learning_rate_schedule(train_cfg: dict) -> optax.Schedule:
     """Linear decay ``lr -> end_lr`` over ``decay_steps`` (after optional linear warmup), then constant."""
@@ -16,7 +18,7 @@ def learning_rate_schedule(train_cfg: dict) -> optax.Schedule:
     warmup = int(train_cfg["warmup_steps"])
     decay_steps = int(train_cfg["decay_steps"] or train_cfg["num_steps"])
     if decay_steps <= warmup:
-        raise ValueError(f"train.decay_steps={decay_steps} must exceed train.warmup_steps={warmup}")
+        raise InvalidInputError(f"train.decay_steps={decay_steps} must exceed train.warmup_steps={warmup}")
     decay = optax.linear_schedule(lr, end_lr, decay_steps - warmup)
     if warmup == 0:
         return decay

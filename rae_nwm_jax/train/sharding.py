@@ -22,6 +22,7 @@ import numpy as np
 import optax
 from jax.sharding import NamedSharding, PartitionSpec as P
 
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.train.state import TrainState
 
 BATCH_AXES = ("data", "fsdp")
@@ -33,13 +34,13 @@ def make_mesh(mesh_cfg: dict, devices=None) -> jax.sharding.Mesh:
     n = len(devices)
     data, fsdp = int(mesh_cfg["data"]), int(mesh_cfg["fsdp"])
     if data == -1 and fsdp == -1:
-        raise ValueError("mesh.data and mesh.fsdp cannot both be -1")
+        raise InvalidInputError("mesh.data and mesh.fsdp cannot both be -1")
     if data == -1:
         data = n // fsdp
     elif fsdp == -1:
         fsdp = n // data
     if data * fsdp != n:
-        raise ValueError(f"mesh data={data} x fsdp={fsdp} = {data * fsdp} devices, but {n} are available; "
+        raise InvalidInputError(f"mesh data={data} x fsdp={fsdp} = {data * fsdp} devices, but {n} are available; "
                          "set mesh.data / mesh.fsdp (e.g. --set mesh.data=-1) to match")
     auto = jax.sharding.AxisType.Auto
     return jax.make_mesh((data, fsdp), ("data", "fsdp"), axis_types=(auto, auto), devices=devices)
@@ -77,7 +78,7 @@ def param_partition_specs(params, mesh: jax.sharding.Mesh, mesh_cfg: dict):
                 if action == "replicate":
                     return P()
                 if len(action) != len(leaf.shape):
-                    raise ValueError(f"mesh.rules: spec {action} for {name!r} has {len(action)} entries "
+                    raise InvalidInputError(f"mesh.rules: spec {action} for {name!r} has {len(action)} entries "
                                      f"but the param has shape {leaf.shape}")
                 return P(*action)
         return P()
@@ -113,7 +114,7 @@ def make_global_batch(local_batch: dict, mesh) -> dict:
         x = np.asarray(x)
         global_shape = (x.shape[0] * nproc, *x.shape[1:])
         if global_shape[0] % n_shards:
-            raise ValueError(f"batch field {path_name(path)!r}: global batch {global_shape[0]} "
+            raise InvalidInputError(f"batch field {path_name(path)!r}: global batch {global_shape[0]} "
                              f"(= {x.shape[0]} per host x {nproc} hosts) is not divisible by the "
                              f"{n_shards} data x fsdp shards; change train.global_batch or the mesh")
         return jax.make_array_from_process_local_data(batch_sharding(mesh, x.ndim), x, global_shape)
