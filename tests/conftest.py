@@ -52,7 +52,8 @@ def installed(tmp_path_factory):
                     "--no-index", "-q", str(wheel)], check=True, capture_output=True, timeout=600)  # fmt: skip
     empty = base / "empty"
     empty.mkdir()
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "XLA_FLAGS")}
+    # One real CPU device as a user has; backend O0 as in this process (it only speeds up compiling).
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"}, "XLA_FLAGS": "--xla_backend_optimization_level=0"}
 
     def run(args, cwd=empty, timeout=900):
         return subprocess.run([str(venv / "bin" / "rae-nwm"), *args], cwd=cwd, env=env, capture_output=True, text=True,

@@ -57,6 +57,8 @@ def test_matmul_gradients_match_xla_including_per_example_grads():
     for got, want in zip(jax.grad(lambda x, w: loss(blas.matmul, x, w), (0, 1))(x, w),
                          jax.grad(lambda x, w: loss(jnp.matmul, x, w), (0, 1))(x, w)):  # fmt: skip
         _close(got, want)
+    dx, dw = _rand(4, 6, 16, seed=3), _rand(16, 9, seed=4)
+    _close(jax.jvp(blas.matmul, (x, w), (dx, dw))[1], dx @ w + x @ dw)  # forward mode
     per_example = jax.vmap(jax.grad(lambda x, w: loss(blas.matmul, x[None], w), 1), (0, None))(x, w)
     want = jax.vmap(jax.grad(lambda x, w: loss(jnp.matmul, x[None], w), 1), (0, None))(x, w)
     _close(per_example, want)
@@ -135,10 +137,11 @@ def test_kernel_is_built_once_into_the_cache(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [lib.name] and lib.stat().st_mtime_ns == mtime
 
 
-def test_world_model_blas_matches_xla_values_gradients_and_jvp():
-    """The tiny CDiT-DH built with kernels="blas" vs "xla": outputs within 1e-5 of their scale,
-    gradients of a squared loss and a forward-mode derivative (jax.jvp) within 1e-4 of each leaf's
-    scale; the blas program holds the custom calls, the default one none."""
+def test_world_model_blas_matches_xla_values_and_gradients():
+    """The tiny CDiT-DH built with kernels="blas" vs "xla": outputs within 1e-5 of their scale and
+    gradients of a squared loss within 1e-4 of each leaf's scale (reverse mode through the kernels'
+    JVPs); the blas program holds the custom calls, the default one none. Forward mode (jax.jvp) is
+    checked per kernel below."""
     cfg = WorldModelConfig(in_dim=16, grid=4, hidden=32, depth=1, heads=2, context=2, head_hidden=48, head_depth=1,
                            head_heads=2, fourier_dim=8)  # fmt: skip
     variables = init_world_model(cfg, jax.random.key(0))
@@ -162,11 +165,6 @@ def test_world_model_blas_matches_xla_values_gradients_and_jvp():
     for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(grads["blas"]), jax.tree.leaves(grads["xla"])):
         want = np.asarray(want)
         np.testing.assert_allclose(np.asarray(got), want, atol=1e-4 * (np.abs(want).max() + 1e-6), err_msg=str(path))
-    tangent = jnp.asarray(_rand(3, 16, 16, seed=2))
-    jvps = {impl: jax.jvp(lambda x: forward(impl, variables["params"], x), (inputs[0],), (tangent,))[1]
-            for impl in ("xla", "blas")}  # fmt: skip
-    np.testing.assert_allclose(np.asarray(jvps["blas"]), np.asarray(jvps["xla"]),
-                               atol=1e-4 * (float(jnp.abs(jvps["xla"]).max()) + 1e-6))  # fmt: skip
 
 
 def test_blas_attention_matches_xla_values_gradients_and_vmap():
@@ -192,6 +190,11 @@ def test_blas_attention_matches_xla_values_gradients_and_vmap():
     g_xla = jax.grad(lambda *a: loss("xla", *a), argnums=(0, 1, 2))(q, kk, v)
     for g, g_ref in zip(g_blas, g_xla):
         np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=0, atol=1e-5 * float(jnp.abs(g_ref).max()))
+    # forward mode (jax.jvp) through the kernel: the XLA formulation's tangent
+    tangents = (w, 0.5 * v, v)
+    t_blas = jax.jvp(lambda *a: scaled_dot_product(*a, "blas"), (q, kk, v), tangents)[1]
+    t_xla = jax.jvp(lambda *a: scaled_dot_product(*a, "xla"), (q, kk, v), tangents)[1]
+    np.testing.assert_allclose(np.asarray(t_blas), np.asarray(t_xla), rtol=0, atol=1e-5 * float(jnp.abs(t_xla).max()))
     # vmap over an extra leading axis (CEM-style batching), k and v shared across it
     qs = jnp.stack([q, 0.5 * q])
     vm = jax.vmap(lambda q: scaled_dot_product(q, kk, v, "blas"))(qs)

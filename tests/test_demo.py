@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rae_nwm_jax.demo import run_demo
+from rae_nwm_jax.demo import Stage, run_demo
 
 from helpers import miniworld_env_or_skip
 
@@ -64,7 +64,22 @@ def test_rerun_reuses_finished_stages(demo_dir):
     again = run_demo(out, overrides=TINY)
     assert again["checks"] == metrics["checks"]
     assert {p.parent.name: p.read_text() for p in out.glob("*/stage.json")} == marks  # nothing redone
-    # A changed input redoes that stage and what depends on it, not the stages before it.
-    run_demo(out, overrides=[*TINY[:-1], "demo.nav_samples=10"])
-    after = {p.parent.name: p.read_text() for p in out.glob("*/stage.json")}
-    assert after["train_flow"] == marks["train_flow"] and after["eval"] != marks["eval"]
+
+
+def test_stage_redoes_only_what_changed(tmp_path):
+    """The demo's unit of reuse: same inputs keep a finished stage; changed inputs wipe and redo it;
+    an unfinished stage keeps its partial content (the token cache and checkpoints resume); a stage
+    whose inputs name an upstream stage's key is redone when that one changes."""
+    up = Stage(tmp_path, "up", {"n": 1})
+    (up.dir / "result.txt").write_text("a")
+    up.finish({"value": 1})
+    down = Stage(tmp_path, "down", {"up": up.key, "k": 2})
+    (down.dir / "partial.txt").write_text("half")
+    again = Stage(tmp_path, "up", {"n": 1})
+    assert again.done and again.result["value"] == 1 and (again.dir / "result.txt").read_text() == "a"
+    resumed = Stage(tmp_path, "down", {"up": up.key, "k": 2})
+    assert not resumed.done and (resumed.dir / "partial.txt").is_file()  # interrupted: kept for resuming
+    changed = Stage(tmp_path, "up", {"n": 2})
+    assert not changed.done and not (changed.dir / "result.txt").exists() and changed.key != up.key
+    redo = Stage(tmp_path, "down", {"up": changed.key, "k": 2})
+    assert not redo.done and not (redo.dir / "partial.txt").exists()

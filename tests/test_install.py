@@ -3,6 +3,8 @@ package, and the console script runs `params` and a few steps of `train` (the de
 same install is in test_demo.py)."""
 
 import json
+import math
+import os
 import subprocess
 
 import pytest
@@ -18,13 +20,26 @@ def test_wheel_install_runs_params_and_train_from_an_empty_folder(installed, tmp
                             "import rae_nwm_jax.configs as c; print(c.CONFIG_DIR)"],
                            capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
     assert str(installed.venv / "lib") in probe.stdout, probe  # the installed copy, not this checkout
+    # A few steps of the real tiny CDiT-DH through the console script (this also is the CLI training
+    # test): JSONL metrics with the gate statistics, TensorBoard events, a final checkpoint; a
+    # second call resumes, says so and has nothing to do; a typo in --set is a user error.
     workdir = tmp_path / "run"
-    out = installed(["train", "--config", "tiny_cpu", "--workdir", str(workdir), "--set", "train.num_steps=2",
-                     "--set", "train.checkpoint_every=2", "--set", "train.progress=False",
-                     "--set", "train.tensorboard=False"])  # fmt: skip
+    argv = ["train", "--config", "tiny_cpu", "--workdir", str(workdir), "--set", "train.num_steps=2",
+            "--set", "train.progress=False", "--set", "model.depth=1"]
+    out = installed(argv)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "done at step 2" in out.stdout
-    steps = [json.loads(line)["step"] for line in (workdir / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [1, 2] and (workdir / "checkpoints" / "2").is_dir()
+    assert f"{workdir}: done at step 2" in out.stdout
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2]
+    for key in ("loss", "grad_norm", "lr", "observations_per_s", "gate/mean", "gate/p_dyn_median"):
+        assert math.isfinite(records[0][key]), key
+    assert 0.0 < records[0]["gate/mean"] < 1.0  # a sigmoid gate
+    assert records[0]["lr"] == pytest.approx(1e-3)
+    assert os.listdir(workdir / "tensorboard") and (workdir / "checkpoints" / "2").is_dir()
+    again = installed(argv)
+    assert again.returncode == 0 and f"resumed from {workdir / 'checkpoints'}/2" in again.stdout
+    assert len((workdir / "metrics.jsonl").read_text().splitlines()) == 2
+    typo = installed(["train", "--config", "tiny_cpu", "--workdir", str(workdir), "--set", "train.lrr=1"])
+    assert typo.returncode == 2 and "no key 'lrr' under train" in typo.stderr and "Traceback" not in typo.stderr
     bad = installed(["params", "--config", "no_such_preset"])
     assert bad.returncode == 2 and "rae_nwm_b" in bad.stderr and "Traceback" not in bad.stderr

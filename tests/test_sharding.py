@@ -78,8 +78,9 @@ def test_data4_fsdp2_matches_single_device_for_20_steps(tmp_path):
 
 @pytest.mark.slow
 def test_tiny_cdit_dh_data4_fsdp2_matches_single_device(tmp_path):
-    """The same property on the real tiny CDiT-DH (configs/tiny_cpu.py, one block): 20 steps, 1e-5 relative."""
-    base = ["train.num_steps=20", "train.progress=False", "train.tensorboard=False", "train.checkpoint_every=1000",
+    """The same property on the real tiny CDiT-DH (configs/tiny_cpu.py, one block): 5 steps, 1e-5 relative
+    (the stand-in test above runs 20)."""
+    base = ["train.num_steps=5", "train.progress=False", "train.tensorboard=False", "train.checkpoint_every=1000",
             "model.depth=1"]
     one = train(apply_overrides(load_config("tiny_cpu"), base), str(tmp_path / "one"), devices=jax.devices()[:1])
     config8 = apply_overrides(load_config("tiny_cpu"), base + ["mesh.data=4", "mesh.fsdp=2"])

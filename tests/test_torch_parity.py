@@ -85,6 +85,10 @@ def test_each_reference_tensor_matters():
 
 
 @pytest.mark.slow
-def test_full_cdit_b2_ddt_parity():
-    cfg = _check({}, n=1)
-    assert (cfg.depth, cfg.hidden, cfg.heads, cfg.head_hidden, cfg.head_heads, cfg.context) == (12, 768, 12, 2048, 16, 4)
+def test_full_width_cdit_b2_ddt_parity():
+    # CDiT-B/2 + DDT head at full width (768 / 2048, 12 / 16 heads, 16x16 tokens, context 4) with
+    # 2 backbone blocks and 1 head block instead of 12 and 2: every block is the same code on
+    # the same shapes, so depth adds run time, not coverage (the depth-12 program is lowered in
+    # test_model.py and test_train_step.py).
+    cfg = _check({"depth": 2, "head_depth": 1}, n=1)
+    assert (cfg.depth, cfg.hidden, cfg.heads, cfg.head_hidden, cfg.head_heads, cfg.context) == (2, 768, 12, 2048, 16, 4)

@@ -6,8 +6,6 @@ the tiny CDiT-DH takes tens of seconds on a loaded two-core machine; the machine
 (sharding, checkpoints, resume, multi-process) does not depend on what the network is.
 """
 
-import json
-import os
 
 import flax.linen as nn
 import jax
@@ -16,7 +14,6 @@ import numpy as np
 import optax
 import pytest
 
-from rae_nwm_jax.cli import main
 from rae_nwm_jax.configs import load_config
 from rae_nwm_jax.train.loop import apply_overrides, train
 from rae_nwm_jax.train.optim import ema_update, learning_rate_schedule, make_optimizer
@@ -220,26 +217,6 @@ def test_overrides_are_cast_to_the_type_they_replace_and_ranges_checked_up_front
     check_train_config(config)
 
 
-def test_cli_train_on_tiny_cdit_dh_writes_metrics_and_tensorboard(tmp_path, capsys):
-    """`rae-nwm train` with the real tiny CDiT-DH (one block, to compile faster) on all 8 devices: two
-    steps, JSONL metrics with the gate statistics, TensorBoard events, a final checkpoint; a second
-    call resumes and has nothing to do."""
-    argv = ["train", "--config", "tiny_cpu", "--workdir", str(tmp_path), "--set", "train.num_steps=2",
-            "--set", "train.progress=False", "--set", "model.depth=1"]
-    assert main(argv) == 0
-    assert f"{tmp_path}: done at step 2" in capsys.readouterr().out
-    records = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
-    assert [r["step"] for r in records] == [1, 2]
-    for key in ("loss", "grad_norm", "lr", "observations_per_s", "gate/mean", "gate/p_dyn_median"):
-        assert np.isfinite(records[0][key]), key
-    assert 0.0 < records[0]["gate/mean"] < 1.0  # a sigmoid gate
-    assert records[0]["lr"] == pytest.approx(1e-3)
-    assert os.listdir(tmp_path / "tensorboard") and os.path.isdir(tmp_path / "checkpoints" / "2")
-    assert main(argv) == 0 and len(open(tmp_path / "metrics.jsonl").readlines()) == 2
-    assert main(["train", "--config", "tiny_cpu", "--workdir", str(tmp_path), "--set", "train.lrr=1"]) == 2
-    assert "no key 'lrr' under train" in capsys.readouterr().err
-
-
 @pytest.mark.slow
 def test_bfloat16_compute_keeps_float32_master_weights(tmp_path):
     """model.dtype=bfloat16 (bf16 activations): a finite loss, and params, Adam moments and EMA stay
@@ -255,9 +232,9 @@ def test_bfloat16_compute_keeps_float32_master_weights(tmp_path):
 
 
 @pytest.mark.slow
-def test_full_size_train_step_compiles_ahead_of_time():
-    # CDiT-B/2 + DDT head with the reference recipe (configs/rae_nwm_b.py): lower and compile one
-    # training step on abstract shapes (no parameter memory), so shape bugs at the paper size show here.
+def test_full_size_train_step_lowers_ahead_of_time():
+    # CDiT-B/2 + DDT head with the reference recipe (configs/rae_nwm_b.py): lower one training step
+    # on abstract shapes (no parameter memory), so shape bugs at the paper size show here.
     from rae_nwm_jax.configs import load_config
     from rae_nwm_jax.model.world_model import CDiTDH, abstract_variables, config_from_dict
     from rae_nwm_jax.train.optim import make_optimizer
@@ -275,13 +252,13 @@ def test_full_size_train_step_compiles_ahead_of_time():
     f32 = jnp.float32
     batch = {"context": jax.ShapeDtypeStruct((b, c, l, d), f32), "goals": jax.ShapeDtypeStruct((b, g, l, d), f32),
              "actions": jax.ShapeDtypeStruct((b, g, 3), f32), "rel_t": jax.ShapeDtypeStruct((b, g), f32)}
-    compiled = jax.jit(step).lower(state, batch, jax.random.key(0)).compile()
+    lowered = jax.jit(step).lower(state, batch, jax.random.key(0))  # compiling adds nothing to the shape check
     out_state, metrics = jax.eval_shape(step, state, batch, jax.random.key(0))
     assert jax.tree.map(lambda a: (a.shape, a.dtype), out_state.params) == \
         jax.tree.map(lambda a: (a.shape, a.dtype), state.params)
     assert set(metrics) >= {"loss", "grad_norm", "lr", "finite"}
     # The whole network is in the program: forward + backward of 4 samples is ~3 x 4 x 177 GFLOPs
     # (REFERENCE.md section 11); XLA's count must be at least the forward passes alone.
-    cost = compiled.cost_analysis()
+    cost = lowered.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     assert cost["flops"] > b * g * 170e9
