@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from rae_nwm_jax import options
-from rae_nwm_jax.cli import COMMANDS, _job_class, build_parser, main
+from rae_nwm_jax.cli import COMMANDS, _job_class, build_parser
 
 
 def _leaf(parser, name):

@@ -1,0 +1,134 @@
+"""Command-line flags declared on the job dataclasses themselves (``rae_nwm_jax.runners``).
+
+Each job field carries its one default and its help text; ``rae-nwm`` turns the fields into argparse
+flags (:func:`add_arguments`) and the parsed flags back into the job (:func:`from_args`), so no
+default is written twice. Types come from the default: ``bool`` -> a switch, ``int`` -> a count
+(>= 1, unless ``any_int``), ``float``, ``str``, a tuple -> one or more values; ``type=`` names it
+where the default is None. A field holding a config dataclass (e.g. ``CEMConfig``) lists the flags
+of the sub-fields it exposes in ``flags={"num_samples": ("--samples", "help"), ...}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+from typing import Any, Callable
+
+_REQUIRED = dataclasses.MISSING
+
+
+def option(default: Any = _REQUIRED, help: str = "", *, flag: str | None = None, choices=None, type=None,
+           positional: bool = False, any_int: bool = False, path: str | None = None, flags: dict | None = None,
+           nargs: str | None = None, **sub_options: dict):
+    """A job field with its command-line spelling. ``path``: ``"dir"`` or ``"file"`` for outputs that
+    are checked before any work (a file in place of a folder, a missing parent folder).
+    ``sub_options``: for a config field, per sub-field extras, e.g. ``sampler={"choices": (...)}``."""
+    meta = {"help": help, "flag": flag, "choices": choices, "type": type, "positional": positional,
+            "any_int": any_int, "path": path, "flags": flags, "nargs": nargs, **sub_options}  # fmt: skip
+    if default is _REQUIRED:
+        return dataclasses.field(metadata=meta)
+    if dataclasses.is_dataclass(default) or isinstance(default, (list, dict)):
+        return dataclasses.field(default_factory=lambda d=default: d, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def count(text: str) -> int:
+    """argparse type for sizes and counts: an integer >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def out_dir(text: str) -> str:
+    """argparse type for an output folder: refused up front if a file is in the way."""
+    if Path(text).exists() and not Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+    return text
+
+
+def out_file(text: str) -> str:
+    """argparse type for an output file: refused up front if it is a folder or its folder is missing."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder; name the output file")
+    if not path.absolute().parent.is_dir():
+        raise argparse.ArgumentTypeError(f"the folder {path.absolute().parent} does not exist")
+    return text
+
+
+def _default_of(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return _REQUIRED
+
+
+def _converter(value, meta) -> Callable | None:
+    if meta.get("path") == "dir":
+        return out_dir
+    if meta.get("path") == "file":
+        return out_file
+    if meta.get("type") is not None:
+        return meta["type"]
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return int if meta.get("any_int") else count
+    if isinstance(value, float):
+        return float
+    return str
+
+
+def _add(parser, dest: str, flag: str, default, meta: dict) -> None:
+    kw: dict = {"help": meta.get("help") or None, "dest": dest}
+    if meta.get("choices"):
+        kw["choices"] = meta["choices"]
+    if isinstance(default, bool):
+        parser.add_argument(flag, action="store_false" if default else "store_true", **kw)
+        return
+    sample = default[0] if isinstance(default, tuple) and default else default
+    conv = _converter(sample, meta)
+    if conv is not None:
+        kw["type"] = conv
+    if meta.get("nargs") == "append":  # a repeatable flag: --set a=1 --set b=2
+        parser.add_argument(flag, action="append", default=[], metavar="KEY=VALUE", **kw)
+        return
+    if isinstance(default, tuple) or meta.get("nargs"):
+        kw["nargs"] = meta.get("nargs") or "+"
+    if meta.get("positional"):
+        kw.pop("dest")
+        parser.add_argument(dest, **kw)
+        return
+    if default is _REQUIRED:
+        kw["required"] = True
+    else:
+        kw["default"] = default
+    parser.add_argument(flag, **kw)
+
+
+def add_arguments(parser: argparse.ArgumentParser, job_cls) -> None:
+    """Add one flag per field of ``job_cls`` (and per listed sub-field of its config fields)."""
+    for f in dataclasses.fields(job_cls):
+        meta, default = dict(f.metadata), _default_of(f)
+        if meta.get("flags"):
+            for sub, (flag, help_) in meta["flags"].items():
+                _add(parser, f"{f.name}.{sub}", flag, getattr(default, sub), {"help": help_, **meta.get(sub, {})})
+            continue
+        _add(parser, f.name, meta.get("flag") or "--" + f.name.replace("_", "-"), default, meta)
+
+
+def from_args(job_cls, ns: argparse.Namespace):
+    """The job ``job_cls`` holding the parsed flags."""
+    values = vars(ns)
+    kwargs = {}
+    for f in dataclasses.fields(job_cls):
+        if f.metadata.get("flags"):
+            sub = {s: values[f"{f.name}.{s}"] for s in f.metadata["flags"]}
+            kwargs[f.name] = dataclasses.replace(_default_of(f), **sub)
+        else:
+            value = values[f.name]
+            kwargs[f.name] = tuple(value) if isinstance(value, list) else value
+    return job_cls(**kwargs)

@@ -1,0 +1,25 @@
+"""One library function per job, the same for the command line, the demo and notebooks.
+
+Each runner takes a job dataclass (its fields are the job's settings, with their defaults and the
+help ``rae-nwm`` shows: ``rae_nwm_jax.options``) and returns a :class:`RunResult`. The CLI only
+parses flags into the job and prints ``result.text``.
+
+    from rae_nwm_jax.runners.evaluate import PlanJob, run_plan
+    res = run_plan(PlanJob(checkpoint="wm", cache="cache", data="data", dataset="recon", out="out"))
+    res.results["recon"]["ate"], res.paths
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+
+@dataclasses.dataclass
+class RunResult:
+    """``results``: the job's numbers (JSON-able); ``paths``: the files it wrote; ``text``: what the
+    command line prints (a report table, the paths)."""
+
+    results: dict
+    paths: list[Path] = dataclasses.field(default_factory=list)
+    text: str = ""

@@ -1,0 +1,108 @@
+"""Checkpoint jobs: outside checkpoints (Hugging Face DINOv2, the RAE decoder, the authors' RAE-NWM)
+into this package's folders, the world model back to the authors' layout, and parameter counts."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from rae_nwm_jax.options import count, option
+from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners.evaluate import TRUST_HELP
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamsJob:
+    """``rae-nwm params``: the parameter count of a world-model config, by part."""
+
+    config: str = option("rae_nwm_b", "config name (rae_nwm_jax/configs) or a path to a .py file")
+
+
+def run_params(job: ParamsJob) -> RunResult:
+    import contextlib
+    import io
+
+    from rae_nwm_jax.model.world_model import print_param_count
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        print_param_count(job.config)
+    return RunResult({}, [], buf.getvalue().rstrip("\n"))
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvertDinov2Job:
+    """``rae-nwm convert dinov2``: Hugging Face DINOv2 folder -> Flax encoder folder."""
+
+    src: str = option(help="local HF folder (config.json + model.safetensors or pytorch_model.bin)", positional=True)
+    out: str = option(help="output folder", positional=True, path="dir")
+    stats: str | None = option(None, "RAE latent statistics (stat.pt or .npz with mean, var) to bundle")
+
+
+def run_convert_dinov2(job: ConvertDinov2Job) -> RunResult:
+    from rae_nwm_jax.convert.hf_dinov2 import convert_dinov2
+
+    out = convert_dinov2(job.src, job.out, stats=job.stats)
+    return RunResult({"out": str(out)}, [Path(out)], str(out))
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvertDecoderJob:
+    """``rae-nwm convert rae-decoder``: the RAE decoder's PyTorch state_dict -> Flax decoder folder."""
+
+    src: str = option(help="decoder state_dict (model.pt)", positional=True)
+    out: str = option(help="output folder (config.json + orbax variables/)", positional=True, path="dir")
+    config: str | None = option(None, "decoder_config.json (HF ViTMAEConfig); default: released ViT-XL")
+    stats: str | None = option(None, "RAE latent statistics stat.pt {mean, var} used to un-normalise")
+    trust_checkpoint: bool = option(False, TRUST_HELP)
+
+
+def run_convert_decoder(job: ConvertDecoderJob) -> RunResult:
+    from rae_nwm_jax.convert.torch_rae_decoder import convert_rae_decoder_to_dir
+
+    conv = convert_rae_decoder_to_dir(job.src, job.out, config_json=job.config, stats=job.stats,
+                                      trust=job.trust_checkpoint)
+    text = "\n".join([f"{job.out}: {conv.cfg}", *(f"note: {n}" for n in conv.notes)])
+    return RunResult({"notes": conv.notes}, [Path(job.out)], text)
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvertRaenwmJob:
+    """``rae-nwm convert raenwm``: the authors' PyTorch CDiT-DH checkpoint -> world-model folder."""
+
+    src: str = option(help="training checkpoint (*.pth.tar: model, ema, args, ...) or a bare state_dict",
+                      positional=True)
+    out: str = option(help="output folder (config.json + orbax variables/)", positional=True, path="dir")
+    weights: str | None = option(None, "which weights (default: ema if present)", choices=("ema", "model"))
+    heads: int | None = option(None, "backbone heads when the file does not record them", type=count)
+    head_heads: int | None = option(None, "DDT-head heads when the file does not record them", type=count)
+    trust_checkpoint: bool = option(False, TRUST_HELP)
+
+
+def run_convert_raenwm(job: ConvertRaenwmJob) -> RunResult:
+    from rae_nwm_jax.convert.torch_raenwm import convert_raenwm_to_dir
+
+    conv = convert_raenwm_to_dir(job.src, job.out, weights=job.weights, heads=job.heads, head_heads=job.head_heads,
+                                 trust=job.trust_checkpoint)
+    text = "\n".join([f"{job.out}: converted {job.src}", *(f"note: {n}" for n in conv.notes)])
+    return RunResult({"notes": conv.notes}, [Path(job.out)], text)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportRaenwmJob:
+    """``rae-nwm export raenwm``: world model -> PyTorch state_dict in the reference layout."""
+
+    ckpt_dir: str = option(help="`convert raenwm` folder, or a training workdir / checkpoints/<step> (newest step)",
+                           positional=True)
+    out: str = option(help="output .pt (torch.save of the state_dict)", positional=True, path="file")
+    weights: str = option("ema", "training checkpoints: EMA or raw params", choices=("ema", "model"))
+    trust_checkpoint: bool = option(False, TRUST_HELP)
+
+
+def run_export_raenwm(job: ExportRaenwmJob) -> RunResult:
+    from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.convert.torch_raenwm import export_raenwm
+
+    wm = load_world_model(job.ckpt_dir, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
+    out = export_raenwm(wm.cfg, wm.variables, job.out)
+    return RunResult({"out": str(out)}, [Path(out)], f"wrote {out}")

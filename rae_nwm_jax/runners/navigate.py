@@ -1,0 +1,69 @@
+"""``rae-nwm navigate``: closed-loop image-goal navigation in MiniWorld, CEM with the world model
+against world-model-free baselines on the same episodes."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from rae_nwm_jax.eval.navigation import NavConfig
+from rae_nwm_jax.options import option
+from rae_nwm_jax.planning.cem import CEMConfig
+from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, TRUST_HELP
+
+POLICIES = ("cem", "random", "greedy")
+
+
+@dataclasses.dataclass(frozen=True)
+class NavigateJob:
+    checkpoint: str = option(help="world model: converted folder, training workdir or .pth.tar")
+    encoder: str = option(help="encoder folder (the one the world model's tokens came from)")
+    out: str = option(help="output directory: navigation.{json,md}", path="dir")
+    trust_checkpoint: bool = option(False, TRUST_HELP)
+    stats: str | None = option(None, "RAE latent statistics for --encoder")
+    nav: NavConfig = option(NavConfig(), flags={
+        "env": ("--env", "MiniWorld environment"),
+        "episodes": ("--episodes", "navigation episodes"),
+        "seed": ("--seed", "first layout seed (keep clear of the collection's)"),
+        "max_steps": ("--max-steps", "world steps per episode"),
+        "min_goal_dist": ("--min-goal-dist", "metres"),
+        "max_goal_dist": ("--max-goal-dist", "metres"),
+        "stop_distance": ("--stop-distance", "stop when DINO(view, goal image) <= this"),
+        "image_size": ("--image-size", "encoder input size"),
+        "width": ("--width", "render width"),
+        "height": ("--height", "render height"),
+    }, seed={"any_int": True})
+    policies: tuple[str, ...] = option(POLICIES, "policies to compare", choices=POLICIES)
+    prior: str = option("default", "CEM prior name (planning.trajectory_samplers.PRIORS)")
+    cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
+                                                                          "horizon")})
+    steps: int = option(49, "sampler steps per prediction (49 = reference)")
+
+
+def run_navigate(job: NavigateJob) -> RunResult:
+    import jax
+
+    from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.encoders.dinov2 import Encoder
+    from rae_nwm_jax.eval import navigation as nav
+    from rae_nwm_jax.flow.samplers import SamplerConfig
+    from rae_nwm_jax.planning.cem import WorldModelRollout
+    from rae_nwm_jax.planning.trajectory_samplers import get_prior
+
+    cfg, cem = job.nav, job.cem
+    encoder = Encoder.load(job.encoder, stats=job.stats, image_size=cfg.image_size)
+    prior = get_prior(job.prior)
+    policies = {}
+    if "cem" in job.policies:
+        wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
+        cfg = dataclasses.replace(cfg, context=wm.cfg.context)
+        policies["cem"] = nav.cem_policy(WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=job.steps)),
+                                         wm.variables, cem, prior, cfg.spacing)
+    if "random" in job.policies:
+        policies["random"] = nav.random_policy(prior, cem.horizon, cfg.spacing, cem.num_control_points)
+    if "greedy" in job.policies:
+        policies["greedy"] = nav.greedy_policy(cfg.greedy_step, cfg.greedy_turn)
+    report = nav.navigate(encoder.encode, cfg, jax.random.key(cfg.seed), policies=policies)
+    js, md = nav.write_report(report, job.out)
+    return RunResult(report, [Path(js), Path(md)], Path(md).read_text() + f"\nwrote {js} and {md}")
