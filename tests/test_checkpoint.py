@@ -112,6 +112,20 @@ def test_corrupted_latest_is_reported_and_the_previous_one_used(tmp_path, caplog
                for r in caplog.records)
     assert os.path.isdir(tmp_path / "2.corrupt") and not os.path.exists(tmp_path / "2")  # kept, set aside
     _assert_same(restored.params, state.params)
+    # The failed read's late "Event loop is closed" reports (hundreds of tracebacks on stderr after a
+    # real corrupt step) are dropped; any other unraisable exception still reaches the previous hook.
+    import sys
+    import types
+
+    hook, seen = sys.unraisablehook, []
+    assert type(hook).__name__ == "_QuietClosedLoops"
+    previous, hook.previous = hook.previous, seen.append
+    try:
+        hook(types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed")))
+        hook(types.SimpleNamespace(exc_value=ValueError("something else")))
+    finally:
+        hook.previous = previous
+    assert [type(u.exc_value) for u in seen] == [ValueError]
 
 
 def test_no_readable_checkpoint_is_an_error_not_a_fresh_start(tmp_path):
