@@ -79,7 +79,7 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--full", action="store_true", help="allow the paper size (~8 PFLOPs per iteration)")
     p.add_argument("--no-torch", action="store_true")
-    p.add_argument("--kernels", nargs="+", default=["xla", "blas"], help="rae_nwm_jax.kernels choices to compare")
+    p.add_argument("--kernels", nargs="+", default=["xla"], help="rae_nwm_jax.kernels choices to compare")
     p.add_argument("--compile-options", nargs="+", default=["{}"], metavar="JSON",
                    help="XLA compile options per JAX variant (as in bench_forward.py)")
     a = p.parse_args(argv)

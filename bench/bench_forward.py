@@ -5,17 +5,17 @@ Command (from the repository root)::
     .venv/bin/python bench/bench_forward.py                      # batch 1 and 8, float32 and bfloat16
     .venv/bin/python bench/bench_forward.py --full               # adds batch 120 (GPU, or a patient CPU)
     .venv/bin/python bench/bench_forward.py --batches 8 --dtypes float32 --repeats 5
-    .venv/bin/python bench/bench_forward.py --batches 8 --dtypes float32 --kernels xla blas
+    .venv/bin/python bench/bench_forward.py --batches 8 --dtypes bfloat16 --kernels xla cudnn   # on a GPU
 
 The PyTorch side is ``tests/torch_reference/cdit_dh.py`` (eager, ``torch.set_num_threads(2)``,
 ``inference_mode``; bfloat16 = ``torch.autocast("cpu", bfloat16)``), with every tensor random
 (``randomize_``); the JAX side gets the same weights through ``convert_state_dict`` and runs the
 jitted ``CDiTDH.apply(variables, ...)`` with the variables as an argument. JAX and torch calls are
 interleaved (one of each per round, every ``--kernels`` x ``--compile-options`` variant in the
-same rounds; ``--kernels``: ``rae_nwm_jax.kernels`` choices, default the XLA default and the BLAS opt-in) so machine load hits all alike; the table shows medians and per-round ratios.
+same rounds; ``--kernels``: ``rae_nwm_jax.kernels`` choices, default the XLA default) so machine load hits all alike; the table shows medians and per-round ratios.
 GFLOP/s use the analytic count of ``common.forward_flops`` (checked against XLA's cost analysis),
 and "% peak" divides by this machine's measured matmul rate of the same dtype in the same library
-(XLA's dot, or for float32 ``blas`` rows the BLAS FFI kernel's: MKL or OpenBLAS, see the machine line).
+(XLA's dot).
 Memory: JAX ``compiled.memory_analysis()`` (temp + output), torch peak RSS growth during one call.
 Prints the table and a ``BENCH_FORWARD {json}`` line.
 """
@@ -37,7 +37,7 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--size", choices=sorted(common.SIZES), default="paper")
     p.add_argument("--no-torch", action="store_true", help="JAX only (e.g. on a GPU machine)")
-    p.add_argument("--kernels", nargs="+", default=["xla", "blas"], help="rae_nwm_jax.kernels choices to compare")
+    p.add_argument("--kernels", nargs="+", default=["xla"], help="rae_nwm_jax.kernels choices to compare")
     p.add_argument("--compile-options", nargs="+", default=["{}"], metavar="JSON",
                    help='XLA compile options per variant, e.g. \'{}\' \'{"xla_cpu_experimental_ynn_fusion_type": ""}\'')
     a = p.parse_args(argv)
@@ -49,7 +49,6 @@ def main(argv=None) -> None:
     import jax
 
     from rae_nwm_jax.model.world_model import CDiTDH
-    from rae_nwm_jax.nn.matmul import use_blas
 
     torch = None if a.no_torch else common.setup_torch()
     peak = common.matmul_peak(with_torch=not a.no_torch)
@@ -68,7 +67,7 @@ def main(argv=None) -> None:
             compiled, compile_s, mem, xla_flops = common.compile_jax(
                 jax.jit(CDiTDH(cfg, kernels).apply), pair.variables, *jin, compiler_options=json.loads(options) or None)
             fns[key] = lambda compiled=compiled: common.block(compiled(pair.variables, *jin))
-            info[key] = (compile_s, mem, xla_flops, "blas" if use_blas(kernels, cfg.compute_dtype) else "xla")
+            info[key] = (compile_s, mem, xla_flops, "xla")
         torch_mem = None
         if not a.no_torch:
             ctx = torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16")
@@ -89,7 +88,7 @@ def main(argv=None) -> None:
                 "dtype": dtype, "kernels": kernels, "matmul_lib": lib, "options": options,
                 "batch": n, "jax_s": rj["median"], "torch_s": r["torch"]["median"] if "torch" in r else None,
                 "jax_gflops": total / rj["median"] / 1e9,
-                "jax_peak_frac": total / rj["median"] / 1e9 / peak[dtype]["jax_blas" if lib == "blas" else "jax"],
+                "jax_peak_frac": total / rj["median"] / 1e9 / peak[dtype]["jax"],
                 "compile_s": compile_s, "jax_mem": mem.get("temp", 0) + mem.get("output", 0),
                 "torch_mem": torch_mem,
                 "xla_flops_ratio": xla_flops / total if xla_flops else None,

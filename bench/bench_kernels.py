@@ -7,9 +7,7 @@ Command (from the repository root)::
     .venv/bin/python bench/bench_kernels.py --batch 1 --repeats 9
 
 It explains ``bench_forward.py``: how much of the JAX/torch gap is the matmul library (XLA:CPU's
-YNNPACK dot, its Eigen dot with ``xla_cpu_experimental_ynn_fusion_type=""``, and the BLAS FFI
-kernel ``kernels.blas`` that the ``"blas"`` kernel choice uses (MKL or OpenBLAS, ``$RAE_NWM_JAX_BLAS``; the
-machine line names it), vs torch's MKL) and how much is attention (``nn.attention`` kernels vs
+YNNPACK dot and its Eigen dot with ``xla_cpu_experimental_ynn_fusion_type=""``, vs torch's MKL) and how much is attention (``nn.attention`` kernels vs
 torch's explicit softmax, as the reference's self-attention, and ``F.scaled_dot_product_attention``,
 which ``nn.MultiheadAttention`` calls for the reference's cross-attention). Times are the minimum
 of interleaved rounds (one call of each kernel per round). ``count`` is how often the shape runs in
@@ -56,9 +54,7 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
 
     import jax
-    import jax.numpy as jnp
 
-    from rae_nwm_jax.kernels import blas
     from rae_nwm_jax.nn.attention import scaled_dot_product
 
     torch = common.setup_torch()
@@ -72,9 +68,6 @@ def main(argv=None) -> None:
         tx, tw = torch.from_numpy(x), torch.from_numpy(w)
         fns = {"jax": lambda: common.block(ynn(x, w)), "jax_eigen": lambda: common.block(eigen(x, w)),
                "torch": lambda: torch.mm(tx, tw)}
-        if blas.available():
-            fb = jax.jit(blas.matmul).lower(x, w).compile()
-            fns["jax_blas"] = lambda: common.block(fb(x, w))
         r = common.interleaved(fns, a.repeats)
         rows.append({"kind": "matmul", "name": name, "shape": f"{m}x{k}x{n}", "count": count,
                      "gflop": 2 * m * k * n / 1e9, **{f"{lib}_s": v["min"] for lib, v in r.items()}})
@@ -85,8 +78,6 @@ def main(argv=None) -> None:
         # "einsum": the model's XLA attention (kernels "xla"); "xla": jax.nn.dot_product_attention
         variants = {"einsum": lambda q, k, v: scaled_dot_product(q, k, v, "xla"),
                     "xla": lambda q, k, v: jax.nn.dot_product_attention(q, k, v, implementation="xla")}
-        if blas.available():
-            variants["blas"] = lambda q, k, v: scaled_dot_product(q, k, v, "blas")
         for impl, fn in variants.items():
             c = jax.jit(fn).lower(q, kk, v).compile()
             fns[f"jax_{impl}"] = lambda c=c: common.block(c(q, kk, v))
@@ -112,25 +103,23 @@ def main(argv=None) -> None:
 
     total_torch = sum(r["count"] * torch_time(r) for r in rows)
     print(f"\nbatch {a.batch}, float32, min of {a.repeats} interleaved rounds (ms); ratio = jax / torch")
-    nan = float("nan")
-    print(f"{'kernel':36s} {'shape':26s} {'count':>5s} {'share':>6s} {'jax':>8s} {'eigen':>8s} {'blas':>8s} {'torch':>8s} "
-          f"{'ratio':>6s} {'blas/t':>6s} {'jax GF/s':>8s}")
+    print(f"{'kernel':36s} {'shape':26s} {'count':>5s} {'share':>6s} {'jax':>8s} {'eigen':>8s} {'torch':>8s} "
+          f"{'ratio':>6s} {'jax GF/s':>8s}")
     for r in [r for r in rows if r["kind"] == "matmul"]:
         print(f"{r['name']:36s} {r['shape']:26s} {r['count']:5d} {100 * r['count'] * r['torch_s'] / total_torch:5.1f}% "
-              f"{1e3 * r['jax_s']:8.1f} {1e3 * r['jax_eigen_s']:8.1f} {1e3 * r.get('jax_blas_s', nan):8.1f} {1e3 * r['torch_s']:8.1f} "
-              f"{r['jax_s'] / r['torch_s']:6.2f} {r.get('jax_blas_s', nan) / r['torch_s']:6.2f} {r['gflop'] / r['jax_s']:8.0f}")
+              f"{1e3 * r['jax_s']:8.1f} {1e3 * r['jax_eigen_s']:8.1f} {1e3 * r['torch_s']:8.1f} "
+              f"{r['jax_s'] / r['torch_s']:6.2f} {r['gflop'] / r['jax_s']:8.0f}")
     mm = [r for r in rows if r["kind"] == "matmul"]
     jax_mm = sum(r["count"] * r["jax_s"] for r in mm)
     torch_mm = sum(r["count"] * r["torch_s"] for r in mm)
-    blas_mm = sum(r["count"] * r.get("jax_blas_s", nan) for r in mm)
     print(f"{'all matmuls of one forward':36s} {'':26s} {'':5s} {100 * torch_mm / total_torch:5.1f}% "
-          f"{1e3 * jax_mm:8.0f} {1e3 * sum(r['count'] * r['jax_eigen_s'] for r in mm):8.0f} {1e3 * blas_mm:8.0f} "
-          f"{1e3 * torch_mm:8.0f} {jax_mm / torch_mm:6.2f} {blas_mm / torch_mm:6.2f}")
-    print(f"\n{'attention':36s} {'shape':26s} {'count':>5s} {'share':>6s} {'einsum':>8s} {'xla':>8s} {'blas':>8s} "
+          f"{1e3 * jax_mm:8.0f} {1e3 * sum(r['count'] * r['jax_eigen_s'] for r in mm):8.0f} "
+          f"{1e3 * torch_mm:8.0f} {jax_mm / torch_mm:6.2f}")
+    print(f"\n{'attention':36s} {'shape':26s} {'count':>5s} {'share':>6s} {'einsum':>8s} {'xla':>8s} "
           f"{'t-expl':>8s} {'t-sdpa':>8s} {'ref':>8s}")
     for r in [r for r in rows if r["kind"] == "attention"]:
         print(f"{r['name']:36s} {r['shape']:26s} {r['count']:5d} {100 * r['count'] * torch_time(r) / total_torch:5.1f}% "
-              f"{1e3 * r['jax_einsum_s']:8.1f} {1e3 * r['jax_xla_s']:8.1f} {1e3 * r.get('jax_blas_s', nan):8.1f} "
+              f"{1e3 * r['jax_einsum_s']:8.1f} {1e3 * r['jax_xla_s']:8.1f} "
               f"{1e3 * r['torch_explicit_s']:8.1f} {1e3 * r['torch_sdpa_s']:8.1f} {r['reference_torch_kernel']:>8s}")
     m = common.machine()
     common.print_machine(m)

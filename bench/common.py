@@ -7,6 +7,7 @@ starts with the machine description from :func:`machine`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import platform
 import statistics
@@ -18,17 +19,40 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))  # the PyTorch reference lives beside the parity tests
+sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 TORCH_THREADS = 2
 
-# Sizes: the paper's CDiT-B/2 + DDT head, and a tiny one (as configs/tiny_cpu.py) for CEM on a CPU.
-PAPER = dict(in_dim=768, grid=16, hidden=768, depth=12, heads=12, mlp_ratio=4.0, context=4,
-             head_hidden=2048, head_depth=2, head_heads=16)
-TINY = dict(in_dim=32, grid=4, hidden=32, depth=2, heads=2, mlp_ratio=4.0, context=4,
-            head_hidden=48, head_depth=1, head_heads=2, fourier_dim=16)
+# The sizes both the JAX model and the PyTorch reference take, read from the presets.
+SIZE_KEYS = ("in_dim", "grid", "hidden", "depth", "heads", "mlp_ratio", "context", "head_hidden", "head_depth",
+             "head_heads", "fourier_dim")
+
+
+def preset_sizes(name: str) -> dict:
+    """``SIZE_KEYS`` of ``configs/<name>.py``'s model section."""
+    from rae_nwm_jax.configs import load_config
+
+    model = load_config(name)["model"]
+    return {k: model[k] for k in SIZE_KEYS}
+
+
+# The paper's CDiT-B/2 + DDT head, and the tiny CPU model (for CEM on a CPU).
+PAPER = preset_sizes("rae_nwm_b")
+TINY = preset_sizes("tiny_cpu")
 SIZES = {"paper": PAPER, "tiny": TINY}
+
+
+@functools.lru_cache(maxsize=None)
+def torch_reference():
+    """The independent PyTorch reference (``tests/torch_reference/cdit_dh.py``), loaded from its file so
+    the benchmarks do not put the test suite on ``sys.path``."""
+    import importlib.util
+
+    path = ROOT / "tests" / "torch_reference" / "cdit_dh.py"
+    spec = importlib.util.spec_from_file_location("rae_nwm_bench_torch_reference", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def setup_torch(threads: int = TORCH_THREADS):
@@ -65,25 +89,14 @@ def machine(extra: dict | None = None) -> dict:
         "torch_threads": torch.get_num_threads() if torch else None,
         # XLA:CPU runs its Eigen thread pool on every visible core (no flag limits it here).
         "xla_threads": os.cpu_count(),
-        "blas": _blas_library() if dev.platform == "cpu" else None,
         "loadavg": [round(x, 2) for x in os.getloadavg()],
     }
     return {**out, **(extra or {})}
 
 
-def _blas_library() -> str:
-    """The CPU kernels' BLAS (``kernels.blas.library``) with its version, or why there is none."""
-    from rae_nwm_jax.kernels import blas
-
-    if not blas.available():
-        return f"unavailable ({blas.unavailable_reason()})"
-    return f"{blas.library()} ({blas.library_version()})"
-
-
 def print_machine(m: dict) -> None:
-    blas = f", FFI BLAS {m['blas']}" if m.get("blas") else ""
     print(f"machine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} on {m['jax_device']}, torch {m['torch']} "
-          f"({m['torch_threads']} threads), XLA_FLAGS={m['xla_flags']!r}{blas}, load average {m['loadavg']}")
+          f"({m['torch_threads']} threads), XLA_FLAGS={m['xla_flags']!r}, load average {m['loadavg']}")
 
 
 # ------------------------------------------------------------------------------------------ timing
@@ -190,8 +203,7 @@ def matmul_peak(n: int | None = None, repeats: int = 5, with_torch: bool = True)
     """This machine's measured dense f32 and bf16 matmul rate, GFLOP/s, in jax (and torch on the CPU).
 
     ``n x n @ n x n`` = ``2 n^3`` FLOPs (n = 2048 on a CPU, 8192 on an accelerator); the best of
-    ``repeats`` (a peak, not a typical rate). On a CPU, float32 also gets ``"jax_blas"``: the same
-    product through the BLAS FFI kernel (``kernels.blas``: MKL or OpenBLAS) when it builds.
+    ``repeats`` (a peak, not a typical rate).
     """
     import jax
     import jax.numpy as jnp
@@ -204,13 +216,6 @@ def matmul_peak(n: int | None = None, repeats: int = 5, with_torch: bool = True)
         a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), dtype)
         block(f(a, a))
         fns = {"jax": lambda a=a: block(f(a, a))}
-        if dtype == "float32" and jax.devices()[0].platform == "cpu":
-            from rae_nwm_jax.kernels import blas
-
-            if blas.available():
-                fb = jax.jit(blas.matmul)
-                block(fb(a, a))
-                fns["jax_blas"] = lambda a=a: block(fb(a, a))
         if with_torch:
             torch = setup_torch()
             ta = torch.randn(n, n, dtype=getattr(torch, dtype))
@@ -295,7 +300,8 @@ def make_pair(sizes: dict, seed: int = 0, dtype: str = "float32") -> Pair:
     import jax
 
     from rae_nwm_jax.convert.torch_raenwm import convert_state_dict, infer_config
-    from torch_reference.cdit_dh import TorchCDiTDH, randomize_
+    ref = torch_reference()
+    TorchCDiTDH, randomize_ = ref.TorchCDiTDH, ref.randomize_  # noqa: N806
 
     setup_torch()
     torch_model = randomize_(TorchCDiTDH(**sizes), seed).eval()

@@ -4,7 +4,7 @@ Tokens are channels-last everywhere: a frame is ``[L, D]`` with ``L = h*w`` row-
 ``[N, L, D]``, a context ``[N, C, L, D]``.
 
 The public API (imported lazily, so ``import rae_nwm_jax`` stays cheap):
-``load_world_model``, ``WorldModel``, ``Encoder``, ``SamplerConfig``, ``load_config``.
+``load_world_model``, ``WorldModel``, ``load_encoder``, ``Encoder``, ``SamplerConfig``, ``load_config``.
 """
 
 __version__ = "0.1.0"
@@ -12,7 +12,8 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "load_world_model": "rae_nwm_jax.api",
     "WorldModel": "rae_nwm_jax.api",
-    "Encoder": "rae_nwm_jax.encoders.dinov2",
+    "load_encoder": "rae_nwm_jax.api",
+    "Encoder": "rae_nwm_jax.encoders.encoder",
     "SamplerConfig": "rae_nwm_jax.flow.samplers",
     "load_config": "rae_nwm_jax.configs",
 }

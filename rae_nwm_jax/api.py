@@ -3,6 +3,7 @@
     wm = load_world_model("converted_dir")            # or a training workdir, or a .pth.tar
     v = wm.velocity(x_t, t, context, action, rel_t)   # [N, L, D]
     x = wm.predict(context, action, rel_t, key)       # [N, L, D]
+    enc = load_encoder("dinov2_folder")               # converted or Hugging Face; enc.encode(images)
     xs = wm.rollout(context, actions, key)            # [N, T, L, D]
 
 Tokens are channels-last: frames ``[N, L, D]`` (``L = grid*grid`` row-major), context
@@ -117,3 +118,25 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
     from rae_nwm_jax.train.checkpoint import load_trained_world_model
 
     return WorldModel(*load_trained_world_model(p, weights="ema" if weights == "ema" else "params"))
+
+
+def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: int | None = 224,
+                 matmul_precision: str = "highest"):
+    """The frozen DINOv2 encoder of a folder written by ``rae-nwm convert dinov2`` or of a Hugging
+    Face DINOv2 / DINOv2-with-registers folder (converted in memory): ``encoders.encoder.Encoder``.
+
+    ``stats``: RAE latent statistics (``stat.pt`` / ``.npz``); default the folder's ``stats.npz``.
+    """
+    from rae_nwm_jax.encoders.dinov2 import CONVERTED_MARKER
+    from rae_nwm_jax.encoders.encoder import Encoder
+    from rae_nwm_jax.errors import InputFileNotFoundError
+
+    p = Path(path)
+    if not p.is_dir():
+        raise InputFileNotFoundError(f"encoder folder {p} does not exist")
+    if (p / CONVERTED_MARKER).is_file():
+        return Encoder.load(p, stats, image_size, matmul_precision)
+    from rae_nwm_jax.convert.hf_dinov2 import load_hf_params
+
+    cfg, params = load_hf_params(p)
+    return Encoder.from_params(cfg, params, p, stats, image_size, matmul_precision)

@@ -15,7 +15,7 @@ import sys
 
 from rae_nwm_jax.errors import InputError
 
-KERNEL_CHOICES = ("xla", "blas", "cudnn")  # rae_nwm_jax.kernels.KERNELS, without importing jax here
+KERNEL_CHOICES = ("xla", "cudnn")  # rae_nwm_jax.kernels.KERNELS, without importing jax here
 
 # name -> (runner module, job class, runner function, help); "group sub" names a sub-subcommand.
 COMMANDS = {
@@ -81,8 +81,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     chosen = _chosen(argv or [])
     parser = argparse.ArgumentParser(prog="rae-nwm", description=__doc__.splitlines()[0])
     parser.add_argument("--kernels", choices=KERNEL_CHOICES, default=None,
-                        help="kernels for the model's layers (default $RAE_NWM_JAX_KERNELS, else xla): blas = "
-                             "MKL/OpenBLAS on a CPU for float32, cudnn = fused attention on a GPU for bf16")  # fmt: skip
+                        help="attention kernels (default $RAE_NWM_JAX_KERNELS, else xla): cudnn = cuDNN's fused "
+                             "attention on a GPU for bf16")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
     groups = {}
     for name, (_, _, _, help_) in COMMANDS.items():

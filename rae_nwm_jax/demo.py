@@ -107,12 +107,12 @@ def make_encoder(out: Path, d: dict, encoder_dir: str | None) -> tuple[Path, boo
 
 def cache_tokens(out: Path, d: dict, data: Stage, encoder_dir: Path) -> Stage:
     from rae_nwm_jax.data import token_cache
-    from rae_nwm_jax.encoders.dinov2 import Encoder
+    from rae_nwm_jax.api import load_encoder
 
     ident = token_cache.encoder_identity(encoder_dir)
     st = Stage(out, "tokens", {"data": data.key, "encoder": ident, "image_size": d["image_size"]})
     if not st.done:
-        enc = Encoder.load(encoder_dir, image_size=d["image_size"])
+        enc = load_encoder(encoder_dir, image_size=d["image_size"])
         log = token_cache.cache_tokens(data.dir, st.dir / "cache", enc.encode, encoder_id=ident,
                                        image_size=d["image_size"], dtype="float32", batch_size=32)
         st.finish({"skipped": log.total, "skip_report": log.report()})
@@ -259,7 +259,7 @@ def evaluate_planning(d: dict, trajs, flow, prior, key) -> tuple[dict, dict]:
 
 
 def evaluate_navigation(d: dict, flow, encoder_dir: Path, prior, key) -> dict:
-    from rae_nwm_jax.encoders.dinov2 import Encoder
+    from rae_nwm_jax.api import load_encoder
     from rae_nwm_jax.eval import navigation as nav
     from rae_nwm_jax.flow.samplers import SamplerConfig
     from rae_nwm_jax.planning.cem import CEMConfig, WorldModelRollout
@@ -267,7 +267,7 @@ def evaluate_navigation(d: dict, flow, encoder_dir: Path, prior, key) -> dict:
     cfg = nav.NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
                         width=d["render"][0], height=d["render"][1], image_size=d["image_size"],
                         context=flow.cfg.context)
-    enc = Encoder.load(encoder_dir, image_size=d["image_size"])
+    enc = load_encoder(encoder_dir, image_size=d["image_size"])
     cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
                     rollout_stride=d["plan_stride"])
     rollout_fn = WorldModelRollout(flow.apply_fn, SamplerConfig("euler", d["sampler_steps"]))

@@ -38,10 +38,16 @@ def installed(tmp_path_factory):
     packages are this one's dependencies (the test venv's site-packages, by a .pth path line, so
     nothing is downloaded). Returns ``run(args, cwd) -> CompletedProcess`` for its ``rae-nwm``,
     run from ``cwd`` (an empty folder by default)."""
+    import shutil
+
     base = tmp_path_factory.mktemp("install")
+    # Build from a clean copy: setuptools' build/ staging in the checkout could carry stale modules.
+    src = base / "src"
+    shutil.copytree(ROOT, src, symlinks=True, ignore=shutil.ignore_patterns(
+        ".venv", ".git", ".jax_cache", "build", "dist", "*.egg-info", "__pycache__", ".pytest_cache", ".hypothesis"))
     wheels = base / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(wheels),
-                    str(ROOT)], check=True, capture_output=True, timeout=600)  # fmt: skip
+                    str(src)], check=True, capture_output=True, timeout=600)  # fmt: skip
     (wheel,) = wheels.glob("rae_nwm_jax-*.whl")
     venv = base / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)

@@ -12,7 +12,8 @@ import torch.nn.functional as F
 import transformers
 
 from rae_nwm_jax import cli
-from rae_nwm_jax.encoders import dinov2, latent_stats
+from rae_nwm_jax.encoders import dinov2, latent_stats, resize
+from rae_nwm_jax.api import load_encoder
 from rae_nwm_jax.encoders.dinov2 import Encoder
 
 TOL = 1e-4  # max abs difference, float32, the bar for last_hidden_state and RAE tokens
@@ -47,7 +48,7 @@ def make_hf_model(folder, registers: bool, *, hidden=32, layers=1, heads=2, imag
 def converted_encoder(tmp_path, model_dir, **kw) -> Encoder:
     out = tmp_path / "converted"
     assert cli.main(["convert", "dinov2", str(model_dir), str(out)]) == 0
-    return Encoder.load(out, **kw)
+    return load_encoder(out, **kw)
 
 
 def torch_outputs(model, images: np.ndarray):
@@ -79,7 +80,7 @@ def test_resize_matrices_match_torch(sizes, antialias):
     n_in, n_out = sizes
     eye = torch.eye(n_in).reshape(1, 1, n_in, n_in)
     ref = F.interpolate(eye, size=(n_out, n_in), mode="bicubic", align_corners=False, antialias=antialias)[0, 0]
-    mine = (dinov2.bicubic_antialias_matrix if antialias else dinov2.bicubic_matrix)(n_in, n_out)
+    mine = (resize.bicubic_antialias_matrix if antialias else resize.bicubic_matrix)(n_in, n_out)
     np.testing.assert_allclose(mine, ref.numpy(), atol=2e-6, rtol=0)
 
 
@@ -89,12 +90,12 @@ def test_resize_bicubic_2d_matches_torch(antialias):
     x = random_images(2, 50, 71)
     ref = F.interpolate(torch.from_numpy(x.transpose(0, 3, 1, 2)), size=(40, 23), mode="bicubic",
                         align_corners=False, antialias=antialias).numpy().transpose(0, 2, 3, 1)
-    np.testing.assert_allclose(np.asarray(dinov2.resize_bicubic(x, (40, 23), antialias)), ref, atol=5e-6)
+    np.testing.assert_allclose(np.asarray(resize.resize_bicubic(x, (40, 23), antialias)), ref, atol=5e-6)
 
 
 def test_resize_keeps_constants():
     # Both kernels are partitions of unity, clamped or renormalized at the borders.
-    for fn in (dinov2.bicubic_matrix, dinov2.bicubic_antialias_matrix):
+    for fn in (resize.bicubic_matrix, resize.bicubic_antialias_matrix):
         for n_in, n_out in [(37, 16), (16, 37), (7, 3)]:
             np.testing.assert_allclose(fn(n_in, n_out).sum(1), 1.0, atol=1e-6)
 
@@ -141,7 +142,7 @@ def test_parity_swiglu_qkv_without_bias_and_tanh_gelu(tmp_path):
     np.testing.assert_allclose(np.asarray(enc.encode(images, mode="hf")), hf_ref, atol=TOL, rtol=0)
     np.testing.assert_allclose(np.asarray(enc.encode(images)), rae_ref, atol=TOL, rtol=0)
     model = make_hf_model(tmp_path / "hf2", False, hidden_act="gelu_pytorch_tanh", image_size=56)
-    enc = Encoder.load(tmp_path / "hf2", image_size=None)
+    enc = load_encoder(tmp_path / "hf2", image_size=None)
     hf_ref, _, _ = torch_outputs(model, images)
     np.testing.assert_allclose(np.asarray(enc.encode(images, mode="hf")), hf_ref, atol=TOL, rtol=0)
 
@@ -185,10 +186,10 @@ def test_rae_stats_from_stat_pt_in_authors_layout(tmp_path):
     z = torch.from_numpy(rae_ref).transpose(1, 2).reshape(2, 32, 8, 8)
     for stat_file, m in [("stat.pt", mean), ("var_only.pt", 0.0)]:
         ref = ((z - torch.as_tensor(m)) / torch.sqrt(torch.from_numpy(var) + 1e-5)).reshape(2, 32, 64).transpose(1, 2)
-        enc = Encoder.load(tmp_path / "hf", stats=tmp_path / stat_file, image_size=None)
+        enc = load_encoder(tmp_path / "hf", stats=tmp_path / stat_file, image_size=None)
         np.testing.assert_allclose(np.asarray(enc.encode(images)), ref.numpy(), atol=TOL, rtol=0)
     with pytest.raises(ValueError, match=r"expected \(32, 16, 16\)"):
-        Encoder.load(tmp_path / "hf", stats=tmp_path / "stat.pt").encode(random_images(1, 224, 224))
+        load_encoder(tmp_path / "hf", stats=tmp_path / "stat.pt").encode(random_images(1, 224, 224))
 
 
 def test_stats_round_trip_and_recompute(tmp_path):
@@ -212,7 +213,7 @@ def test_stats_round_trip_and_recompute(tmp_path):
 
 def test_bad_images_give_clear_errors(tmp_path):
     make_hf_model(tmp_path / "hf", False, image_size=56)
-    enc = Encoder.load(tmp_path / "hf", image_size=None)
+    enc = load_encoder(tmp_path / "hf", image_size=None)
     with pytest.raises(ValueError, match="not a multiple of the patch size 14"):
         enc.encode(random_images(1, 100, 100))
     with pytest.raises(ValueError, match=r"RGB \[B, H, W, 3\]"):

@@ -6,7 +6,8 @@ from PIL import Image
 
 from rae_nwm_jax import cli
 from rae_nwm_jax.encoders import latent_stats
-from rae_nwm_jax.encoders.dinov2 import Encoder, encode_image_files
+from rae_nwm_jax.api import load_encoder
+from rae_nwm_jax.encoders.dinov2 import encode_image_files
 
 from helpers import count_compilations
 from test_dinov2 import make_hf_model
@@ -34,7 +35,7 @@ def test_encode_cli_matches_encoder_in_order(tmp_path, model_dir):
     assert cli.main(["encode", str(model_dir), *map(str, paths), "--out", str(out), "--batch-size", "2"]) == 0
     tokens = np.load(out)
     assert tokens.shape == (3, 256, 32)
-    enc = Encoder.load(model_dir)
+    enc = load_encoder(model_dir)
     load = lambda p: np.asarray(Image.open(p), np.float32) / 255.0
     # The CLI groups by size and pads the last batch: the same programs give identical tokens.
     pair = np.asarray(enc.encode(np.stack([load(paths[0]), load(paths[2])])))
@@ -43,7 +44,7 @@ def test_encode_cli_matches_encoder_in_order(tmp_path, model_dir):
 
 
 def test_each_image_size_compiles_once(tmp_path, model_dir):
-    enc = Encoder.load(model_dir)
+    enc = load_encoder(model_dir)
     paths = write_images(tmp_path, [(70, 98)] * 5)
     with count_compilations() as first:
         a = encode_image_files(enc, paths, batch_size=2)  # batches of 2, 2, 1 (padded)

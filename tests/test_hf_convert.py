@@ -12,6 +12,7 @@ from test_dinov2 import make_hf_model
 from rae_nwm_jax import cli
 from rae_nwm_jax.convert import hf_dinov2
 from rae_nwm_jax.encoders import dinov2
+from rae_nwm_jax.api import load_encoder
 from rae_nwm_jax.encoders.dinov2 import Encoder
 
 CONFIGS = {
@@ -125,23 +126,25 @@ def test_config_with_more_layers_than_the_weights(tmp_path):
     cfg["num_hidden_layers"] = 3
     (folder / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(ValueError, match=r"missing keys \(18\): encoder\.layer\.2\."):
-        Encoder.load(folder)
+        load_encoder(folder)
 
 
 def test_folders_without_weights_or_config(tmp_path, capsys):
     make_hf_model(tmp_path / "hf", False, image_size=56)
     (tmp_path / "hf" / "model.safetensors").unlink()
     with pytest.raises(FileNotFoundError, match="has no weights: expected one of model.safetensors"):
-        Encoder.load(tmp_path / "hf")
+        load_encoder(tmp_path / "hf")
     assert cli.main(["convert", "dinov2", str(tmp_path / "hf"), str(tmp_path / "out")]) == 2
     assert "has no weights" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="has no config.json"):
-        Encoder.load(tmp_path / "empty")
+        load_encoder(tmp_path / "empty")
+    with pytest.raises(ValueError, match="not a converted encoder folder.*load_encoder"):
+        Encoder.load(tmp_path / "hf")  # the wrapper alone reads converted folders (no convert/ import)
     (tmp_path / "vit").mkdir()
     transformers.ViTConfig().save_pretrained(tmp_path / "vit")
     with pytest.raises(ValueError, match="model_type is 'vit'"):
-        Encoder.load(tmp_path / "vit")
+        load_encoder(tmp_path / "vit")
 
 
 def test_converted_folder_round_trip_with_stats(tmp_path):
@@ -154,7 +157,7 @@ def test_converted_folder_round_trip_with_stats(tmp_path):
     a, b = flat(direct), flat(restored)
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     assert cfg == dinov2.load_hf_config(tmp_path / "hf")
-    enc = Encoder.load(tmp_path / "out")  # picks up the bundled stats.npz
+    enc = load_encoder(tmp_path / "out")  # picks up the bundled stats.npz
     np.testing.assert_array_equal(enc.raw_stats[1], var)
     np.testing.assert_array_equal(enc.raw_stats[0], 0)
     # A converted folder converts again, stats carried along.
@@ -168,4 +171,4 @@ def test_converted_checkpoint_with_a_wrong_shape(tmp_path):
     params["layer_0"]["mlp"]["fc1"]["kernel"] = params["layer_0"]["mlp"]["fc1"]["kernel"][:, :64]
     dinov2.save_converted(tmp_path / "out", (tmp_path / "hf" / "config.json").read_text(), params)
     with pytest.raises(ValueError, match=r"layer_0/mlp/fc1/kernel: \(32, 64\) != expected \(32, 128\)"):
-        Encoder.load(tmp_path / "out")
+        load_encoder(tmp_path / "out")

@@ -2,9 +2,8 @@
 
 One velocity evaluation, a few-step prediction, one CEM iteration and one training step of the tiny
 model, exported with ``platforms=["cuda"]`` and ``["tpu"]`` under the default kernel choice: each
-succeeds and its module holds no custom call at all (so none that only a CPU runs). With the BLAS
-opt-in chosen, the same velocity still exports for cuda/tpu without the CPU kernel (it is picked per
-lowering platform), while the CPU lowering does call it.
+succeeds and its module holds no custom call at all (so none that only a CPU runs). The cuDNN
+opt-in is picked per lowering platform.
 """
 
 import re
@@ -74,13 +73,16 @@ def test_default_path_exports_for_accelerators_without_cpu_custom_calls(platform
         assert not _custom_calls(exported), f"{name}: the {platform} module calls {_custom_calls(exported)}"
 
 
-def test_blas_opt_in_is_chosen_per_lowering_platform():
-    from rae_nwm_jax.kernels import blas
+def test_cudnn_opt_in_is_chosen_per_lowering_platform():
+    """--kernels cudnn never breaks another platform: the bf16 velocity built with it lowers for this
+    CPU host and exports for tpu with no custom call, and float32 exports for cuda as XLA. (On a
+    host without a GPU, which cannot lower cuDNN code at all, the choice is the XLA attention; on
+    a GPU host it is made per lowering platform: bench/check_cudnn_attention.py.)"""
+    import dataclasses
 
-    if not blas.available():
-        pytest.skip(f"BLAS kernels unavailable: {blas.unavailable_reason()}")
-    fn, args = _jobs(apply_fn_for(CFG, "blas"))["velocity"]
-    assert "custom_call @rae_nwm_blas_attention" in fn.lower(*args).as_text()  # this (CPU) host
-    for platform in ("cuda", "tpu"):
-        calls = _custom_calls(jax.export.export(fn, platforms=[platform])(*args))
-        assert not any(c.startswith("rae_nwm") for c in calls), (platform, calls)
+    bf16 = dataclasses.replace(CFG, dtype="bfloat16")
+    fn, args = _jobs(apply_fn_for(bf16, "cudnn"))["velocity"]
+    assert "custom_call" not in fn.lower(*args).as_text()  # this (CPU) host
+    assert not _custom_calls(jax.export.export(fn, platforms=["tpu"])(*args))
+    fn32, args32 = _jobs(apply_fn_for(CFG, "cudnn"))["velocity"]
+    assert not _custom_calls(jax.export.export(fn32, platforms=["cuda"])(*args32))

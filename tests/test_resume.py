@@ -129,8 +129,23 @@ def _data_with_nan_batch(bad_batch):
     return data_fn
 
 
-def test_nonfinite_loss_stops_with_the_last_good_checkpoint_intact(tmp_path):
-    out = _run(tmp_path, data_fn=_data_with_nan_batch(5))  # the 6th batch is NaN
+@pytest.mark.parametrize("log_every", [1, 4])
+def test_nonfinite_loss_stops_with_the_last_good_checkpoint_intact(tmp_path, log_every):
+    # log_every=4: the metrics of steps 5-6 reach the host at the checkpoint step 6, before its save
+    out = _run(tmp_path, data_fn=_data_with_nan_batch(5), **{"train.log_every": log_every})  # the 6th batch is NaN
     assert out["status"] == "nonfinite" and out["step"] == 5 and len(out["losses"]) == 5
     assert _steps(tmp_path) == [2, 4]  # nothing saved at or after the bad step
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(out["state"].params))
+
+
+def test_metrics_reach_the_host_only_when_needed(tmp_path, monkeypatch):
+    """No per-step host sync: with log_every=4 and no hooks, 8 steps transfer metrics twice (steps 4
+    and 8, four steps each), and the log still has both records."""
+    from rae_nwm_jax.train import loop
+
+    calls = []
+    real = loop._host_metrics
+    monkeypatch.setattr(loop, "_host_metrics", lambda pending: calls.append([s for s, _ in pending]) or real(pending))
+    out = _run(tmp_path, **{"train.log_every": 4, "train.checkpoint_every": 1000})
+    assert calls == [[1, 2, 3, 4], [5, 6, 7, 8]] and len(out["losses"]) == STEPS
+    assert _records(tmp_path) == [4, 8]

@@ -123,7 +123,7 @@ def test_missing_and_corrupt_inputs(root, tmp_path):
 def test_cache_tokens_cli_with_a_tiny_dinov2(tmp_path):
     transformers = pytest.importorskip("transformers")
     from rae_nwm_jax import cli
-    from rae_nwm_jax.encoders.dinov2 import Encoder
+    from rae_nwm_jax.api import load_encoder
 
     config = transformers.Dinov2WithRegistersConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
                                                     image_size=518, patch_size=14)
@@ -138,7 +138,7 @@ def test_cache_tokens_cli_with_a_tiny_dinov2(tmp_path):
     assert cache.index["encoder"]["config_sha256"] is not None and cache.index["encoder"]["weights_sha256"]
     traj = nf.load_trajectory(tmp_path / "data", "recon", "traj_1")
     frames = np.stack([nf.load_frame(traj.frame_path(t), 56) for t in range(5)])
-    enc = Encoder.load(tmp_path / "enc", image_size=56)
+    enc = load_encoder(tmp_path / "enc", image_size=56)
     want = np.asarray(enc.encode(nf.to_encoder_range(nf.to_model_range(frames))))
     # Same encoder, same frames; batches of 4 (padded) vs 5: float32 reassociation only.
     np.testing.assert_allclose(cache.tokens("recon", "traj_1"), want, atol=1e-4)

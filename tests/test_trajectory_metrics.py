@@ -155,3 +155,34 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
     saved = json.loads((out / "plan_metrics.json").read_text())
     assert saved["problems"] == 3 and saved["cem"]["num_samples"] == 4
     assert set(saved["metrics"]["recon"]) == {"ate", "rpe", "final_pos_err", "final_yaw_err", "score"}
+
+    # The same weights as a training workdir whose newest step (2) is truncated: plan uses step 1,
+    # says so, and gives the same table as the folder.
+    import dataclasses
+    import os
+
+    import grain
+    import optax
+    import pytest
+
+    from rae_nwm_jax.train.checkpoint import Checkpointer
+    from rae_nwm_jax.train.state import create_train_state
+
+    state = create_train_state(variables, optax.adamw(1e-4))
+    ckpt = Checkpointer(str(tmp_path / "work" / "checkpoints"), async_save=False)
+    for step in (1, 2):
+        ckpt.save(step, state.replace(step=state.step + step), iter(grain.MapDataset.range(4).to_iter_dataset()),
+                  {"model": dataclasses.asdict(wm)})
+    ckpt.close()
+    for d, _, files in os.walk(tmp_path / "work" / "checkpoints" / "2" / "state"):
+        for f in files if os.path.basename(d) == "d" else ():
+            with open(os.path.join(d, f), "r+b") as fh:
+                fh.truncate(3)
+    argv = ["plan", "--checkpoint", str(tmp_path / "work"), "--cache", str(tmp_path / "cache"), "--data", str(data),
+            "--dataset", "recon", "--out", str(tmp_path / "plan2"), "--traj-sampler", "line", "--samples", "4",
+            "--elites", "2", "--horizon", "2", "--sampler-steps", "1", "--every", "2", "--batch", "2",
+            "--max-problems", "3"]
+    with pytest.warns(RuntimeWarning, match=r"checkpoints/2 is unreadable.*using checkpoint .*checkpoints/1"):
+        assert main(argv) == 0
+    again = json.loads((tmp_path / "plan2" / "plan_metrics.json").read_text())
+    assert json.dumps(again["metrics"], sort_keys=True) == json.dumps(saved["metrics"], sort_keys=True)  # NaN-safe

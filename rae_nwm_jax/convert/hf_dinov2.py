@@ -25,6 +25,7 @@ import numpy as np
 
 from rae_nwm_jax.encoders import dinov2, latent_stats
 from rae_nwm_jax.encoders.dinov2 import DinoV2Config
+from rae_nwm_jax.encoders.encoder import load_converted, save_converted
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 WEIGHT_FILES = (
@@ -175,13 +176,13 @@ def convert_dinov2(src: str | Path, out: str | Path, stats: str | Path | None = 
     if not src.is_dir():
         raise InputFileNotFoundError(f"source folder {src} does not exist")
     if (src / dinov2.CONVERTED_MARKER).is_file():
-        _, params = dinov2.load_converted(src)
+        _, params = load_converted(src)
         if stats is None and (src / "stats.npz").is_file():
             stats = src / "stats.npz"
     else:
         _, params = load_hf_params(src)
     loaded = latent_stats.load_stats(stats) if stats is not None else None
-    dinov2.save_converted(out, (src / "config.json").read_text(), params, loaded)
+    save_converted(out, (src / "config.json").read_text(), params, loaded)
     return out
 
 

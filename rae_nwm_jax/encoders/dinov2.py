@@ -1,12 +1,9 @@
 """DINOv2 / DINOv2-with-registers feature interface in Flax Linen (REFERENCE.md section 1).
 
 The network matches Hugging Face ``Dinov2Model`` / ``Dinov2WithRegistersModel`` (transformers 5.27)
-for any ViT size and any input size that is a multiple of the patch size. ``Encoder`` adds the RAE
-preprocessing and output conventions:
-
-    images [B, H, W, 3] in [0, 1]
-      -> bicubic resize to 224x224 unless already 224 (torch ``F.interpolate``, no antialias)
-      -> ImageNet mean/std -> ViT -> tokens
+for any ViT size and any input size that is a multiple of the patch size: its config (read from a
+Hugging Face ``config.json``), the modules and the parameter checks. The RAE preprocessing and the
+``Encoder`` wrapper are in ``encoders.encoder``, the resizing in ``encoders.resize``.
 
 Output modes: ``"rae"`` patch tokens ``[B, L, D]`` after the final LayerNorm *without* its affine,
 CLS and registers dropped (optionally RAE-normalized with ``latent_stats``); ``"hf"``
@@ -26,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rae_nwm_jax.encoders import latent_stats
+from rae_nwm_jax.encoders.resize import resample_position_embeddings
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -140,86 +137,6 @@ def _square(v, name: str) -> int:
             raise InvalidInputError(f"non-square {name} {v} is not supported")
         v = v[0]
     return int(v)
-
-
-# ---------------------------------------------------------------------------------------------
-# Bicubic resampling as torch F.interpolate(mode="bicubic", align_corners=False) does it.
-
-
-def _keys_cubic(x: np.ndarray, a: float) -> np.ndarray:
-    """Keys' cubic convolution kernel with parameter ``a`` (torch: -0.75 plain, -0.5 with antialias)."""
-    x = np.abs(x)
-    near = ((a + 2) * x - (a + 3)) * x * x + 1
-    far = ((a * x - 5 * a) * x + 8 * a) * x - 4 * a
-    return np.where(x <= 1, near, np.where(x < 2, far, 0.0))
-
-
-@functools.lru_cache(maxsize=64)
-def bicubic_matrix(in_size: int, out_size: int) -> np.ndarray:
-    """``[out, in]`` weights of torch bicubic resizing without antialias.
-
-    Half-pixel centres (``src = (i + 0.5) * in/out - 0.5``), four taps, Keys a=-0.75, indices
-    clamped at the borders.
-    """
-    # Positions as torch's CPU kernel gets them (float32 scale, one fused multiply-add): other
-    # roundings move weights by ~1e-5 at a few hundred pixels.
-    scale = np.float32(in_size / out_size)
-    src = (np.float64(scale) * (np.arange(out_size) + 0.5) - 0.5).astype(np.float32)
-    base = np.floor(src)
-    t = src - base
-    m = np.zeros((out_size, in_size), np.float32)
-    rows = np.arange(out_size)
-    for tap in range(-1, 3):
-        idx = np.clip(base + tap, 0, in_size - 1).astype(int)
-        np.add.at(m, (rows, idx), _keys_cubic(t - np.float32(tap), np.float32(-0.75)))
-    return m
-
-
-@functools.lru_cache(maxsize=64)
-def bicubic_antialias_matrix(in_size: int, out_size: int) -> np.ndarray:
-    """``[out, in]`` weights of torch bicubic resizing with ``antialias=True``.
-
-    PIL-style: Keys a=-0.5 stretched by the downscale factor, window cut at the borders and the
-    weights of each output renormalized to sum to one.
-    """
-    f = np.float32  # torch's arithmetic; float64 moves weights by ~1e-5 at a few hundred pixels
-    scale = f(in_size / out_size)
-    support = f(2) * scale if scale >= 1 else f(2)
-    inv = f(1) / scale if scale >= 1 else f(1)
-    m = np.zeros((out_size, in_size), np.float32)
-    for i in range(out_size):
-        centre = scale * (f(i) + f(0.5))
-        lo = max(int(centre - support + f(0.5)), 0)
-        hi = min(int(centre + support + f(0.5)), in_size)
-        w = _keys_cubic((np.arange(lo, hi, dtype=f) - centre + f(0.5)) * inv, f(-0.5)).astype(f)
-        m[i, lo:hi] = w / w.sum() if w.sum() != 0 else w
-    return m
-
-
-def resize_bicubic(x: jnp.ndarray, size: tuple[int, int], antialias: bool = False) -> jnp.ndarray:
-    """Resize ``x [B, H, W, C]`` to ``[B, h, w, C]`` exactly as torch bicubic (align_corners=False)."""
-    _, H, W, _ = x.shape
-    matrix = bicubic_antialias_matrix if antialias else bicubic_matrix
-    mh, mw = jnp.asarray(matrix(H, size[0])), jnp.asarray(matrix(W, size[1]))
-    hi = jax.lax.Precision.HIGHEST
-    x = jnp.einsum("oh,bhwc->bowc", mh, x, precision=hi)
-    return jnp.einsum("pw,bowc->bopc", mw, x, precision=hi)
-
-
-def resample_position_embeddings(
-    pos: jnp.ndarray, grid: tuple[int, int], antialias: bool
-) -> jnp.ndarray:
-    """Position table ``[1, 1+g*g, D]`` -> ``[1, 1+h*w, D]`` for a ``grid = (h, w)`` patch grid.
-
-    Like transformers: the CLS row is kept, the patch rows are resized bicubically in float32, and
-    the table is used as is when ``(h, w) == (g, g)``.
-    """
-    g = int(round((pos.shape[1] - 1) ** 0.5))
-    if tuple(grid) == (g, g):
-        return pos
-    patch = einops.rearrange(pos[:, 1:].astype(jnp.float32), "1 (h w) d -> 1 h w d", h=g, w=g)
-    patch = resize_bicubic(patch, grid, antialias=antialias).astype(pos.dtype)
-    return jnp.concatenate([pos[:, :1], einops.rearrange(patch, "1 h w d -> 1 (h w) d")], axis=1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -373,189 +290,10 @@ def _flatten(tree: dict, prefix: tuple = ()) -> dict:
 # Preprocessing and the jitted entry point.
 
 
-def preprocess(images: jnp.ndarray, image_size: int | None) -> jnp.ndarray:
-    """RGB ``[B, H, W, 3]`` in [0, 1] -> ImageNet-normalized ``[B, S, S, 3]``.
+def __getattr__(name: str):
+    # The encoder wrapper and its folder format moved to encoders.encoder; old imports keep working.
+    if name in ("Encoder", "encode_images", "encode_image_files", "preprocess", "save_converted", "load_converted"):
+        from rae_nwm_jax.encoders import encoder
 
-    Resized bicubically (torch ``F.interpolate``, align_corners=False, no antialias) to
-    ``image_size`` unless it already is that size; ``image_size=None`` keeps the input size.
-    """
-    images = images.astype(jnp.float32)
-    if image_size is not None and images.shape[1:3] != (image_size, image_size):
-        images = resize_bicubic(images, (image_size, image_size))
-    return (images - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
-
-
-@functools.partial(jax.jit, static_argnames=("cfg", "mode", "image_size"))
-def encode_images(params, stats, images, *, cfg: DinoV2Config, mode: str, image_size: int | None):
-    """Images ``[B, H, W, 3]`` in [0, 1] -> tokens (see ``DinoV2``); ``stats = (mean, var)`` each
-    ``[L|1, D]`` RAE-normalizes ``"rae"`` tokens, ``None`` leaves them as they are."""
-    out = DinoV2(cfg).apply({"params": params}, preprocess(images, image_size), mode=mode)
-    if stats is not None:
-        out = latent_stats.normalize(out, *stats)
-    return out
-
-
-class Encoder:
-    """Frozen DINOv2 feature extractor: ``encode(images [B, H, W, 3] in [0, 1]) -> [B, L, D]``.
-
-    ``image_size`` is what images are resized to before the ViT (224 for RAE-NWM); ``None`` feeds
-    them at their own size, which must then be a multiple of ``patch_size``. ``stats`` (RAE
-    ``(mean, var)`` in the authors' ``[D, h, w]`` layout) normalize ``"rae"`` tokens.
-    ``matmul_precision`` (a ``jax.default_matmul_precision`` value) defaults to float32 matmuls so
-    tokens match the PyTorch encoder on accelerators too; ``"default"`` trades that for speed.
-    """
-
-    def __init__(
-        self,
-        cfg: DinoV2Config,
-        params: dict,
-        stats=None,
-        image_size: int | None = RAE_IMAGE_SIZE,
-        matmul_precision: str = "highest",
-    ):
-        if image_size is not None and image_size % cfg.patch_size:
-            raise InvalidInputError(f"image_size {image_size} is not a multiple of the patch size {cfg.patch_size}")
-        self.cfg = cfg
-        self.params = jax.device_put(params)
-        self.image_size = image_size
-        self.matmul_precision = matmul_precision
-        self.raw_stats = stats
-        self._token_stats: dict[tuple[int, int], tuple] = {}
-
-    @property
-    def patch_size(self) -> int:
-        return self.cfg.patch_size
-
-    @property
-    def hidden_size(self) -> int:
-        return self.cfg.hidden_size
-
-    @classmethod
-    def load(
-        cls,
-        path: str | Path,
-        stats: str | Path | None = None,
-        image_size: int | None = RAE_IMAGE_SIZE,
-        matmul_precision: str = "highest",
-    ) -> Encoder:
-        """From a folder written by ``rae-nwm convert dinov2`` or a Hugging Face DINOv2 folder.
-
-        ``stats`` is a ``stat.pt``/``.npz`` file; without it a converted folder's ``stats.npz`` is used.
-        """
-        path = Path(path)
-        if not path.is_dir():
-            raise InputFileNotFoundError(f"encoder folder {path} does not exist")
-        if (path / CONVERTED_MARKER).is_file():
-            cfg, params = load_converted(path)
-        else:
-            from rae_nwm_jax.convert.hf_dinov2 import load_hf_params
-
-            cfg, params = load_hf_params(path)
-        if stats is None and (path / "stats.npz").is_file():
-            stats = path / "stats.npz"
-        loaded = latent_stats.load_stats(stats) if stats is not None else None
-        return cls(cfg, params, loaded, image_size, matmul_precision)
-
-    def __call__(self, images) -> jnp.ndarray:
-        return self.encode(images)
-
-    def encode(self, images, mode: str = "rae") -> jnp.ndarray:
-        """Images ``[B, H, W, 3]`` float in [0, 1] -> ``[B, L, D]`` (rae) | ``[B, 1+R+L, D]`` (hf) | ``[B, D]`` (cls).
-
-        Compiled once per (input shape, mode) and reused.
-        """
-        if mode not in MODES:
-            raise InvalidInputError(f"mode {mode!r} is not one of {MODES}")
-        shape = tuple(np.shape(images))
-        if len(shape) != 4 or shape[-1] != 3:
-            raise InvalidInputError(f"images must be RGB [B, H, W, 3], got shape {shape}")
-        if not jnp.issubdtype(getattr(images, "dtype", np.float32), jnp.floating):
-            raise InvalidInputError(f"images must be float in [0, 1], got dtype {images.dtype}; divide uint8 images by 255")
-        size = shape[1:3] if self.image_size is None else (self.image_size, self.image_size)
-        if size[0] % self.patch_size or size[1] % self.patch_size:
-            raise InvalidInputError(
-                f"image size {size[0]}x{size[1]} is not a multiple of the patch size {self.patch_size}; "
-                "resize the images (or let the encoder resize them)"
-            )
-        stats = self._stats_for((size[0] // self.patch_size, size[1] // self.patch_size)) if mode == "rae" else None
-        with jax.default_matmul_precision(self.matmul_precision):  # part of the jit cache key
-            return encode_images(self.params, stats, images, cfg=self.cfg, mode=mode, image_size=self.image_size)
-
-    def _stats_for(self, grid: tuple[int, int]):
-        if self.raw_stats is None:
-            return None
-        if grid not in self._token_stats:
-            mean, var = (latent_stats.to_token_layout(s, grid, self.hidden_size) for s in self.raw_stats)
-            self._token_stats[grid] = (jnp.asarray(mean), jnp.asarray(var))
-        return self._token_stats[grid]
-
-
-# ---------------------------------------------------------------------------------------------
-# The converted-folder format: config.json (the HF config) + marker + params/ (orbax) [+ stats.npz].
-
-
-def save_converted(out: str | Path, hf_config_json: str, params: dict, stats=None) -> None:
-    """Write a converted encoder folder that ``Encoder.load`` reads."""
-    import orbax.checkpoint as ocp
-
-    out = Path(out).absolute()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(hf_config_json)
-    ckpt = ocp.StandardCheckpointer()
-    ckpt.save(out / "params", jax.tree.map(np.asarray, params), force=True)
-    ckpt.wait_until_finished()
-    if stats is not None:
-        latent_stats.save_stats(out / "stats.npz", *stats)
-    (out / CONVERTED_MARKER).write_text(json.dumps({"format": "rae_nwm_jax.dinov2", "version": 1}) + "\n")
-
-
-def load_converted(folder: str | Path) -> tuple[DinoV2Config, dict]:
-    """``(cfg, params)`` from a folder written by ``save_converted``; shapes are checked against the config."""
-    import orbax.checkpoint as ocp
-
-    folder = Path(folder).absolute()
-    cfg = load_hf_config(folder)
-    if not (folder / "params").is_dir():
-        raise InputFileNotFoundError(
-            f"converted encoder folder {folder} has no params/ checkpoint; re-run rae-nwm convert dinov2"
-        )
-    params = ocp.StandardCheckpointer().restore(folder / "params")
-    check_params(params, cfg, str(folder / "params"))
-    return cfg, params
-
-
-def encode_image_files(encoder: Encoder, paths, mode: str = "rae", batch_size: int = 16) -> np.ndarray:
-    """Encode image files into one array ``[N, ...]`` in the order given (``rae-nwm encode``).
-
-    Images are grouped by size and sent in batches of ``batch_size``; the last batch of a group is
-    padded, so each image size compiles once.
-    """
-    from rae_nwm_jax.io_utils import load_rgb
-
-    if batch_size < 1:
-        raise InvalidInputError(f"batch_size must be >= 1, got {batch_size}")
-    images = [load_rgb(p) for p in paths]
-    if not images:
-        raise InvalidInputError("no images were given")
-    groups: dict[tuple[int, int], list[int]] = {}
-    for i, im in enumerate(images):
-        groups.setdefault(im.shape[:2], []).append(i)
-    results: list = [None] * len(images)
-    for (h, w), idx in groups.items():
-        for start in range(0, len(idx), batch_size):
-            chunk = idx[start : start + batch_size]
-            batch = np.zeros((batch_size, h, w, 3), np.float32)
-            batch[: len(chunk)] = [images[i] for i in chunk]
-            try:
-                out = np.asarray(encoder.encode(batch, mode=mode))
-            except ValueError as e:
-                raise InvalidInputError(f"{paths[chunk[0]]} ({w}x{h}): {e}") from e
-            for j, i in enumerate(chunk):
-                results[i] = out[j]
-    shapes = {r.shape for r in results}
-    if len(shapes) > 1:
-        raise InvalidInputError(
-            f"the images give tokens of different shapes {sorted(shapes)} (sizes differ and resizing is off); "
-            "encode same-sized images together"
-        )
-    return np.stack(results)
+        return getattr(encoder, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

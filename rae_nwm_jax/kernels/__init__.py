@@ -1,10 +1,10 @@
-"""Which kernels compute the model's dense layers and attention: a runtime choice, never a config field.
+"""Which kernels compute the model's attention: a runtime choice, never a config field.
 
-``"xla"`` (the default): XLA's own dot and the einsum attention (``nn.attention``), on every platform.
-``"blas"``: on a CPU, float32 products and attention through the BLAS FFI kernels (``kernels.blas``:
-MKL or OpenBLAS); ``"cudnn"``: on a GPU, cuDNN's fused attention for 16-bit inputs. Each opt-in
-applies only where it fits, chosen per lowering platform with ``jax.lax.platform_dependent``, so
-one function still lowers for cpu, cuda and tpu, and everything else keeps XLA's kernels.
+``"xla"`` (the default): XLA's own kernels and the einsum attention (``nn.attention``), on every
+platform. ``"cudnn"``: on a GPU, cuDNN's fused attention for 16-bit inputs, chosen per lowering
+platform with ``jax.lax.platform_dependent``, so one function still lowers for cpu, cuda and tpu
+(elsewhere, and for float32, it is the XLA attention). The hand-written CPU BLAS kernels of earlier
+versions were removed: they were not faster than XLA's (bench/RESULTS.md, section 1, session 6).
 
 The choice is, from strongest to weakest: an explicit ``CDiTDH(cfg, kernels=...)``, the innermost
 ``with kernels.use("blas"):`` block, ``$RAE_NWM_JAX_KERNELS``, ``"xla"``. It is read when a model is
@@ -19,7 +19,7 @@ import os
 
 from rae_nwm_jax.errors import ConfigError
 
-KERNELS = ("xla", "blas", "cudnn")
+KERNELS = ("xla", "cudnn")
 ENV = "RAE_NWM_JAX_KERNELS"
 
 _stack: list[str] = []
@@ -45,7 +45,7 @@ def resolve(choice: str | None) -> str:
 
 @contextlib.contextmanager
 def use(choice: str):
-    """Build models with ``choice`` inside the block: ``with kernels.use("blas"): wm.predict(...)``."""
+    """Build models with ``choice`` inside the block: ``with kernels.use("cudnn"): wm.predict(...)``."""
     _stack.append(check(choice))
     try:
         yield

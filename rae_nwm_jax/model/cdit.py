@@ -9,7 +9,6 @@ import jax.numpy as jnp
 from rae_nwm_jax.nn.adaln import modulate
 from rae_nwm_jax.nn.attention import CrossAttention, SelfAttention
 from rae_nwm_jax.nn.init import linear_init, zero_init
-from rae_nwm_jax.nn.matmul import dense_dot_general
 from rae_nwm_jax.nn.norms import RMSNorm
 from rae_nwm_jax.nn.swiglu import SwiGLU
 
@@ -27,12 +26,10 @@ class TokenEmbedder(nn.Module):
 
     features: int
     dtype: jnp.dtype = jnp.float32
-    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        dot = dense_dot_general(self.dtype, self.kernels)
-        return nn.Dense(self.features, dtype=self.dtype, dot_general=dot, name="proj", **linear_init())(x)
+        return nn.Dense(self.features, dtype=self.dtype, name="proj", **linear_init())(x)
 
 
 class CDiTBlock(nn.Module):
@@ -61,4 +58,4 @@ class CDiTBlock(nn.Module):
         x = x + m["gate_ca_x"] * CrossAttention(self.heads, self.dtype, self.kernels, name="cttn")(h, ctx)
 
         h = modulate(RMSNorm(name="norm3")(x), m["shift_mlp"], m["scale_mlp"])
-        return x + m["gate_mlp"] * SwiGLU(self.mlp_hidden, self.dtype, self.kernels, name="mlp")(h)
+        return x + m["gate_mlp"] * SwiGLU(self.mlp_hidden, self.dtype, name="mlp")(h)

@@ -13,7 +13,6 @@ import jax.numpy as jnp
 from rae_nwm_jax.nn.adaln import modulate
 from rae_nwm_jax.nn.attention import SelfAttention
 from rae_nwm_jax.nn.init import zero_init
-from rae_nwm_jax.nn.matmul import dense_dot_general
 from rae_nwm_jax.nn.norms import RMSNorm, layer_norm_no_affine
 from rae_nwm_jax.nn.swiglu import SwiGLU
 
@@ -30,13 +29,12 @@ class HeadBlock(nn.Module):
     @nn.compact
     def __call__(self, h: jax.Array, z: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
         dim = h.shape[-1]
-        dot = dense_dot_general(self.dtype, self.kernels)
-        mod = nn.Dense(6 * dim, dtype=self.dtype, dot_general=dot, name="adaLN_modulation_1", **zero_init())(nn.silu(z))
+        mod = nn.Dense(6 * dim, dtype=self.dtype, name="adaLN_modulation_1", **zero_init())(nn.silu(z))
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = jnp.split(mod, 6, axis=-1)
         a = modulate(RMSNorm(name="norm1")(h), shift_msa, scale_msa)
         h = h + gate_msa * SelfAttention(self.heads, self.dtype, self.kernels, name="attn")(a, rope)
         a = modulate(RMSNorm(name="norm2")(h), shift_mlp, scale_mlp)
-        return h + gate_mlp * SwiGLU(self.mlp_hidden, self.dtype, self.kernels, name="mlp")(a)
+        return h + gate_mlp * SwiGLU(self.mlp_hidden, self.dtype, name="mlp")(a)
 
 
 class FinalLayer(nn.Module):
@@ -48,12 +46,10 @@ class FinalLayer(nn.Module):
 
     out_dim: int
     dtype: jnp.dtype = jnp.float32
-    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, h: jax.Array, cond: jax.Array) -> jax.Array:
-        dot = dense_dot_general(self.dtype, self.kernels)
-        mod = nn.Dense(2 * h.shape[-1], dtype=self.dtype, dot_general=dot, name="adaLN_modulation_1", **zero_init())(nn.silu(cond))
+        mod = nn.Dense(2 * h.shape[-1], dtype=self.dtype, name="adaLN_modulation_1", **zero_init())(nn.silu(cond))
         shift, scale = jnp.split(mod, 2, axis=-1)
         h = modulate(layer_norm_no_affine(h, 1e-6), shift, scale)
-        return nn.Dense(self.out_dim, dtype=self.dtype, dot_general=dot, name="linear", **zero_init())(h)
+        return nn.Dense(self.out_dim, dtype=self.dtype, name="linear", **zero_init())(h)

@@ -27,7 +27,6 @@ from rae_nwm_jax.model.cdit import CDiTBlock, TokenEmbedder
 from rae_nwm_jax.model.ddt_head import FinalLayer, HeadBlock
 from rae_nwm_jax.nn.embeddings import GaussianFourierEmbedder, sincos_2d_table
 from rae_nwm_jax.nn.init import linear_init
-from rae_nwm_jax.nn.matmul import dense_dot_general
 from rae_nwm_jax.nn.rope import rope_2d_tables
 from rae_nwm_jax.nn.swiglu import swiglu_hidden
 
@@ -100,7 +99,7 @@ class CDiTDH(nn.Module):
         self.pos_embed = self.variable(
             "constants", "pos_embed", lambda: jnp.broadcast_to(jnp.asarray(table), (cfg.context + 1, cfg.tokens, cfg.hidden))
         )
-        self.x_embedder = TokenEmbedder(cfg.hidden, dt, kn)
+        self.x_embedder = TokenEmbedder(cfg.hidden, dt)
         self.t_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, dt)
         self.time_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, dt)
         self.y_embedder = cond_lib.ActionEmbedder(cfg.hidden, cfg.fourier_dim, dt)
@@ -115,13 +114,13 @@ class CDiTDH(nn.Module):
         block_cls, head_cls = (nn.remat(CDiTBlock), nn.remat(HeadBlock)) if cfg.remat else (CDiTBlock, HeadBlock)
         self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), dt, kn) for _ in range(cfg.depth)]
         if cfg.use_ddt_head:
-            self.x_embedder_head = TokenEmbedder(cfg.head_hidden, dt, kn)
-            self.head_projector = nn.Dense(cfg.head_hidden, dtype=dt, dot_general=dense_dot_general(dt, kn), **linear_init())
+            self.x_embedder_head = TokenEmbedder(cfg.head_hidden, dt)
+            self.head_projector = nn.Dense(cfg.head_hidden, dtype=dt, **linear_init())
             self.head_blocks = [
                 head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), dt, kn)
                 for _ in range(cfg.head_depth)
             ]
-        self.final_layer = FinalLayer(cfg.in_dim, dt, kn)
+        self.final_layer = FinalLayer(cfg.in_dim, dt)
 
     def condition(self, t: jax.Array, y: jax.Array, rel_t: jax.Array) -> cond_lib.GlobalCondition:
         """``t [N]``, ``y [N, 3]``, ``rel_t [N]`` -> ``GlobalCondition`` (t_emb, c_dyn, g, c), each ``[N, D]``."""

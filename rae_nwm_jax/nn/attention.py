@@ -8,27 +8,31 @@ import jax.numpy as jnp
 
 from rae_nwm_jax import kernels as kernel_choice
 from rae_nwm_jax.nn.init import linear_init
-from rae_nwm_jax.nn.matmul import dense_dot_general, matmul, use_blas
 from rae_nwm_jax.nn.rope import apply_rope
 
 
 def scaled_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, kernels: str | None = None) -> jax.Array:
     """``softmax(q k^T / sqrt(hd)) v`` with q ``[N, Lq, H, hd]``, k, v ``[N, Lk, H, hd]`` -> ``[N, Lq, H, hd]``.
 
-    XLA (every choice, every platform it does not override): heads move next to the batch
-    (``[N, H, L, hd]``) so both products are plain batched matmuls (:func:`_attend`). The opt-ins
-    (``rae_nwm_jax.kernels``) replace it only where they apply, per lowering platform:
-    ``"blas"`` on a CPU for float32 (``kernels.blas.attention_forward``, one (batch, head) pair at a
-    time so its logits stay in cache); ``"cudnn"`` on a GPU for 16-bit inputs
-    (``jax.nn.dot_product_attention(implementation="cudnn")``, which needs bf16/f16).
+    XLA (the default, and wherever the opt-in does not apply): heads move next to the batch
+    (``[N, H, L, hd]``) so both products are plain batched matmuls (:func:`_attend`). ``"cudnn"``
+    (``rae_nwm_jax.kernels``): on a GPU for 16-bit inputs, per lowering platform,
+    ``jax.nn.dot_product_attention(implementation="cudnn")`` (cuDNN's fused kernel needs bf16/f16).
     """
     choice = kernel_choice.resolve(kernels)
-    if use_blas(choice, q.dtype):
-        return jax.lax.platform_dependent(q, k, v, cpu=_blas_attention, default=_einsum_attention)
-    if choice == "cudnn" and jnp.dtype(q.dtype).itemsize == 2:
+    if choice == "cudnn" and jnp.dtype(q.dtype).itemsize == 2 and _cudnn_present():
         fused = lambda q, k, v: jax.nn.dot_product_attention(q, k, v, implementation="cudnn")  # noqa: E731
         return jax.lax.platform_dependent(q, k, v, cuda=fused, default=_einsum_attention)
     return _einsum_attention(q, k, v)
+
+
+def _cudnn_present() -> bool:
+    """Whether this process can trace cuDNN attention at all (it has a GPU backend). Without one it
+    cannot lower for cuda either, so the XLA attention is all that is needed."""
+    try:
+        return bool(jax.devices("gpu"))
+    except RuntimeError:
+        return False
 
 
 def _attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -47,20 +51,6 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
 
 def _einsum_attention(q, k, v):
     return jnp.swapaxes(_attend(*(jnp.swapaxes(a, 1, 2) for a in (q, k, v))), 1, 2)
-
-
-@jax.custom_jvp
-def _blas_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """``kernels.blas.attention_forward`` (``[N, L, H, hd]`` in and out). Its derivatives (forward and,
-    by transposition, reverse mode) are those of the XLA formulation, recomputed from q, k, v."""
-    from rae_nwm_jax.kernels import blas
-
-    return blas.attention_forward(q, k, v)
-
-
-@_blas_attention.defjvp
-def _blas_attention_jvp(primals, tangents):
-    return _blas_attention(*primals), jax.jvp(_einsum_attention, primals, tangents)[1]
 
 
 def split_heads(x: jax.Array, heads: int) -> jax.Array:
@@ -82,12 +72,11 @@ class SelfAttention(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
         n, length, dim = x.shape
-        dot = dense_dot_general(self.dtype, self.kernels)
-        qkv = nn.Dense(3 * dim, dtype=self.dtype, dot_general=dot, name="qkv", **linear_init())(x)
+        qkv = nn.Dense(3 * dim, dtype=self.dtype, name="qkv", **linear_init())(x)
         q, k, v = jnp.moveaxis(qkv.reshape(n, length, 3, self.heads, dim // self.heads), 2, 0)
         q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         out = scaled_dot_product(q, k, v, self.kernels).reshape(n, length, dim)
-        return nn.Dense(dim, dtype=self.dtype, dot_general=dot, name="proj", **linear_init())(out)
+        return nn.Dense(dim, dtype=self.dtype, name="proj", **linear_init())(out)
 
 
 class PackedInProjection(nn.Module):
@@ -97,7 +86,6 @@ class PackedInProjection(nn.Module):
     """
 
     dtype: jnp.dtype = jnp.float32
-    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, ctx: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -107,9 +95,9 @@ class PackedInProjection(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (3 * dim,), jnp.float32)
         kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
         x, ctx = x.astype(self.dtype), ctx.astype(self.dtype)
-        q = matmul(x, kernel[:, :dim], self.kernels) + bias[:dim]
-        k = matmul(ctx, kernel[:, dim : 2 * dim], self.kernels) + bias[dim : 2 * dim]
-        v = matmul(ctx, kernel[:, 2 * dim :], self.kernels) + bias[2 * dim :]
+        q = x @ kernel[:, :dim] + bias[:dim]
+        k = ctx @ kernel[:, dim : 2 * dim] + bias[dim : 2 * dim]
+        v = ctx @ kernel[:, 2 * dim :] + bias[2 * dim :]
         return q, k, v
 
 
@@ -133,10 +121,9 @@ class CrossAttention(nn.Module):
         kv_init = nn.initializers.normal(dim**-0.5)
         bias_k = self.param("bias_k", kv_init, (1, 1, dim), jnp.float32)
         bias_v = self.param("bias_v", kv_init, (1, 1, dim), jnp.float32)
-        q, k, v = PackedInProjection(self.dtype, self.kernels, name="in_proj")(x, ctx)
+        q, k, v = PackedInProjection(self.dtype, name="in_proj")(x, ctx)
         k = jnp.concatenate([k, jnp.broadcast_to(bias_k, (n, 1, dim)).astype(k.dtype)], axis=1)
         v = jnp.concatenate([v, jnp.broadcast_to(bias_v, (n, 1, dim)).astype(v.dtype)], axis=1)
         q, k, v = (split_heads(a, self.heads) for a in (q, k, v))
         out = scaled_dot_product(q, k, v, self.kernels).reshape(n, lq, dim)
-        dot = dense_dot_general(self.dtype, self.kernels)
-        return nn.Dense(dim, dtype=self.dtype, dot_general=dot, name="out_proj", **linear_init())(out)
+        return nn.Dense(dim, dtype=self.dtype, name="out_proj", **linear_init())(out)

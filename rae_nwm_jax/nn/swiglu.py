@@ -7,7 +7,6 @@ import jax
 import jax.numpy as jnp
 
 from rae_nwm_jax.nn.init import linear_init
-from rae_nwm_jax.nn.matmul import dense_dot_general
 
 
 def swiglu_hidden(dim: int, mlp_ratio: float) -> int:
@@ -20,10 +19,8 @@ class SwiGLU(nn.Module):
 
     hidden: int
     dtype: jnp.dtype = jnp.float32
-    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        dot = dense_dot_general(self.dtype, self.kernels)
-        a, b = jnp.split(nn.Dense(2 * self.hidden, dtype=self.dtype, dot_general=dot, name="w12", **linear_init())(x), 2, axis=-1)
-        return nn.Dense(x.shape[-1], dtype=self.dtype, dot_general=dot, name="w3", **linear_init())(nn.silu(a) * b)
+        a, b = jnp.split(nn.Dense(2 * self.hidden, dtype=self.dtype, name="w12", **linear_init())(x), 2, axis=-1)
+        return nn.Dense(x.shape[-1], dtype=self.dtype, name="w3", **linear_init())(nn.silu(a) * b)

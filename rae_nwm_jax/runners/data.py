@@ -47,11 +47,12 @@ class EncodeJob:
 def run_encode(job: EncodeJob) -> RunResult:
     import numpy as np
 
-    from rae_nwm_jax.encoders.dinov2 import Encoder, encode_image_files
+    from rae_nwm_jax.api import load_encoder
+    from rae_nwm_jax.encoders.encoder import encode_image_files
 
     if job.stats and job.mode != "rae":
         raise InputError(f"--stats normalizes rae tokens; it cannot be used with --mode {job.mode}")
-    encoder = Encoder.load(job.encoder_dir, stats=job.stats, image_size=None if job.no_resize else 224)
+    encoder = load_encoder(job.encoder_dir, stats=job.stats, image_size=None if job.no_resize else 224)
     tokens = encode_image_files(encoder, job.images, mode=job.mode, batch_size=job.batch_size)
     with open(job.out, "wb") as f:  # np.save(path) would append ".npy" to another suffix
         np.save(f, tokens)
@@ -94,9 +95,9 @@ class CacheTokensJob:
 
 def run_cache_tokens(job: CacheTokensJob) -> RunResult:
     from rae_nwm_jax.data import token_cache
-    from rae_nwm_jax.encoders.dinov2 import Encoder
+    from rae_nwm_jax.api import load_encoder
 
-    encoder = Encoder.load(job.encoder, stats=job.stats, image_size=job.image_size)
+    encoder = load_encoder(job.encoder, stats=job.stats, image_size=job.image_size)
     log = token_cache.cache_tokens(
         job.data, job.out, encoder.encode, encoder_id=token_cache.encoder_identity(job.encoder, job.stats),
         datasets=job.datasets, image_size=job.image_size, dtype=job.dtype, batch_size=job.batch,

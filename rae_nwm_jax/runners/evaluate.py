@@ -127,9 +127,9 @@ def run_eval(job: EvalJob) -> RunResult:
         raise InputError("--pixel-weights needs --decoder (pixel metrics compare decoded frames)")
     encoder = decode_fn = None
     if job.encoder:
-        from rae_nwm_jax.encoders.dinov2 import Encoder
+        from rae_nwm_jax.api import load_encoder
 
-        encoder = Encoder.load(job.encoder, stats=job.stats)
+        encoder = load_encoder(job.encoder, stats=job.stats)
     if job.decoder:
         from rae_nwm_jax.encoders.rae_decoder import decode, load_rae_decoder
 

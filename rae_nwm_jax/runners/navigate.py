@@ -45,14 +45,14 @@ def run_navigate(job: NavigateJob) -> RunResult:
     import jax
 
     from rae_nwm_jax.api import load_world_model
-    from rae_nwm_jax.encoders.dinov2 import Encoder
+    from rae_nwm_jax.api import load_encoder
     from rae_nwm_jax.eval import navigation as nav
     from rae_nwm_jax.flow.samplers import SamplerConfig
     from rae_nwm_jax.planning.cem import WorldModelRollout
     from rae_nwm_jax.planning.trajectory_samplers import get_prior
 
     cfg, cem = job.nav, job.cem
-    encoder = Encoder.load(job.encoder, stats=job.stats, image_size=cfg.image_size)
+    encoder = load_encoder(job.encoder, stats=job.stats, image_size=cfg.image_size)
     prior = get_prior(job.prior)
     policies = {}
     if "cem" in job.policies:

@@ -264,8 +264,10 @@ def _say(message: str) -> None:
         print(message, flush=True)
 
 
-def _scalar_metrics(metrics) -> dict:
-    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+def _host_metrics(pending: list[tuple[int, dict]]) -> list[tuple[int, dict]]:
+    """The pending steps' metrics as floats, in one device-to-host transfer (the loop's only sync)."""
+    values = jax.device_get([m for _, m in pending])
+    return [(s, {k: float(v) for k, v in m.items()}) for (s, _), m in zip(pending, values)]
 
 
 def make_eval_fn(config: dict, loss_fn, mesh, data_fn) -> Callable:
@@ -359,37 +361,50 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Ca
                     desc="train", dynamic_ncols=True)
     try:
         with _Preemption() as preemption:
-            busy, steps_since = 0.0, 0  # seconds spent in steps (data + compute) since the last log line
+            # Metrics stay on the device until a step needs them on the host (a log, eval or checkpoint
+            # step, the last step, a preemption, or per-step hooks), so steps dispatch asynchronously.
+            pending: list[tuple[int, dict]] = []
+            t_log, steps_since = time.perf_counter(), 0
             for step in range(start + 1, num_steps + 1):
-                t_step = time.perf_counter()
                 if step > start + 1:
                     batch = next(data_iter)
                 state, metrics = compiled(state, shd.make_global_batch(batch, mesh), train_key)
-                m = _scalar_metrics(metrics)
-                busy += time.perf_counter() - t_step
+                pending.append((step, metrics))
                 steps_since += 1
                 progress.update(1)
-                if not m.pop("finite"):
+                preempted = preemption.any_process()
+                is_log = step % log_every == 0 or step == num_steps
+                is_eval = eval_fn is not None and eval_every and step % eval_every == 0
+                if not (hooks or is_log or is_eval or preempted or step % ckpt_every == 0 or step == num_steps):
+                    continue
+                host, pending = _host_metrics(pending), []
+                bad = next(((s, m) for s, m in host if not m["finite"]), None)
+                for s, m in host if bad is None else host[: [s for s, _ in host].index(bad[0])]:
+                    losses.append(m["loss"])
+                    for hook in hooks:
+                        hook(s, {k: v for k, v in m.items() if k != "finite"})
+                if bad is not None:
+                    bad_step, m = bad
                     ckpt.wait()
                     good = ckpt.all_steps()
                     where = (f"checkpoint {ckpt.directory}/{good[-1]} is the last good state" if good else
                              "no checkpoint was written yet")
                     log.error("step %d: loss=%s grad_norm=%s is not finite; stopping (%s). Look for NaN or inf in "
-                              "the data (e.g. the token cache) before resuming.", step, m["loss"], m["grad_norm"], where)
-                    writer.write(step, m)
+                              "the data (e.g. the token cache) before resuming.", bad_step, m["loss"], m["grad_norm"],
+                              where)  # fmt: skip
+                    writer.write(bad_step, {k: v for k, v in m.items() if k != "finite"})
                     status = "nonfinite"
                     break
-                losses.append(m["loss"])
-                for hook in hooks:
-                    hook(step, m)
-                if step % log_every == 0 or step == num_steps:
-                    m["observations_per_s"] = steps_since * int(tcfg["global_batch"]) / busy
-                    busy, steps_since = 0.0, 0
+                preempted = preempted or preemption.any_process()  # a hook may have been the signal's source
+                m = {k: v for k, v in host[-1][1].items() if k != "finite"}
+                if is_log:
+                    now = time.perf_counter()
+                    m["observations_per_s"] = steps_since * int(tcfg["global_batch"]) / (now - t_log)
+                    t_log, steps_since = now, 0
                     progress.set_postfix(loss=f"{m['loss']:.4f}")
                     writer.write(step, m)
-                if eval_fn is not None and eval_every and step % eval_every == 0:
+                if is_eval:
                     writer.write(step, eval_fn(state))
-                preempted = preemption.any_process()
                 if preempted or step % ckpt_every == 0 or step == num_steps:
                     ckpt.save(step, state, data_iter, config, force=preempted)
                 if preempted:
