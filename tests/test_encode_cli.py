@@ -76,6 +76,10 @@ def test_modes_stats_and_no_resize(tmp_path, model_dir):
         assert cli.main(["encode", str(model_dir), *map(str, paths), "--out", str(out), "--no-resize", *flags]) == 0
         got[name] = np.load(out)
     assert got["rae"].shape == (2, 48, 32)
+    # The path printed is the path written, whatever its suffix (np.save(path) would add ".npy").
+    assert cli.main(["encode", str(model_dir), *map(str, paths), "--out", str(tmp_path / "e.txt"), "--no-resize"]) == 0
+    assert (tmp_path / "e.txt").is_file() and not (tmp_path / "e.txt.npy").exists()
+    np.testing.assert_array_equal(np.load(tmp_path / "e.txt"), got["rae"])
     assert got["hf"].shape == (2, 1 + 4 + 48, 32)
     assert got["cls"].shape == (2, 32)
     np.testing.assert_array_equal(got["cls"], got["hf"][:, 0])
