@@ -418,7 +418,7 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
 
     from rae_nwm_jax.api import load_world_model
     from rae_nwm_jax.configs import load_config
-    from rae_nwm_jax.train.loop import apply_overrides
+    from rae_nwm_jax.configs import apply_overrides
 
     out = Path(out).absolute()
     out.mkdir(parents=True, exist_ok=True)

@@ -6,8 +6,8 @@ import pytest
 from jax.sharding import PartitionSpec as P
 
 from rae_nwm_jax.train import sharding as shd
-from rae_nwm_jax.configs import load_config
-from rae_nwm_jax.train.loop import apply_overrides, train
+from rae_nwm_jax.configs import apply_overrides, load_config
+from rae_nwm_jax.train.loop import train
 from test_train_step import standin_config, standin_model
 
 RULES = {"rules": [(r".*kernel", "fsdp"), (r"keep/.*", ("fsdp", None)), (r".*", "replicate")], "fsdp_min_size": 16}

@@ -14,8 +14,8 @@ import numpy as np
 import optax
 import pytest
 
-from rae_nwm_jax.configs import load_config
-from rae_nwm_jax.train.loop import apply_overrides, train
+from rae_nwm_jax.configs import apply_overrides, load_config
+from rae_nwm_jax.train.loop import train
 from rae_nwm_jax.train.optim import ema_update, learning_rate_schedule, make_optimizer
 from rae_nwm_jax.train.state import create_train_state
 from rae_nwm_jax.train.step import flatten_goals, make_train_step, make_world_model_loss
@@ -194,7 +194,7 @@ def test_overrides_parse_literals_and_reject_unknown_keys():
 
 def test_overrides_are_cast_to_the_type_they_replace_and_ranges_checked_up_front():
     from rae_nwm_jax.errors import ConfigError
-    from rae_nwm_jax.train.loop import check_train_config
+    from rae_nwm_jax.configs import check_train_config
 
     config = load_config("rae_nwm_b")
     out = apply_overrides(config, ["train.num_steps=12", "train.lr=1", "data.datasets=recon", "train.progress=false",

@@ -1,4 +1,5 @@
-"""Experiment configs: short Python files beside this one with a ``get_config()`` returning a dict.
+"""Experiment configs: short Python files beside this one with a ``get_config()`` returning a dict,
+and the command line's ``--set`` overrides (cast to the type they replace) and range checks.
 
 The presets live in this package (so they install with the wheel); the top-level ``configs/``
 folder of a checkout is a link to it. A user's own config is any ``.py`` file, passed by path.
@@ -9,10 +10,13 @@ of the project add their own keys (``"train"``, ``"data"``, ...).
 
 from __future__ import annotations
 
+import ast
+import copy
 import importlib.util
+from collections.abc import Iterable
 from pathlib import Path
 
-from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax.errors import ConfigError, InputFileNotFoundError, InvalidInputError, UnknownKeyError
 
 CONFIG_DIR = Path(__file__).resolve().parent
 
@@ -38,3 +42,105 @@ def load_config(name_or_path: str) -> dict:
     if not hasattr(module, "get_config"):
         raise InvalidInputError(f"config file {path} defines no get_config()")
     return module.get_config()
+
+
+def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:
+    """``["train.lr=2e-4", "mesh.fsdp=2"]`` -> a copy of ``config`` with those leaves replaced.
+
+    Values are Python literals (numbers, strings, tuples, None, True); anything else is kept as a
+    string. Only existing keys can be set, so a typo fails loudly instead of being ignored, and each
+    value is cast to the type of the value it replaces (:func:`cast_override`).
+    """
+    config = copy.deepcopy(config)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like section.key=value")
+        dotted, raw = item.split("=", 1)
+        *parents, leaf = dotted.strip().split(".")
+        node = config
+        for i, p in enumerate(parents):
+            if not isinstance(node.get(p), dict):
+                raise UnknownKeyError(f"override {item!r}: {'.'.join(parents[:i + 1])!r} is not a config section; "
+                               f"sections here: {sorted(k for k, v in node.items() if isinstance(v, dict))}")
+            node = node[p]
+        if leaf not in node:
+            raise UnknownKeyError(f"override {item!r}: no key {leaf!r} under {'.'.join(parents) or 'the top level'}; "
+                           f"keys there: {sorted(node)}")
+        node[leaf] = cast_override(dotted.strip(), raw, node[leaf])
+    return config
+
+
+def cast_override(key: str, raw: str, current):
+    """``raw`` (the text after ``=``) as a value of ``current``'s type, or ``ConfigError`` naming ``key``.
+
+    bool keys take True/False/true/false/1/0; int keys integers; float keys any number; tuple and
+    list keys a literal sequence, a bare word becoming a one-element one (``data.datasets=recon``);
+    str keys the text itself; keys whose value is None take any literal (else the text).
+    """
+    try:
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        value = raw
+    want = type(current)
+
+    def bad(what):
+        return ConfigError(f"--set {key}={raw}: {key} takes {what} (it is {current!r}), got {raw!r}")
+
+    if isinstance(current, dict):
+        raise bad("a section, not a value")
+    if current is None:
+        return value
+    if isinstance(current, bool):
+        if isinstance(value, bool) or value in (0, 1):
+            return bool(value)
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise bad("True or False")
+    if isinstance(current, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise bad("an integer")
+    if isinstance(current, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise bad("a number")
+    if isinstance(current, (tuple, list)):
+        if isinstance(value, str):
+            value = (value,)
+        if not isinstance(value, (tuple, list)):
+            raise bad("a sequence, e.g. (a, b)")
+        return want(value)
+    if isinstance(current, str):
+        return raw if not isinstance(value, str) else value
+    return value
+
+
+# Range checks made before anything is built or compiled: (section, key, predicate, what it must be).
+_RANGES = [
+    ("train", "num_steps", lambda v: v >= 0, ">= 0"),
+    ("train", "global_batch", lambda v: v >= 1, ">= 1"),
+    ("train", "log_every", lambda v: v >= 1, ">= 1"),
+    ("train", "checkpoint_every", lambda v: v >= 1, ">= 1"),
+    ("train", "keep_checkpoints", lambda v: v >= 1, ">= 1"),
+    ("train", "eval_every", lambda v: v >= 0, ">= 0 (0 = no evaluation)"),
+    ("train", "eval_batches", lambda v: v >= 1, ">= 1"),
+    ("train", "lr", lambda v: v > 0, "> 0"),
+    ("train", "ema_decay", lambda v: 0 <= v <= 1, "in [0, 1]"),
+    ("train", "grad_clip", lambda v: v is None or v > 0, "> 0 or None"),
+    ("data", "goals_per_obs", lambda v: v >= 1, ">= 1"),
+]
+
+
+def check_train_config(config: dict) -> None:
+    """``ConfigError`` naming the first out-of-range value of :data:`_RANGES` present in ``config``."""
+    for section, key, ok, what in _RANGES:
+        if key in config.get(section, {}):
+            value = config[section][key]
+            try:
+                fine = ok(value)
+            except TypeError:
+                fine = False
+            if not fine:
+                raise ConfigError(f"{section}.{key}={value!r}: must be {what}")

@@ -30,8 +30,8 @@ def run_train(job: TrainJob) -> RunResult:
     from rae_nwm_jax.train.distributed import maybe_initialize_distributed
 
     dist = maybe_initialize_distributed()  # before anything touches the devices
-    from rae_nwm_jax.configs import load_config
-    from rae_nwm_jax.train.loop import apply_overrides, train
+    from rae_nwm_jax.configs import apply_overrides, load_config
+    from rae_nwm_jax.train.loop import train
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     config = apply_overrides(load_config(job.config), job.overrides)
