@@ -73,13 +73,14 @@ def _log(msg: str) -> None:
 
 
 def collect_data(out: Path, d: dict) -> Stage:
-    from rae_nwm_jax.data import miniworld
+    from rae_nwm_jax.runners.data import CollectMiniworldJob, run_collect_miniworld
 
     st = Stage(out, "data", {k: d[k] for k in ("env", "trajectories", "steps", "render", "seed")})
     if not st.done:
         _log(f"collecting {d['trajectories']} MiniWorld '{d['env']}' trajectories of {d['steps']} frames")
-        miniworld.collect(st.dir, d["env"], trajectories=d["trajectories"], seed=d["seed"], steps=d["steps"],
-                          width=d["render"][0], height=d["render"][1])
+        run_collect_miniworld(CollectMiniworldJob(out=str(st.dir), env=d["env"], trajectories=d["trajectories"],
+                                                  seed=d["seed"], steps=d["steps"], width=d["render"][0],
+                                                  height=d["render"][1]))  # fmt: skip
         st.finish()
     return st
 
@@ -107,15 +108,14 @@ def make_encoder(out: Path, d: dict, encoder_dir: str | None) -> tuple[Path, boo
 
 def cache_tokens(out: Path, d: dict, data: Stage, encoder_dir: Path) -> Stage:
     from rae_nwm_jax.data import token_cache
-    from rae_nwm_jax.api import load_encoder
+    from rae_nwm_jax.runners.data import CacheTokensJob, run_cache_tokens
 
     ident = token_cache.encoder_identity(encoder_dir)
     st = Stage(out, "tokens", {"data": data.key, "encoder": ident, "image_size": d["image_size"]})
     if not st.done:
-        enc = load_encoder(encoder_dir, image_size=d["image_size"])
-        log = token_cache.cache_tokens(data.dir, st.dir / "cache", enc.encode, encoder_id=ident,
-                                       image_size=d["image_size"], dtype="float32", batch_size=32)
-        st.finish({"skipped": log.total, "skip_report": log.report()})
+        res = run_cache_tokens(CacheTokensJob(data=str(data.dir), encoder=str(encoder_dir), out=str(st.dir / "cache"),
+                                              dtype="float32", batch=32, image_size=d["image_size"]))  # fmt: skip
+        st.finish({"skipped": sum(res.results["skipped"].values()), "skip_report": res.text})
     return st
 
 
