@@ -30,6 +30,11 @@ def run_params(job: ParamsJob) -> RunResult:
     return RunResult({}, [], buf.getvalue().rstrip("\n"))
 
 
+def _with_notes(notes: list[str], out: str, first: str) -> RunResult:
+    """A conversion's result: its notes (what was skipped or inferred) under the first line."""
+    return RunResult({"notes": notes}, [Path(out)], "\n".join([first, *(f"note: {n}" for n in notes)]))
+
+
 @dataclasses.dataclass(frozen=True)
 class ConvertDinov2Job:
     """``rae-nwm convert dinov2``: Hugging Face DINOv2 folder -> Flax encoder folder."""
@@ -62,8 +67,7 @@ def run_convert_decoder(job: ConvertDecoderJob) -> RunResult:
 
     conv = convert_rae_decoder_to_dir(job.src, job.out, config_json=job.config, stats=job.stats,
                                       trust=job.trust_checkpoint)
-    text = "\n".join([f"{job.out}: {conv.cfg}", *(f"note: {n}" for n in conv.notes)])
-    return RunResult({"notes": conv.notes}, [Path(job.out)], text)
+    return _with_notes(conv.notes, job.out, f"{job.out}: {conv.cfg}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,8 +88,7 @@ def run_convert_raenwm(job: ConvertRaenwmJob) -> RunResult:
 
     conv = convert_raenwm_to_dir(job.src, job.out, weights=job.weights, heads=job.heads, head_heads=job.head_heads,
                                  trust=job.trust_checkpoint)
-    text = "\n".join([f"{job.out}: converted {job.src}", *(f"note: {n}" for n in conv.notes)])
-    return RunResult({"notes": conv.notes}, [Path(job.out)], text)
+    return _with_notes(conv.notes, job.out, f"{job.out}: converted {job.src}")
 
 
 @dataclasses.dataclass(frozen=True)
