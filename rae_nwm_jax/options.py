@@ -102,6 +102,8 @@ def _add(parser, dest: str, flag: str, default, meta: dict) -> None:
         kw.pop("dest")
         parser.add_argument(dest, **kw)
         return
+    if "choices" not in kw:
+        kw["metavar"] = dest.rsplit(".", 1)[-1].upper()  # NUM_SAMPLES, not CEM.NUM_SAMPLES
     if default is _REQUIRED:
         kw["required"] = True
     else:
