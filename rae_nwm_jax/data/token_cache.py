@@ -249,7 +249,10 @@ class TokenCache:
 
     def frames(self, traj, times) -> np.ndarray:
         out = np.asarray(self.tokens(traj.dataset, traj.name)[np.asarray(times)])
-        if not np.isfinite(out.astype(np.float32, copy=False)).all():
+        if self.out_dtype is not None:
+            out = out.astype(self.out_dtype)
+        # One conversion per read: the check looks at the returned array (float32 by default).
+        if not np.isfinite(out if self.out_dtype is not None else out.astype(np.float32)).all():
             raise DataError("nonfinite_tokens", self.root / traj.dataset / f"{traj.name}.npy",
                             f"frames {list(np.asarray(times).ravel())} hold NaN/inf tokens; re-encode the trajectory")
-        return out if self.out_dtype is None else out.astype(self.out_dtype)
+        return out
