@@ -22,8 +22,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 from rae_nwm_jax import kernels as kernel_choice
+from rae_nwm_jax.encoders.dinov2 import CONVERTED_MARKER, RAE_IMAGE_SIZE
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 from rae_nwm_jax.flow.rollout import predict, predict_direct, rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.model import store
@@ -120,16 +121,14 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
     return WorldModel(*load_trained_world_model(p, weights="ema" if weights == "ema" else "params"))
 
 
-def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: int | None = 224,
+def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: int | None = RAE_IMAGE_SIZE,
                  matmul_precision: str = "highest"):
     """The frozen DINOv2 encoder of a folder written by ``rae-nwm convert dinov2`` or of a Hugging
     Face DINOv2 / DINOv2-with-registers folder (converted in memory): ``encoders.encoder.Encoder``.
 
     ``stats``: RAE latent statistics (``stat.pt`` / ``.npz``); default the folder's ``stats.npz``.
     """
-    from rae_nwm_jax.encoders.dinov2 import CONVERTED_MARKER
     from rae_nwm_jax.encoders.encoder import Encoder
-    from rae_nwm_jax.errors import InputFileNotFoundError
 
     p = Path(path)
     if not p.is_dir():

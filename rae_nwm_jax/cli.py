@@ -14,8 +14,7 @@ import importlib
 import sys
 
 from rae_nwm_jax.errors import InputError
-
-KERNEL_CHOICES = ("xla", "cudnn")  # rae_nwm_jax.kernels.KERNELS, without importing jax here
+from rae_nwm_jax.kernels import KERNELS  # imports no jax
 
 # name -> (runner module, job class, runner function, help); "group sub" names a sub-subcommand.
 COMMANDS = {
@@ -80,7 +79,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     chosen = _chosen(argv or [])
     parser = argparse.ArgumentParser(prog="rae-nwm", description=__doc__.splitlines()[0])
-    parser.add_argument("--kernels", choices=KERNEL_CHOICES, default=None,
+    parser.add_argument("--kernels", choices=KERNELS, default=None,
                         help="attention kernels (default $RAE_NWM_JAX_KERNELS, else xla): cudnn = cuDNN's fused "
                              "attention on a GPU for bf16")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)

@@ -48,11 +48,12 @@ def run_encode(job: EncodeJob) -> RunResult:
     import numpy as np
 
     from rae_nwm_jax.api import load_encoder
+    from rae_nwm_jax.encoders.dinov2 import RAE_IMAGE_SIZE
     from rae_nwm_jax.encoders.encoder import encode_image_files
 
     if job.stats and job.mode != "rae":
         raise InputError(f"--stats normalizes rae tokens; it cannot be used with --mode {job.mode}")
-    encoder = load_encoder(job.encoder_dir, stats=job.stats, image_size=None if job.no_resize else 224)
+    encoder = load_encoder(job.encoder_dir, stats=job.stats, image_size=None if job.no_resize else RAE_IMAGE_SIZE)
     tokens = encode_image_files(encoder, job.images, mode=job.mode, batch_size=job.batch_size)
     with open(job.out, "wb") as f:  # np.save(path) would append ".npy" to another suffix
         np.save(f, tokens)
