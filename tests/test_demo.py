@@ -3,7 +3,6 @@ second run reuses the finished stages instead of redoing them."""
 
 import json
 
-import numpy as np
 import pytest
 from PIL import Image
 
@@ -49,11 +48,18 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     name = "RAE-NWM (flow, Euler)"
     assert saved["checks"]["beats_copy_last_everywhere"] == all(r[name] < r["copy last frame"] for r in table.values())
     plan = saved["planning"]
-    assert saved["checks"]["beats_random_ate"] == (plan["CEM + RAE-NWM"]["ate"] < plan["random (prior sample)"]["ate"])
-    assert set(saved["navigation"]) == {"CEM + RAE-NWM", "random walk", "goal-greedy (no world model)"}
+    assert saved["checks"]["beats_random_ate"] == (plan["CEM + world model"]["ate"] < plan["random (prior sample)"]["ate"])
+    assert set(saved["navigation"]) == {"CEM + world model", "random walk", "goal-greedy (no world model)"}
     for row in saved["navigation"].values():
         assert 0.0 <= row["spl"] <= row["sr"] <= 1.0
-    assert np.asarray(saved["plans"]["planned"]).shape == np.asarray(saved["plans"]["true"]).shape
+    # The demo composes the runners: their own reports sit in the eval stage, with the same numbers,
+    # and both planning evaluations used the prior fitted to the training split.
+    ev = out / "eval"
+    runner_plan = json.loads((ev / "planning" / "plan_metrics.json").read_text())["metrics"]
+    assert json.dumps(runner_plan, sort_keys=True) == json.dumps(plan, sort_keys=True)  # NaN-safe
+    assert json.loads((ev / "navigation" / "navigation.json").read_text())["summary"] == saved["navigation"]
+    assert json.loads((ev / "prior.json").read_text()) == saved["prior"]
+    assert saved["prior"]["mu"][0] > 0  # the collection drives forward
     assert '"num_steps": 4' in report  # the exact configs are in the report
 
 

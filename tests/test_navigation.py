@@ -2,6 +2,7 @@
 episodes are seeded and valid, and the whole loop (CEM with a tiny random world model, random walk,
 greedy) runs end to end and reports consistent SR / SPL."""
 
+import json
 import math
 
 import jax
@@ -99,8 +100,9 @@ def test_navigate_end_to_end_with_baselines(env, tmp_path):
             assert r["success"] == (r["final_distance"] <= 1.0)
             start = np.array(ep["start_pos"])
             assert np.linalg.norm(np.array(r["track"][0]) - start) == 0.0
-    js, md = nav.write_report(report, tmp_path)
-    text = md.read_text()
+    paths = nav.write_report(report, tmp_path)
+    assert json.loads(paths["json"].read_text())["summary"] == report["summary"]
+    text = paths["md"].read_text()
     assert "| cem |" in text and "| random |" in text and "| greedy |" in text
     # stop threshold above any DINO distance: every policy stops at once, never reaching a goal >= 2 m away
     eager = nav.navigate(tiny_encode, nav.NavConfig(**{**CFG.__dict__, "stop_distance": 3.0}), jax.random.key(1),

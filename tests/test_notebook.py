@@ -3,8 +3,6 @@ a synthetic data root and its token cache, all made here; nothing is downloaded.
 
 from pathlib import Path
 
-import jax
-import numpy as np
 import pytest
 
 from rae_nwm_jax.data import nwm_format
@@ -47,4 +45,4 @@ def test_notebook_executes(tmp_path, monkeypatch):
     images = [o for o in outputs if "image/png" in o.get("data", {})]
     assert len(images) >= 4  # rollout curve, frame grid, metric plot(s), plan plot
     markdown = "".join(o.get("data", {}).get("text/markdown", "") for o in outputs)
-    assert "| direct 1s |" in markdown and "| cem (world model) |" in markdown and "| prior mean |" in markdown
+    assert "| direct 1s |" in markdown and "| CEM + world model |" in markdown and "| prior mean |" in markdown

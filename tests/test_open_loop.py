@@ -18,6 +18,8 @@ from rae_nwm_jax.data import actions as actions_lib
 from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data.token_cache import cache_tokens
 from rae_nwm_jax.eval import open_loop as ol
+from rae_nwm_jax.eval import planning as pl
+from rae_nwm_jax.eval.trajectories import Trajectory, load_trajectories
 from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.model.world_model import WorldModelConfig
 from rae_nwm_jax.planning import trajectory_samplers as ts
@@ -56,7 +58,7 @@ def pose_trajectory(seed, length=40):
     pos = np.cumsum(0.3 * np.stack([np.cos(yaws), np.sin(yaws)], 1), 0) + rng.normal(0, 3, 2)
     yaws = np.asarray(geometry.wrap_angle(yaws))
     tokens = np.asarray(pose_tokens(jnp.asarray(pos, jnp.float32), jnp.asarray(yaws, jnp.float32)))
-    return ol.EvalTrajectory(f"t{seed}", tokens, pos, yaws, SPACING)
+    return Trajectory(f"t{seed}", tokens, pos, yaws, SPACING)
 
 
 def test_direct_action_is_the_goal_pose_in_the_current_frame():
@@ -122,12 +124,12 @@ def tiny_setup(tmp_path_factory):
 
 
 def test_cached_tokens_equal_encoded_frames(tiny_setup):
-    trajs = ol.load_trajectories(tiny_setup / "data", "recon", cache=tiny_setup / "cache")
-    again = ol.load_trajectories(tiny_setup / "data", "recon", encode_fn=tiny_encode, image_size=8)
+    trajs = load_trajectories(tiny_setup / "data", "recon", cache=tiny_setup / "cache")
+    again = load_trajectories(tiny_setup / "data", "recon", encode_fn=tiny_encode, image_size=8)
     assert [t.name for t in trajs] == ["traj_1", "traj_2"] and trajs[0].tokens.shape == (20, 4, 32)
     np.testing.assert_allclose(trajs[0].tokens, again[0].tokens, atol=1e-6)
     with pytest.raises(ValueError, match="token cache"):
-        ol.load_trajectories(tiny_setup / "data", "recon")
+        load_trajectories(tiny_setup / "data", "recon")
 
 
 def test_eval_cli_end_to_end(tiny_setup, capsys):
@@ -139,7 +141,7 @@ def test_eval_cli_end_to_end(tiny_setup, capsys):
                "--horizons", "4", "8", "64", "--rollouts", "8", "--steps", "2", "--stride", "5", "--batch", "4"])
     assert rc == 0, capsys.readouterr().err
     res = json.loads((out / "open_loop.json").read_text())
-    trajs = ol.load_trajectories(tiny_setup / "data", "recon", cache=tiny_setup / "cache")
+    trajs = load_trajectories(tiny_setup / "data", "recon", cache=tiny_setup / "cache")
     assert res["direct"]["4"]["dino"]["n"] == len(ol.windows(trajs, 4, 4, stride=5))
     assert any("64" in s for s in res["skipped"])
     assert len(res["rollout_8"]["per_step_dino_mean"]) == 8
@@ -169,7 +171,7 @@ def planted_trajectory(seed, prior, horizon):
     yaws[4:] = yaw0 + np.cumsum(np.asarray(acts[:, 2]))
     tokens = np.zeros((length, L, D), np.float32)
     tokens[-1] = np.asarray(stub_tokens(ts.predicted_trajectory(acts)[-1], acts[:, 2].sum()))
-    return ol.EvalTrajectory(f"p{seed}", tokens, pos, np.asarray(geometry.wrap_angle(yaws)), SPACING), np.asarray(xy)
+    return Trajectory(f"p{seed}", tokens, pos, np.asarray(geometry.wrap_angle(yaws)), SPACING), np.asarray(xy)
 
 
 def stub_tokens(xy_wp, yaw):
@@ -187,18 +189,18 @@ def stub_rollout(variables, context, actions, frames_per_step, key):
 
 
 def test_planning_recovers_planted_trajectories_better_than_baselines():
-    # CEM (trajectory_metrics.evaluate_planning) against a stub whose final token encodes the end
+    # CEM (eval.planning.evaluate_planning) against a stub whose final token encodes the end
     # pose must find the logged curve: ATE well below both world-model-free baselines'.
-    from rae_nwm_jax.eval.trajectory_metrics import evaluate_planning, summarize
+    from rae_nwm_jax.eval.trajectory_metrics import summarize
 
     prior = ts.Prior((0.02, 0.0, 0.0), (0.01, 0.01, 0.05))
     cem = CEMConfig(num_samples=32, horizon=8, num_elites=4, opt_steps=3)
     trajs = [planted_trajectory(s, prior, cem.horizon)[0] for s in range(4)]
     key = jax.random.key(0)
-    mu, sigma = prior.arrays(3)
-    planned = summarize(evaluate_planning({}, trajs, SPACING, rollout_fn=stub_rollout, cfg=cem, prior=(mu, sigma),
-                                          key=key, every=100, batch_size=8))
-    base = {k: summarize(v) for k, v in ol.planning_baselines(trajs, SPACING, cem, prior, key, every=100).items()}
+    run = pl.evaluate_planning({}, trajs, rollout_fn=stub_rollout, cfg=cem, prior=prior, key=key, every=100,
+                               batch_size=8)
+    planned = summarize(run.metrics)
+    base = {k: summarize(v) for k, v in pl.planning_baselines(trajs, cem, prior, key, every=100).items()}
     assert set(base) == {"random (prior sample)", "prior mean"}
     for b in base.values():
         assert planned["ate"] < 0.5 * b["ate"]
@@ -211,7 +213,7 @@ def test_prior_mean_baseline_is_exact_for_a_trajectory_at_the_prior_mean():
     prior = ts.Prior((0.02, 0.003, 0.0), (0.01, 0.01, 0.05))
     cem = CEMConfig(num_samples=4, horizon=6, num_elites=2)
     tr = planted_trajectory(0, ts.Prior(prior.mu, (0.0, 0.0, 0.0)), cem.horizon)[0]
-    base = ol.planning_baselines([tr], SPACING, cem, prior, jax.random.key(3), every=100)
+    base = pl.planning_baselines([tr], cem, prior, jax.random.key(3), every=100)
     assert base["prior mean"]["ate"][0] < 1e-4 and base["prior mean"]["rpe"][0] < 1e-4
     assert base["prior mean"]["final_yaw_err"][0] < 1e-4
     assert base["random (prior sample)"]["ate"][0] > 1e-2
@@ -222,7 +224,7 @@ def test_pixel_metrics_compare_decoded_frames_with_the_real_frames(tiny_setup):
     # every prediction mid-grey makes both metrics analytic: mean |pred - gt| = |0.5 - level|, and
     # the Frechet distance of mean-colour features = |mu_gt - 0.5|^2 + tr(cov_gt) (pred cov is 0).
     # Tolerance 2/255: JPEG rounding of a flat image.
-    trajs = ol.load_trajectories(tiny_setup / "data", "recon", cache=tiny_setup / "cache")
+    trajs = load_trajectories(tiny_setup / "data", "recon", cache=tiny_setup / "cache")
     decode = lambda z: np.full((len(z), 8, 8, 3), 0.5, np.float32)
     encode = lambda img: np.ones((len(img), L, 32), np.float32)
     l1 = lambda a, b: np.abs(a - b).mean(axis=(1, 2, 3))

@@ -6,7 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from rae_nwm_jax.eval.probe import (LinearDynamicsProbe, ProbeConfig, ProbePairs, TokenTrajectory,
+from rae_nwm_jax.eval.trajectories import Trajectory
+from rae_nwm_jax.eval.probe import (LinearDynamicsProbe, ProbeConfig, ProbePairs,
                                     evaluate_probe, fit_probe, global_r2, probe_pairs, probe_r2_curve,
                                     write_probe_report)
 
@@ -97,7 +98,7 @@ def test_probe_pairs_action_by_hand():
     pos = np.array([[0.0, 0.0], [0.0, 0.5], [0.0, 1.0], [-0.5, 1.0]])
     yaw = np.array([np.pi / 2, np.pi / 2, np.pi / 2, np.pi])
     tokens = np.arange(4 * L * D, dtype=np.float32).reshape(4, L, D)
-    pairs = probe_pairs([TokenTrajectory(tokens, pos, yaw)], k=2, spacing=0.25)
+    pairs = probe_pairs([Trajectory("hand", tokens, pos, yaw, spacing=0.25)], k=2)
     assert len(pairs) == 2
     # Pair 0: 1 m forward = 4 spacings -> 4/64; no turn. Pair 1: (0, 0.5) -> (-0.5, 1.0) is
     # 0.5 m forward and 0.5 m to the left (+y) -> (2, 2)/64, turn +pi/2.
@@ -106,7 +107,7 @@ def test_probe_pairs_action_by_hand():
     np.testing.assert_array_equal(z[0], tokens[1])
     np.testing.assert_array_equal(zn[0], tokens[3])
     with pytest.raises(ValueError, match="longer than k"):
-        probe_pairs([TokenTrajectory(tokens, pos, yaw)], k=4, spacing=0.25)
+        probe_pairs([Trajectory("hand", tokens, pos, yaw, spacing=0.25)], k=4)
 
 
 def _walk(seed, t=40):
@@ -117,14 +118,14 @@ def _walk(seed, t=40):
     w = np.random.default_rng(99).normal(size=(4, L, D))
     feats = np.concatenate([pos, np.cos(yaw)[:, None], np.sin(yaw)[:, None]], -1)
     tokens = np.einsum("tf,fld->tld", feats, w) + 0.1 * rng.normal(size=(t, L, D))
-    return TokenTrajectory(tokens.astype(np.float32), pos, yaw)
+    return Trajectory(f"walk{seed}", tokens.astype(np.float32), pos, yaw, spacing=0.25)
 
 
 def test_r2_curve_and_report(tmp_path):
     train = [_walk(i) for i in range(4)]
     test = [_walk(10 + i) for i in range(2)]
     cfg = ProbeConfig(epochs=2, batch_size=32, lr=1e-2)
-    res = probe_r2_curve(train, test, ks=[1, 2], spacing=0.25, cfg=cfg, key=jax.random.key(0))
+    res = probe_r2_curve(train, test, ks=[1, 2], cfg=cfg, key=jax.random.key(0))
     assert set(res) == {1, 2}
     assert set(res[1]) == {"tokens", "spatial_shuffle", "action_shuffle"}
     assert all(np.isfinite(v) and v <= 1 for r in res.values() for v in r.values())
@@ -135,7 +136,7 @@ def test_r2_curve_and_report(tmp_path):
     assert "| k (frames) | tokens | spatial_shuffle | action_shuffle |" in md and "| 2 (0.5 s) |" in md
     assert open(paths["png"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="controls"):
-        probe_r2_curve(train, test, ks=[1], spacing=0.25, controls=["pixels"])
+        probe_r2_curve(train, test, ks=[1], controls=["pixels"])
 
 
 def _patch_tokens(images):

@@ -98,8 +98,8 @@ def test_evaluate_planning_recovers_straight_paths(tmp_path):
     # (observed <= 0.002 m).
     import jax
 
-    from rae_nwm_jax.eval.probe import TokenTrajectory
-    from rae_nwm_jax.eval.trajectory_metrics import evaluate_planning, write_planning_report
+    from rae_nwm_jax.eval.planning import evaluate_planning, write_planning_report
+    from rae_nwm_jax.eval.trajectories import Trajectory
     from rae_nwm_jax.planning import CEMConfig, Prior
 
     trajs = []
@@ -109,16 +109,19 @@ def test_evaluate_planning_recovers_straight_paths(tmp_path):
         pos = np.asarray(p0) + t[:, None] * step
         yaw = np.full(14, yaw0)
         tokens = np.asarray(encode_world_pose(pos.astype(np.float32), yaw.astype(np.float32)))
-        trajs.append(TokenTrajectory(tokens, pos, yaw))
+        trajs.append(Trajectory(f"t{len(trajs)}", tokens, pos, yaw, spacing=1.0))
     cfg = CEMConfig(num_samples=120, horizon=4, num_elites=10, opt_steps=10, sampler="line")
-    prior = Prior((0.015, 0.0, 0.0), (0.005, 0.005, 0.1)).arrays(1)
-    per = evaluate_planning({}, trajs, 1.0, rollout_fn=pose_rollout, cfg=cfg, prior=prior,
+    prior = Prior((0.015, 0.0, 0.0), (0.005, 0.005, 0.1))
+    run = evaluate_planning({}, trajs, rollout_fn=pose_rollout, cfg=cfg, prior=prior,
                             key=jax.random.key(0), context=2, every=3, batch_size=4)
+    per = run.metrics
     # Starts t = 1, 4, 7 (t + 4 < 14) in each of the 2 trajectories.
-    assert len(per["ate"]) == 6
+    assert len(per["ate"]) == 6 and run.starts.tolist() == [[j, t] for j in (0, 1) for t in (1, 4, 7)]
     assert per["ate"].max() < 0.05 and per["final_yaw_err"].max() < 0.02, per
-    paths = write_planning_report({"toy": summarize(per)}, tmp_path, meta={"problems": 6})
-    assert "| toy |" in open(paths["md"]).read()
+    # The plans and the logged poses travel with the metrics (the figure draws them): ATE recomputed.
+    np.testing.assert_allclose(np.sqrt(((run.trajectory - run.truth) ** 2).sum(-1).mean(-1)), per["ate"], rtol=1e-5)
+    paths = write_planning_report({"toy": summarize(per)}, tmp_path, run=run, meta={"problems": 6})
+    assert "| toy |" in paths["md"].read_text() and paths["plans"].stat().st_size > 1000
 
 
 @pytest.mark.slow  # compiles the tiny CDiT-DH inside the planner
@@ -151,10 +154,12 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
                  "--data", str(data), "--dataset", "recon", "--out", str(out), "--traj-sampler", "line",
                  "--samples", "4", "--elites", "2", "--horizon", "2", "--sampler-steps", "1",
                  "--every", "2", "--batch", "2", "--max-problems", "3"]) == 0
-    assert "| recon |" in capsys.readouterr().out
+    assert "| CEM + world model |" in capsys.readouterr().out
     saved = json.loads((out / "plan_metrics.json").read_text())
-    assert saved["problems"] == 3 and saved["cem"]["num_samples"] == 4
-    assert set(saved["metrics"]["recon"]) == {"ate", "rpe", "final_pos_err", "final_yaw_err", "score"}
+    assert saved["problems"] == 3 and saved["cem"]["num_samples"] == 4 and saved["prior"] == {
+        "mu": [0.01367, 0.0, 0.0], "sigma": [0.00117, 0.00625, 0.1]}  # recon's (PRIORS)
+    assert set(saved["metrics"]) == {"CEM + world model", "random (prior sample)", "prior mean"}
+    assert set(saved["metrics"]["CEM + world model"]) == {"ate", "rpe", "final_pos_err", "final_yaw_err", "score"}
 
     # The same weights as a training workdir whose newest step (2) is truncated: plan uses step 1,
     # says so, and gives the same table as the folder.

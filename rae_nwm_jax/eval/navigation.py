@@ -36,7 +36,6 @@ the frame ``horizon`` steps ahead, so it says whether the goal is reachable, not
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 from typing import Callable
@@ -264,14 +263,10 @@ def navigate(encode_fn, cfg: NavConfig, key, *, policies: dict[str, Callable]) -
             "config": dataclasses.asdict(cfg)}
 
 
-def write_report(report: dict, out_dir) -> tuple[Path, Path]:
-    """``<out>/navigation.json`` (everything) and ``navigation.md`` (SR / SPL per policy)."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    js, md = out / "navigation.json", out / "navigation.md"
-    js.write_text(json.dumps(report, indent=1))
+def write_report(report: dict, out_dir) -> dict[str, Path]:
+    """``navigation.json`` (everything) and ``navigation.md`` (SR / SPL per policy); returns the paths."""
     c = report["config"]
-    md.write_text(f"# Image-goal navigation, MiniWorld {c['env']}: {c['episodes']} episodes (seeds from "
-                  f"{c['seed']}), success within {c['success_radius']} m, SPL with straight-line shortest "
-                  "paths\n\n" + plots.markdown_table(report["summary"], first_col="policy"))
-    return js, md
+    return plots.write_report(
+        out_dir, "navigation", report, report["summary"], first_col="policy",
+        title=f"Image-goal navigation, MiniWorld {c['env']}: {c['episodes']} episodes (seeds from {c['seed']})",
+        intro=f"Success within {c['success_radius']} m of the goal; SPL with straight-line shortest paths.")

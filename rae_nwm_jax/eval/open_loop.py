@@ -1,15 +1,15 @@
 """Open-loop evaluation against logged test trajectories (REFERENCE.md sections 6 and 10).
 
-Nothing here acts in an environment: predictions and plans are compared with what the logged
-trajectory did. Two evaluations:
+Nothing here acts in an environment: predictions are compared with what the logged trajectory
+did.
 
 * :func:`evaluate_prediction` -- direct ("time") prediction at horizons 1/2/4/8/16 s and
   sequential rollouts (16 s, 32 s) at 4 fps, scored by the DINO distance in token space (mean and
   std per horizon) next to the "copy the last context frame" baseline; optionally the DINO
   distance of decoded-then-re-encoded predictions and pixel metrics (``pixel_metrics``).
-* :func:`planning_baselines` -- world-model-free planners (a random draw from the CEM prior, the
-  prior mean) scored like ``trajectory_metrics.evaluate_planning``'s CEM plans (ATE / RPE / final
-  position and yaw error against the logged poses), on the same problems.
+
+Planning on the same logged trajectories is ``eval.planning``; both read
+``eval.trajectories.Trajectory``.
 
 Tokens are channels-last: a trajectory's tokens are ``[T, L, D]``, contexts ``[N, C, L, D]``.
 Horizons are counted in frames (4 fps: 4 frames = 1 s); one rollout step advances one frame.
@@ -18,8 +18,6 @@ Horizons are counted in frames (4 fps: 4 frames = 1 s); one rollout step advance
 from __future__ import annotations
 
 import dataclasses
-import functools
-import json
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
@@ -30,73 +28,17 @@ import numpy as np
 from rae_nwm_jax.data import actions as actions_lib
 from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.errors import InvalidInputError
-from rae_nwm_jax.eval import frechet, plots, trajectory_metrics
+from rae_nwm_jax.eval import frechet, plots
+from rae_nwm_jax.eval.trajectories import EncodeFn, Trajectory
 from rae_nwm_jax.flow.rollout import predict, rel_time, rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
-from rae_nwm_jax.planning import trajectory_samplers as ts
-from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.planning.scores import dino_distance
 
 FPS = 4
-EncodeFn = Callable[[np.ndarray], np.ndarray]  # images [B, H, W, 3] in [0, 1] -> tokens [B, L, D]
 DecodeFn = Callable[[np.ndarray], np.ndarray]  # tokens [B, L, D] -> images [B, H, W, 3] in [0, 1]
 
 
-@dataclasses.dataclass(frozen=True)
-class EvalTrajectory:
-    """One test trajectory: ``tokens [T, L, D]``, ``positions [T, 2]`` m, ``yaws [T]`` rad.
-
-    ``spacing`` is the dataset's ``metric_waypoint_spacing`` (m); ``frames_dir`` holds the JPEGs
-    ``{t}.jpg`` when known (needed only for pixel metrics against the real frames).
-    """
-
-    name: str
-    tokens: np.ndarray
-    positions: np.ndarray
-    yaws: np.ndarray
-    spacing: float
-    frames_dir: Path | None = None
-
-    def __len__(self) -> int:
-        return len(self.yaws)
-
-
-def load_trajectories(data_root, dataset: str, split: str = "test", *, cache=None,
-                      encode_fn: EncodeFn | None = None, image_size: int = nwm_format.IMAGE_SIZE,
-                      split_root=None, batch_size: int = 16,
-                      max_trajectories: int | None = None) -> list[EvalTrajectory]:
-    """The ``split`` trajectories of ``dataset``, with tokens from ``cache`` or ``encode_fn``.
-
-    Poses always come from ``data_root`` (``traj_data.pkl``); tokens from a token cache
-    directory (``rae-nwm cache-tokens``) when ``cache`` is given, else every frame is encoded
-    with ``encode_fn`` exactly as the cache would (``load_frame`` -> [0, 1]).
-    """
-    from rae_nwm_jax.data.token_cache import TokenCache
-
-    if cache is None and encode_fn is None:
-        raise InvalidInputError("load_trajectories needs a token cache (cache=) or an encoder (encode_fn=)")
-    store = TokenCache(cache) if cache is not None else None
-    spacing = nwm_format.spacing_for(dataset)
-    trajs = nwm_format.load_split(data_root, dataset, split, split_root=split_root)
-    if not trajs:
-        raise InvalidInputError(f"no {split} trajectories for dataset {dataset!r} under {data_root}")
-    out = []
-    for tr in trajs[:max_trajectories]:
-        if store is not None:
-            store.check(tr)
-            tokens = np.asarray(store.tokens(dataset, tr.name), np.float32)
-        else:
-            chunks = []
-            for s in range(0, len(tr), batch_size):
-                frames = np.stack([nwm_format.load_frame(tr.frame_path(t), image_size)
-                                   for t in range(s, min(s + batch_size, len(tr)))])
-                chunks.append(np.asarray(encode_fn(frames.astype(np.float32) / 255.0), np.float32))
-            tokens = np.concatenate(chunks)
-        out.append(EvalTrajectory(tr.name, tokens, tr.positions, tr.yaws, spacing, tr.path))
-    return out
-
-
-def windows(trajs: Sequence[EvalTrajectory], context: int, frames: int, *, stride: int,
+def windows(trajs: Sequence[Trajectory], context: int, frames: int, *, stride: int,
             max_windows: int | None = None) -> list[tuple[int, int]]:
     """Start points ``(trajectory index, t)``: context ``t-C+1..t`` and ``frames`` future frames.
 
@@ -109,7 +51,7 @@ def windows(trajs: Sequence[EvalTrajectory], context: int, frames: int, *, strid
     return out
 
 
-def step_actions_at(tr: EvalTrajectory, t: int, frames: int) -> np.ndarray:
+def step_actions_at(tr: Trajectory, t: int, frames: int) -> np.ndarray:
     """Logged per-step actions ``[frames, 3]`` from frame ``t`` on (normalized, section 7)."""
     sl = slice(t, t + frames + 1)
     return np.asarray(actions_lib.step_deltas(tr.positions[sl], tr.yaws[sl], tr.spacing), np.float32)
@@ -193,7 +135,7 @@ def _gt_loader(trajs, wins, offset: int):
     return load
 
 
-def evaluate_prediction(apply_fn, variables, trajs: Sequence[EvalTrajectory], key,
+def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
                         cfg: PredictionConfig = PredictionConfig(), *,
                         decode_fn: DecodeFn | None = None, encode_fn: EncodeFn | None = None,
                         image_metrics: Mapping[str, Callable] | None = None,
@@ -331,46 +273,12 @@ def _plot_xy(path, curves, *, xlabel, ylabel):
     plots.plot_curves(path, xs, resampled, xlabel=xlabel, ylabel=ylabel, logx=len(xs) > 1)
 
 
-# ------------------------------------------------------------------------------------ planning
-
-
-@functools.partial(jax.jit, static_argnames=("horizon",))
-def prior_sample_plans(key, mu0, sigma0, *, horizon: int):
-    """One candidate per problem drawn from the CEM prior, expanded like a CEM candidate.
-
-    ``mu0, sigma0 [N, P, 3]`` -> ``(trajectory [N, H, 2], final_yaw [N])`` in the planner's units.
-    With ``sigma0 = 0`` this is the prior's mean candidate.
-    """
-    ctrl = mu0 + sigma0 * jax.random.normal(key, mu0.shape, mu0.dtype)
-    acts = jax.vmap(ts.candidate_actions, in_axes=(0, None))(ctrl, horizon)
-    return ts.predicted_trajectory(acts), acts[..., 2].sum(-1)
-
-
-def planning_baselines(trajectories, spacing: float, cfg: CEMConfig, prior: ts.Prior, key, *,
-                       context: int = 4, every: int = 8,
-                       max_problems: int | None = None) -> dict[str, dict[str, np.ndarray]]:
-    """World-model-free baselines for ``trajectory_metrics.evaluate_planning`` on the same problems.
-
-    "random (prior sample)": one draw from the CEM prior per problem (what CEM starts from);
-    "prior mean": the prior's mean candidate. Both are scored like the planner's plan (ATE, RPE,
-    final position and yaw error against the logged poses). Returns ``{name: {metric: [M]}}``.
-    """
-    starts = trajectory_metrics.planning_starts([len(tr.yaws) for tr in trajectories], cfg.horizon,
-                                                context, every)[:max_problems]
-    _, _, gt, gt_yaw = trajectory_metrics.planning_batch(trajectories, starts, cfg.horizon, context, spacing)
-    mu, sigma = (jnp.broadcast_to(a, (len(starts), *a.shape)) for a in prior.arrays(cfg.num_control_points))
-    out = {}
-    for name, sig in (("random (prior sample)", sigma), ("prior mean", jnp.zeros_like(sigma))):
-        xy, yaw = prior_sample_plans(key, mu, sig, horizon=cfg.horizon)
-        out[name] = trajectory_metrics.trajectory_metrics(xy, gt, yaw, gt_yaw)
-    return out
-
-
-def write_results(results: dict, rows: dict, out_dir, name: str, title: str) -> tuple[Path, Path]:
-    """``<out>/<name>.json`` (everything) and ``<out>/<name>.md`` (the table)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    js, md = out_dir / f"{name}.json", out_dir / f"{name}.md"
-    js.write_text(json.dumps(results, indent=1, default=float))
-    md.write_text(f"# {title}\n\n" + plots.markdown_table(rows, first_col=""))
-    return js, md
+def write_prediction_report(results: dict, out_dir, *, title: str) -> dict[str, Path]:
+    """``open_loop.{json,md}`` (everything; the :func:`prediction_rows` table) and the PNG curves of
+    :func:`plot_prediction`."""
+    rows = prediction_rows(results)
+    if not rows:
+        raise InvalidInputError("no horizon fits the test trajectories: " + "; ".join(results["skipped"]))
+    paths = plots.write_report(out_dir, "open_loop", results, rows, title=title,
+                               intro="\n".join(f"skipped: {s}" for s in results["skipped"]))
+    return paths | {p.stem: p for p in plot_prediction(results, out_dir)}

@@ -1,9 +1,16 @@
-"""Writing evaluation results: markdown tables and PNG curves (matplotlib, Agg backend)."""
+"""Writing evaluation results: the report convention, markdown tables and PNG curves (matplotlib, Agg).
+
+Every evaluation writes ``<out>/<name>.json`` (all its numbers) and ``<out>/<name>.md`` (the table a
+person reads) through :func:`write_report`, plus its PNG figures, and returns the written paths as
+one ``{label: Path}`` dict: ``"json"``, ``"md"``, then one entry per figure.
+"""
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -20,6 +27,19 @@ def markdown_table(rows: Mapping[str, Mapping[str, float]], first_col: str = "",
     for name, vals in rows.items():
         lines.append(f"| {name} | " + " | ".join(f"{vals[c]:.{digits}f}" for c in cols) + " |")
     return "\n".join(lines) + "\n"
+
+
+def write_report(out_dir, name: str, results: Mapping, rows: Mapping[str, Mapping[str, float]], *,
+                 title: str, intro: str = "", first_col: str = "") -> dict[str, Path]:
+    """``<out_dir>/<name>.json`` (``results``, JSON-able; numpy scalars become floats) and
+    ``<out_dir>/<name>.md`` (``# title``, ``intro``, the table of ``rows``); returns both paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / f"{name}.json", "md": out / f"{name}.md"}
+    paths["json"].write_text(json.dumps(results, indent=1, default=float))
+    paths["md"].write_text(f"# {title}\n\n" + (f"{intro}\n\n" if intro else "")
+                           + markdown_table(rows, first_col=first_col))
+    return paths
 
 
 def plot_curves(path: str | os.PathLike, x: Sequence[float], curves: Mapping[str, dict], *,

@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-import os
 from collections.abc import Sequence
-from typing import NamedTuple
+from pathlib import Path
 
 import flax.linen as nn
 import jax
@@ -31,6 +29,8 @@ import optax
 from rae_nwm_jax import geometry
 from rae_nwm_jax.data.actions import normalize_action
 from rae_nwm_jax.errors import InvalidInputError
+from rae_nwm_jax.eval import plots
+from rae_nwm_jax.eval.trajectories import Trajectory, load_trajectories
 
 CONTROLS = ("tokens", "spatial_shuffle", "action_shuffle")
 
@@ -68,14 +68,6 @@ class ProbeConfig:
     a_bias: bool = True  # reference code; the paper's text says bias-free
 
 
-class TokenTrajectory(NamedTuple):
-    """One trajectory: ``tokens [T, L, D]`` (may be a memmap), ``positions [T, 2]`` m, ``yaws [T]`` rad."""
-
-    tokens: np.ndarray
-    positions: np.ndarray
-    yaws: np.ndarray
-
-
 @dataclasses.dataclass
 class ProbePairs:
     """Pairs ``(z_src, a, z_dst)``: pair j takes ``tokens[traj[j]][src[j]] -> [dst[j]]`` with ``actions[j]``."""
@@ -105,23 +97,21 @@ class ProbePairs:
         return dataclasses.replace(self, actions=self.actions[rng.permutation(len(self))])
 
 
-def probe_pairs(trajectories: Sequence[TokenTrajectory], k: int, spacing: float) -> ProbePairs:
+def probe_pairs(trajectories: Sequence[Trajectory], k: int) -> ProbePairs:
     """All pairs ``(i, i + k)`` within each trajectory, with the training-convention action.
 
-    ``a = normalize(relative_pose(pose_i, pose_{i+k}) / spacing)``: goal pose in frame i (section 7).
+    ``a = normalize(relative_pose(pose_i, pose_{i+k}) / spacing)``: goal pose in frame i (section 7),
+    with each trajectory's ``spacing``.
     """
     if k < 1:
         raise InvalidInputError(f"probe horizon k must be >= 1, got {k}")
     trajs, srcs, acts = [], [], []
     for j, tr in enumerate(trajectories):
-        n = len(tr.yaws)
-        if len(tr.tokens) != n or len(tr.positions) != n:
-            raise InvalidInputError(f"probe trajectory {j}: {len(tr.tokens)} token frames, {len(tr.positions)} "
-                             f"positions and {n} yaws; they must match")
+        n = len(tr)
         if n <= k:
             continue
         rel = geometry.relative_pose(tr.positions[:-k], tr.yaws[:-k], tr.positions[k:], tr.yaws[k:])
-        rel = np.concatenate([rel[:, :2] / spacing, rel[:, 2:]], axis=-1)
+        rel = np.concatenate([rel[:, :2] / tr.spacing, rel[:, 2:]], axis=-1)
         trajs.append(np.full(n - k, j))
         srcs.append(np.arange(n - k))
         acts.append(normalize_action(rel))
@@ -224,8 +214,8 @@ def evaluate_probe(params, pairs: ProbePairs, key, *, batch_size: int = 256,
     return r2_from_sums(sse, sum_y, sum_y2, count)
 
 
-def probe_r2_curve(train: Sequence[TokenTrajectory], test: Sequence[TokenTrajectory],
-                   ks: Sequence[int], spacing: float, cfg: ProbeConfig = ProbeConfig(), key=None,
+def probe_r2_curve(train: Sequence[Trajectory], test: Sequence[Trajectory],
+                   ks: Sequence[int], cfg: ProbeConfig = ProbeConfig(), key=None,
                    controls: Sequence[str] = CONTROLS) -> dict[int, dict[str, float]]:
     """Held-out global R^2 for each horizon ``k`` and control: ``{k: {control: r2}}``.
 
@@ -237,7 +227,7 @@ def probe_r2_curve(train: Sequence[TokenTrajectory], test: Sequence[TokenTraject
     key = jax.random.key(0) if key is None else key
     results: dict[int, dict[str, float]] = {}
     for k in ks:
-        tr_pairs, te_pairs = probe_pairs(train, k, spacing), probe_pairs(test, k, spacing)
+        tr_pairs, te_pairs = probe_pairs(train, k), probe_pairs(test, k)
         results[int(k)] = {}
         for c, control in enumerate(controls):
             ck = jax.random.fold_in(jax.random.fold_in(key, k), c)
@@ -253,52 +243,26 @@ def probe_r2_curve(train: Sequence[TokenTrajectory], test: Sequence[TokenTraject
 
 
 def write_probe_report(results: dict[int, dict[str, float]], out_dir, *, title: str = "",
-                       frames_per_second: float = 4.0) -> dict[str, str]:
-    """Write ``probe_r2.json``, ``probe_r2.md`` (R^2-vs-k table) and ``probe_r2.png``; returns paths."""
-    from rae_nwm_jax.eval.plots import markdown_table, plot_curves
-
-    os.makedirs(out_dir, exist_ok=True)
-    paths = {ext: os.path.join(out_dir, f"probe_r2.{ext}") for ext in ("json", "md", "png")}
-    with open(paths["json"], "w") as f:
-        json.dump({"title": title, "r2": {str(k): v for k, v in results.items()}}, f, indent=1)
+                       frames_per_second: float = 4.0) -> dict[str, Path]:
+    """``probe_r2.{json,md}`` (the R^2-vs-k table) and ``probe_r2.png``; returns the paths."""
+    title = title or "Linear dynamics probe"
     rows = {f"{k} ({k / frames_per_second:g} s)": v for k, v in results.items()}
-    with open(paths["md"], "w") as f:
-        f.write((f"# {title}\n\n" if title else "") + "Global R^2 of the linear dynamics probe.\n\n"
-                + markdown_table(rows, first_col="k (frames)"))
+    paths = plots.write_report(out_dir, "probe_r2", {"title": title, "r2": {str(k): v for k, v in results.items()}},
+                               rows, title=title, intro="Global R^2 of the linear dynamics probe.",
+                               first_col="k (frames)")
     ks = sorted(results)
-    controls = list(results[ks[0]])
-    plot_curves(paths["png"], ks, {c: {"y": [results[k][c] for k in ks]} for c in controls},
-                xlabel="k (frames)", ylabel="global R$^2$", title=title or "linear dynamics probe")
+    paths["png"] = Path(out_dir) / "probe_r2.png"
+    plots.plot_curves(paths["png"], ks, {c: {"y": [results[k][c] for k in ks]} for c in results[ks[0]]},
+                      xlabel="k (frames)", ylabel="global R$^2$", title=title)
     return paths
-
-
-def load_token_split(cache_dir, data_root, dataset: str, split: str, *, split_root=None) -> list[TokenTrajectory]:
-    """Trajectories of ``dataset``'s ``split`` with their tokens from a ``data.token_cache`` cache.
-
-    Poses come from the NWM-format ``data_root``; a trajectory missing from the cache is an error
-    naming it (run ``rae-nwm cache-tokens`` again).
-    """
-    from rae_nwm_jax.data import nwm_format
-    from rae_nwm_jax.data.token_cache import TokenCache
-
-    cache = TokenCache(cache_dir, out_dtype=None)
-    out = []
-    for traj in nwm_format.load_split(data_root, dataset, split, split_root=split_root):
-        cache.check(traj)
-        out.append(TokenTrajectory(cache.tokens(dataset, traj.name), traj.positions, traj.yaws))
-    if not out:
-        raise InvalidInputError(f"{dataset}/{split}: the split lists no usable trajectories")
-    return out
 
 
 def run_probe(cache_dir, data_root, dataset: str, ks: Sequence[int], out_dir, *,
               cfg: ProbeConfig = ProbeConfig(), controls: Sequence[str] = CONTROLS,
-              split_root=None, spacing: float | None = None, seed: int = 0) -> dict[str, str]:
-    """Train on the train split, score on the test split, write the R^2-vs-k report (``rae-nwm probe``)."""
-    from rae_nwm_jax.data.nwm_format import spacing_for
-
-    train = load_token_split(cache_dir, data_root, dataset, "train", split_root=split_root)
-    test = load_token_split(cache_dir, data_root, dataset, "test", split_root=split_root)
-    results = probe_r2_curve(train, test, ks, spacing_for(dataset, spacing), cfg, jax.random.key(seed),
-                             controls)
-    return write_probe_report(results, out_dir, title=f"{dataset}: linear dynamics probe")
+              split_root=None, spacing: float | None = None, seed: int = 0) -> tuple[dict, dict[str, Path]]:
+    """Train on the train split, score on the test split (tokens read a batch at a time from the
+    cache), write the R^2-vs-k report; returns the results and the written paths."""
+    split = {s: load_trajectories(data_root, dataset, s, cache=cache_dir, split_root=split_root, spacing=spacing,
+                                  dtype=None) for s in ("train", "test")}
+    results = probe_r2_curve(split["train"], split["test"], ks, cfg, jax.random.key(seed), controls)
+    return results, write_probe_report(results, out_dir, title=f"{dataset}: linear dynamics probe")

@@ -10,7 +10,14 @@ from rae_nwm_jax.planning.cem import (
     problem_mesh,
 )
 from rae_nwm_jax.planning.scores import dino_distance
-from rae_nwm_jax.planning.trajectory_samplers import PRIORS, Prior, candidate_actions, get_prior, predicted_trajectory
+from rae_nwm_jax.planning.trajectory_samplers import (
+    PRIORS,
+    Prior,
+    candidate_actions,
+    fit_prior,
+    get_prior,
+    predicted_trajectory,
+)
 
 __all__ = [
     "CEMConfig",
@@ -22,6 +29,7 @@ __all__ = [
     "cem_plan",
     "cem_update",
     "dino_distance",
+    "fit_prior",
     "get_prior",
     "plan_sharded",
     "predicted_trajectory",

@@ -9,12 +9,14 @@ min-max normalized with min -64 / max 64 (``rae_nwm_jax.data.actions``), ``yaw``
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
 from rae_nwm_jax.data.actions import unnormalize_xy
-from rae_nwm_jax.errors import InvalidInputError, UnknownKeyError
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError, UnknownKeyError
 
 SAMPLER_CONTROL_POINTS = {"curve": 3, "line": 1}
 
@@ -32,6 +34,25 @@ class Prior:
         sigma = np.tile(np.asarray(self.sigma, np.float32), (num_control_points, 1))
         return mu, sigma
 
+    def save(self, path) -> Path:
+        """Write ``{"mu": [3], "sigma": [3]}`` as JSON (read back by :func:`get_prior`)."""
+        Path(path).write_text(json.dumps(dataclasses.asdict(self)))
+        return Path(path)
+
+
+def fit_prior(trajectories, spacing: float) -> Prior:
+    """A prior fitted to logged motion: the forward mean and spread of one step, a lateral spread as
+    large as the forward step (turns up to ~45 degrees per control point) and the default turn spread.
+
+    ``trajectories``: objects with ``positions [T, 2]`` (m) and ``yaws [T]`` (rad).
+    """
+    from rae_nwm_jax.data.actions import step_deltas
+
+    steps = np.concatenate([np.asarray(step_deltas(tr.positions, tr.yaws, spacing)) for tr in trajectories
+                            if len(tr.yaws) > 1])
+    fwd, spread = float(steps[:, 0].mean()), float(steps[:, 0].std())
+    return Prior((fwd, 0.0, 0.0), (max(spread, 1e-3), fwd, 0.1))
+
 
 # Reference planning priors (authors' data_hyperparams_plan.yaml). "default" is this project's
 # generic prior for other datasets: ~0.6 spacings forward per step, broad lateral/turn spread.
@@ -43,12 +64,27 @@ PRIORS = {
 }
 
 
-def get_prior(dataset: str) -> Prior:
-    """The planning prior for ``dataset``; unknown names get an error listing the known ones."""
-    if dataset not in PRIORS:
-        raise UnknownKeyError(f"no CEM prior for dataset {dataset!r}; known: {sorted(PRIORS)} "
-                       "(use 'default' or pass a Prior)")
-    return PRIORS[dataset]
+def get_prior(name: str) -> Prior:
+    """A named planning prior (:data:`PRIORS`) or one saved as JSON (``Prior.save``, e.g. a
+    :func:`fit_prior` of the training split); anything else is an error listing the names."""
+    if name in PRIORS:
+        return PRIORS[name]
+    path = Path(name)
+    if path.suffix != ".json" and not path.is_file():
+        raise UnknownKeyError(f"no CEM prior for dataset {name!r}; known: {sorted(PRIORS)} "
+                              "(use 'default', a prior .json file, or pass a Prior)")
+    if not path.is_file():
+        raise InputFileNotFoundError(f"CEM prior file {path} does not exist")
+    try:
+        rec = json.loads(path.read_text())
+        prior = Prior(tuple(map(float, rec["mu"])), tuple(map(float, rec["sigma"])))
+    except (ValueError, KeyError, TypeError) as e:
+        raise InvalidInputError(f"{path}: not a CEM prior ({type(e).__name__}: {e}); expected "
+                                '{"mu": [dx, dy, b], "sigma": [dx, dy, b]}') from None
+    if len(prior.mu) != 3 or len(prior.sigma) != 3 or not np.isfinite(prior.mu + prior.sigma).all() \
+            or min(prior.sigma) < 0:
+        raise InvalidInputError(f"{path}: mu and sigma must be 3 finite numbers each, sigma >= 0; got {prior}")
+    return prior
 
 
 def num_control_points(sampler: str) -> int:

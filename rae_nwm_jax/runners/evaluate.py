@@ -4,8 +4,6 @@ the linear dynamics probe."""
 from __future__ import annotations
 
 import dataclasses
-import json
-from pathlib import Path
 
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.eval.open_loop import PredictionConfig
@@ -44,7 +42,8 @@ class PlanJob:
     split: str = option("test", "split to plan on")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
     spacing: float | None = option(None, "metric_waypoint_spacing (m) override", type=float)
-    prior: str | None = option(None, "CEM prior name (default: the dataset's, else 'default')")
+    prior: str | None = option(None, "CEM prior: a name (recon, scand, sacson, default) or a prior .json "
+                                                "(default: the dataset's, else 'default')")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
     sampler_steps: int = option(49, "Euler steps per prediction (49 = reference)")
     every: int = option(8, "frames between planning starts")
@@ -57,29 +56,28 @@ def run_plan(job: PlanJob) -> RunResult:
     import jax
 
     from rae_nwm_jax.api import load_world_model
-    from rae_nwm_jax.data.nwm_format import spacing_for
-    from rae_nwm_jax.eval.open_loop import planning_baselines
-    from rae_nwm_jax.eval.probe import load_token_split
-    from rae_nwm_jax.eval.trajectory_metrics import evaluate_planning, summarize, write_planning_report
+    from rae_nwm_jax.eval.planning import compare_planners, write_planning_report
+    from rae_nwm_jax.eval.trajectories import load_trajectories
     from rae_nwm_jax.planning import PRIORS, WorldModelRollout, get_prior
 
     wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
-    cfg = job.cem
     prior = get_prior(job.prior or (job.dataset if job.dataset in PRIORS else "default"))
-    trajs = load_token_split(job.cache, job.data, job.dataset, job.split, split_root=job.split_root)
-    spacing = spacing_for(job.dataset, job.spacing)
-    per = evaluate_planning(
-        wm.variables, trajs, spacing,
-        rollout_fn=WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=job.sampler_steps)),
-        cfg=cfg, prior=prior.arrays(cfg.num_control_points), key=jax.random.key(job.seed),
-        context=wm.cfg.context, every=job.every, batch_size=job.batch, max_problems=job.max_problems)
-    rows = {job.dataset: summarize(per)}
-    base = planning_baselines(trajs, spacing, cfg, prior, jax.random.key(job.seed + 1),
-                              context=wm.cfg.context, every=job.every, max_problems=job.max_problems)
-    rows.update({f"{job.dataset} {name}": {**summarize(v), "score": float("nan")} for name, v in base.items()})
-    paths = write_planning_report(rows, job.out, meta={"problems": len(per["ate"]), "cem": dataclasses.asdict(cfg)})
-    text = Path(paths["md"]).read_text() + "\nwrote " + ", ".join(paths.values())
-    return RunResult(rows, [Path(p) for p in paths.values()], text)
+    trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=job.split_root,
+                              spacing=job.spacing, dtype=None)
+    rows, run = compare_planners(
+        wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=job.sampler_steps)),
+        cfg=job.cem, prior=prior, key=jax.random.key(job.seed), context=wm.cfg.context, every=job.every,
+        batch_size=job.batch, max_problems=job.max_problems)
+    meta = {"problems": len(run.starts), "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
+            "prior": dataclasses.asdict(prior), "sampler_steps": job.sampler_steps, "seed": job.seed}
+    paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
+                                  f"{len(run.starts)} problems", run=run, meta=meta)
+    return RunResult({"metrics": rows, **meta}, list(paths.values()), _text(paths))
+
+
+def _text(paths) -> str:
+    """What a runner prints: its markdown report and the files it wrote."""
+    return paths["md"].read_text() + "\nwrote " + ", ".join(map(str, paths.values()))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,6 +116,7 @@ def run_eval(job: EvalJob) -> RunResult:
 
     from rae_nwm_jax.api import load_world_model
     from rae_nwm_jax.eval import open_loop as ol
+    from rae_nwm_jax.eval.trajectories import load_trajectories
 
     if job.cache is None and job.encoder is None:
         raise InputError("pass --cache (a token cache) or --encoder (to encode the frames)")
@@ -142,21 +141,15 @@ def run_eval(job: EvalJob) -> RunResult:
         image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics)
     wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
     encode_fn = encoder.encode if encoder else None
-    trajs = ol.load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
-                                 split_root=job.split_root)
+    trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
+                              split_root=job.split_root)
     cfg = dataclasses.replace(job.prediction, context=wm.cfg.context, sampler=SamplerConfig(job.sampler, job.steps))
     res = ol.evaluate_prediction(wm.apply_fn, wm.variables, trajs, jax.random.key(job.seed), cfg,
                                  decode_fn=decode_fn, encode_fn=encode_fn,
                                  image_metrics=image_metrics, feature_fns=feature_fns)
-    rows = ol.prediction_rows(res)
-    if not rows:
-        raise InputError("no horizon fits the test trajectories: " + "; ".join(res["skipped"]))
-    js, md = ol.write_results(res, rows, job.out, "open_loop",
-                              f"Open-loop prediction, {job.dataset} {job.split} (DINO distance, token space)")
-    pngs = ol.plot_prediction(res, job.out)
-    text = md.read_text() + "".join(f"\nskipped: {s}" for s in res["skipped"])
-    text += f"\nwrote {js}, {md} and {len(pngs)} plots"
-    return RunResult(rows, [Path(js), Path(md), *map(Path, pngs)], text)
+    paths = ol.write_prediction_report(res, job.out, title=f"Open-loop prediction, {job.dataset} {job.split} "
+                                       "(DINO distance, token space)")
+    return RunResult(res, list(paths.values()), _text(paths))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,8 +177,6 @@ class ProbeJob:
 def run_probe(job: ProbeJob) -> RunResult:
     from rae_nwm_jax.eval.probe import run_probe as probe
 
-    paths = probe(job.cache, job.data, job.dataset, job.ks, job.out, cfg=job.probe, controls=job.controls,
-                  split_root=job.split_root, spacing=job.spacing, seed=job.seed)
-    results = json.loads(Path(paths["json"]).read_text())
-    text = Path(paths["md"]).read_text() + "\nwrote " + ", ".join(paths.values())
-    return RunResult(results, [Path(p) for p in paths.values()], text)
+    results, paths = probe(job.cache, job.data, job.dataset, job.ks, job.out, cfg=job.probe, controls=job.controls,
+                           split_root=job.split_root, spacing=job.spacing, seed=job.seed)
+    return RunResult({str(k): v for k, v in results.items()}, list(paths.values()), _text(paths))

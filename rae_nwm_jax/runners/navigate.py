@@ -4,15 +4,16 @@ against world-model-free baselines on the same episodes."""
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 from rae_nwm_jax.eval.navigation import NavConfig
 from rae_nwm_jax.options import option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, TRUST_HELP
+from rae_nwm_jax.errors import UnknownKeyError
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, TRUST_HELP, _text
 
 POLICIES = ("cem", "random", "greedy")
+POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +36,7 @@ class NavigateJob:
         "height": ("--height", "render height"),
     }, seed={"any_int": True})
     policies: tuple[str, ...] = option(POLICIES, "policies to compare", choices=POLICIES)
-    prior: str = option("default", "CEM prior name (planning.trajectory_samplers.PRIORS)")
+    prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
                                                                           "horizon")})
     steps: int = option(49, "sampler steps per prediction (49 = reference)")
@@ -44,8 +45,7 @@ class NavigateJob:
 def run_navigate(job: NavigateJob) -> RunResult:
     import jax
 
-    from rae_nwm_jax.api import load_world_model
-    from rae_nwm_jax.api import load_encoder
+    from rae_nwm_jax.api import load_encoder, load_world_model
     from rae_nwm_jax.eval import navigation as nav
     from rae_nwm_jax.flow.samplers import SamplerConfig
     from rae_nwm_jax.planning.cem import WorldModelRollout
@@ -54,16 +54,17 @@ def run_navigate(job: NavigateJob) -> RunResult:
     cfg, cem = job.nav, job.cem
     encoder = load_encoder(job.encoder, stats=job.stats, image_size=cfg.image_size)
     prior = get_prior(job.prior)
-    policies = {}
+    unknown = set(job.policies) - set(POLICIES)
+    if unknown:
+        raise UnknownKeyError(f"unknown navigation policies {sorted(unknown)}; choose from {POLICIES}")
+    make = {"random": lambda: nav.random_policy(prior, cem.horizon, cfg.spacing, cem.num_control_points),
+            "greedy": lambda: nav.greedy_policy(cfg.greedy_step, cfg.greedy_turn)}
     if "cem" in job.policies:
         wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
         cfg = dataclasses.replace(cfg, context=wm.cfg.context)
-        policies["cem"] = nav.cem_policy(WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=job.steps)),
-                                         wm.variables, cem, prior, cfg.spacing)
-    if "random" in job.policies:
-        policies["random"] = nav.random_policy(prior, cem.horizon, cfg.spacing, cem.num_control_points)
-    if "greedy" in job.policies:
-        policies["greedy"] = nav.greedy_policy(cfg.greedy_step, cfg.greedy_turn)
+        rollout_fn = WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=job.steps))
+        make["cem"] = lambda: nav.cem_policy(rollout_fn, wm.variables, cem, prior, cfg.spacing)
+    policies = {POLICY_LABELS[name]: make[name]() for name in POLICIES if name in job.policies}
     report = nav.navigate(encoder.encode, cfg, jax.random.key(cfg.seed), policies=policies)
-    js, md = nav.write_report(report, job.out)
-    return RunResult(report, [Path(js), Path(md)], Path(md).read_text() + f"\nwrote {js} and {md}")
+    paths = nav.write_report(report, job.out)
+    return RunResult(report, list(paths.values()), _text(paths))

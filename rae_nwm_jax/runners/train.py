@@ -19,7 +19,8 @@ class NonFiniteTraining(InputError):
 
 @dataclasses.dataclass(frozen=True)
 class TrainJob:
-    config: str = option("rae_nwm_b", "config name (rae_nwm_jax/configs) or a path to a .py file")
+    config: str | dict = option("rae_nwm_b", "config name (rae_nwm_jax/configs) or a path to a .py file "
+                                "(from Python also the config dict itself)")
     workdir: str | None = option(None, "checkpoints + metrics (default: runs/<config>); resumes if present",
                                  path="dir")
     overrides: tuple[str, ...] = option((), "override a config entry, e.g. --set train.lr=2e-4 (repeatable)",
@@ -34,8 +35,13 @@ def run_train(job: TrainJob) -> RunResult:
     from rae_nwm_jax.train.loop import train
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    config = apply_overrides(load_config(job.config), job.overrides)
-    workdir = job.workdir or os.path.join("runs", os.path.splitext(os.path.basename(job.config))[0])
+    if isinstance(job.config, dict):
+        if job.workdir is None:
+            raise InputError("TrainJob(config=<dict>) needs a workdir")
+        config, workdir = apply_overrides(job.config, job.overrides), job.workdir
+    else:
+        config = apply_overrides(load_config(job.config), job.overrides)
+        workdir = job.workdir or os.path.join("runs", os.path.splitext(os.path.basename(job.config))[0])
     logging.getLogger("rae_nwm_jax").info("distributed: %s; workdir %s", dist, workdir)
     out = train(config, workdir)
     if out["status"] == "nonfinite":

@@ -1,0 +1,64 @@
+"""`rae-nwm demo`: the whole system end to end on the embedded MiniWorld default, on a CPU.
+
+Stages (each writes under ``OUT/<stage>/`` and is reused on a re-run when its inputs are unchanged,
+so an interrupted demo resumes instead of starting over; training resumes from its checkpoints):
+
+1. ``data``: collect MiniWorld exploration trajectories in the NWM format.
+2. ``encoder``: the DINOv2 interface: a converted pretrained encoder (``--encoder``) or a randomly
+   initialised small DINOv2 with registers (said plainly in the output and the report).
+3. ``tokens``: the token cache of every frame.
+4. ``train_flow`` / ``train_dino_reg``: the small CDiT-DH through the real training loop (mesh and
+   sharding code path, orbax checkpoints, progress bar), flow matching and the DINO-Reg baseline.
+5. ``eval``: open-loop direct prediction and rollouts vs "copy the last context frame" and DINO-Reg;
+   CEM planning (ATE/RPE) vs world-model-free plans; closed-loop navigation (SR/SPL) vs random and
+   goal-greedy policies.
+6. ``report.md`` with the metrics table, PNG plots and the exact configs used.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+from pathlib import Path
+
+from rae_nwm_jax.demo.evaluation import evaluate
+from rae_nwm_jax.demo.report import write_report
+from rae_nwm_jax.demo.stages import Stage, _log, cache_tokens, collect_data, make_encoder, train_config, train_model
+
+__all__ = ["Stage", "run_demo"]
+
+
+def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "demo", overrides=()) -> dict:
+    """Run (or resume) the demo under ``out``; returns the metrics written to ``out/metrics.json``."""
+    from rae_nwm_jax.configs import apply_overrides, load_config
+
+    out = Path(out).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = apply_overrides(load_config(config) if isinstance(config, str) else copy.deepcopy(config), overrides)
+    d = cfg["demo"]
+    data = collect_data(out, d)
+    encoder_dir, random_encoder = make_encoder(out, d, encoder)
+    tokens = cache_tokens(out, d, data, encoder_dir)
+    flow_stage = train_model(out, "train_flow", train_config(cfg, data, tokens, "flow"))
+    reg_stage = train_model(out, "train_dino_reg", train_config(cfg, data, tokens, "dino_reg"))
+    stages = {"collect data": data, "token cache": tokens, "train RAE-NWM": flow_stage, "train DINO-Reg": reg_stage}
+
+    ev = Stage(out, "eval", {"flow": flow_stage.key, "reg": reg_stage.key, "tokens": tokens.key, "demo": d})
+    if not ev.done:
+        metrics, figures, timings = evaluate(ev, d, data, tokens, encoder_dir, flow_stage, reg_stage)
+        metrics["random_encoder"] = random_encoder
+        (ev.dir / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
+        ev.finish({"figures": figures, "timings": timings})
+    metrics = json.loads((ev.dir / "metrics.json").read_text())
+    # Seconds of the run that completed each stage (a reused stage keeps its original time).
+    timings = {name: st.result["seconds"] for name, st in stages.items() if "seconds" in st.result}
+    timings |= ev.result["timings"]
+    for name in ev.result["figures"].values():
+        shutil.copy(ev.dir / name, out / name)
+    shutil.copy(ev.dir / "metrics.json", out / "metrics.json")
+    report = write_report(out, config={**cfg, "encoder_dir": str(encoder_dir)}, random_encoder=random_encoder,
+                          metrics=metrics, figures=ev.result["figures"], timings=timings)
+    _log(f"wrote {report}")
+    print(report.read_text().split("## Training")[0])
+    return metrics

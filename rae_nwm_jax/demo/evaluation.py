@@ -1,0 +1,124 @@
+"""The demo's evaluation stage: the ``eval``, ``plan`` and ``navigate`` runners on its two models."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rae_nwm_jax.demo.report import _plt, open_loop_rows, plot_losses, plot_open_loop
+from rae_nwm_jax.demo.stages import CEM, FLOW, Stage, _log
+
+
+def _retrieve_frames(pred, traj_tokens):
+    """Index of the nearest logged frame (DINO distance) for each predicted token set ``[T, L, D]``."""
+    from rae_nwm_jax.planning.scores import dino_distance
+
+    d = np.asarray(dino_distance(pred[:, None], traj_tokens[None]))  # [T, frames]
+    return d.argmin(axis=1)
+
+
+def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dict, key) -> Path:
+    """Predicted (nearest-frame retrieval) vs true frames for one held-out rollout."""
+    import jax.numpy as jnp
+    from PIL import Image
+
+    from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.data import actions as actions_lib
+    from rae_nwm_jax.data.miniworld import DATASET
+    from rae_nwm_jax.eval.trajectories import load_trajectories
+    from rae_nwm_jax.flow.samplers import SamplerConfig
+
+    flow = load_world_model(flow_dir)
+    tr = load_trajectories(data.dir, DATASET, "test", cache=tokens.dir / "cache", max_trajectories=1)[0]
+    c, steps = flow.cfg.context, d["rollout_steps"]
+    t = c - 1
+    acts = actions_lib.step_deltas(tr.positions[t:t + steps + 1], tr.yaws[t:t + steps + 1], tr.spacing)
+    ctx = jnp.asarray(tr.tokens[None, t - c + 1:t + 1], jnp.float32)
+    pred = np.asarray(flow.rollout(ctx, jnp.asarray(acts[None], jnp.float32), key,
+                                   sampler=SamplerConfig("euler", d["sampler_steps"])))[0]
+    nearest = _retrieve_frames(pred, tr.tokens)
+    plt = _plt()
+    fig, axes = plt.subplots(2, steps, figsize=(1.6 * steps, 3.6))
+    for i in range(steps):
+        for row, idx, label in ((0, t + 1 + i, "true"), (1, int(nearest[i]), "predicted (nearest frame)")):
+            ax = axes[row, i]
+            ax.imshow(Image.open(tr.frames_dir / f"{idx}.jpg"))
+            ax.set_xticks([]), ax.set_yticks([])
+            ax.set_title(f"t+{i + 1}" if row == 0 else f"#{idx}", fontsize=8)
+            if i == 0:
+                ax.set_ylabel(label, fontsize=8)
+    fig.suptitle(f"Rollout on held-out {tr.name}: true frames (top) vs the logged frame nearest to each "
+                 "predicted token map (bottom)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, flow: Stage, reg: Stage):
+    """The ``eval``, ``plan`` and ``navigate`` runners on the demo's models; returns the metrics,
+    the figures (file names under ``ev.dir``) and the seconds each part took."""
+    import jax
+
+    from rae_nwm_jax.data import nwm_format
+    from rae_nwm_jax.data.miniworld import DATASET
+    from rae_nwm_jax.eval.navigation import NavConfig
+    from rae_nwm_jax.eval.open_loop import PredictionConfig
+    from rae_nwm_jax.planning import CEMConfig, fit_prior
+    from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob, run_eval, run_plan
+    from rae_nwm_jax.runners.navigate import NavigateJob, run_navigate
+
+    timings = {}
+
+    def timed(name, fn, *args):
+        t0 = time.perf_counter()
+        res = fn(*args)
+        timings[name] = time.perf_counter() - t0
+        return res
+
+    # The CEM prior of both planning evaluations, fitted to the training split's motion.
+    prior = fit_prior(nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET))
+    prior_file = str(prior.save(ev.dir / "prior.json"))
+    split = {"data": str(data.dir), "dataset": DATASET, "cache": str(tokens.dir / "cache")}
+    pred = PredictionConfig(horizons=tuple(d["eval_horizons"]), rollout_lengths=(d["rollout_steps"],), stride=4,
+                            max_windows=d["eval_windows"], batch_size=8)
+    ol = {}
+    for name, st, sampler in ((FLOW, flow, dict(sampler="euler", steps=d["sampler_steps"])),
+                              ("DINO-Reg", reg, dict(sampler="dino_reg"))):
+        _log(f"open-loop evaluation: {name}")
+        job = EvalJob(checkpoint=str(st.dir), out=str(ev.dir / "open_loop" / st.name), prediction=pred,
+                      seed=d["seed"], **sampler, **split)
+        ol[name] = timed(f"open-loop eval ({name})", run_eval, job).results
+    figures = {"open_loop": plot_open_loop(ev.dir / "dino_vs_horizon.png", ol).name,
+               "rollout_strip": timed("rollout strip", rollout_strip, ev.dir / "rollout_strip.png", data, tokens,
+                                      flow.dir, d, jax.random.key(d["seed"])).name,
+               "loss": plot_losses(ev.dir / "loss_curve.png", {"RAE-NWM (flow matching)": flow.dir,
+                                                               "DINO-Reg": reg.dir}).name}
+    _log(f"CEM planning on {d['plan_problems']} held-out problems")
+    cem = CEMConfig(num_samples=d["plan_samples"], horizon=d["plan_horizon"], opt_steps=d["plan_iterations"],
+                    rollout_stride=d["plan_stride"])
+    plan = timed("planning", run_plan, PlanJob(
+        checkpoint=str(flow.dir), out=str(ev.dir / "planning"), prior=prior_file, cem=cem,
+        sampler_steps=d["sampler_steps"], every=4, batch=8, max_problems=d["plan_problems"], seed=d["seed"], **split))
+    shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
+    figures["plans"] = "plans.png"
+    _log(f"closed-loop navigation: {d['nav_episodes']} episodes")
+    nav_cfg = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
+                        width=d["render"][0], height=d["render"][1], image_size=d["image_size"])
+    nav_cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
+                        rollout_stride=d["plan_stride"])
+    nav = timed("navigation", run_navigate, NavigateJob(
+        checkpoint=str(flow.dir), encoder=str(encoder_dir), out=str(ev.dir / "navigation"), nav=nav_cfg,
+        prior=prior_file, cem=nav_cem, steps=d["sampler_steps"]))
+    table = open_loop_rows(ol)
+    rows = plan.results["metrics"]
+    metrics = {
+        "open_loop": ol, "open_loop_table": table, "planning": rows, "navigation": nav.results["summary"],
+        "prior": plan.results["prior"],
+        "checks": {"beats_copy_last_everywhere": all(r[FLOW] < r["copy last frame"] for r in table.values()),
+                   "beats_random_ate": rows[CEM]["ate"] < rows["random (prior sample)"]["ate"]},
+    }
+    return metrics, figures, timings

@@ -1,0 +1,176 @@
+"""Open-loop planning evaluation on logged trajectories (REFERENCE.md section 6; ``rae-nwm plan``).
+
+A planning problem is a start frame ``t`` of a logged :class:`~rae_nwm_jax.eval.trajectories.Trajectory`:
+the context is frames ``t-C+1..t``, the goal is the frame ``cfg.horizon`` ahead, and a plan is
+scored against the poses the robot actually took (ATE, RPE, final position and yaw error,
+``trajectory_metrics``) in the start frame, in waypoint-spacing units. The CEM planner with the
+world model (:func:`evaluate_planning`) and the world-model-free baselines (:func:`planning_baselines`:
+one draw from the CEM prior, the prior's mean) are scored on the same problems;
+:func:`compare_planners` runs all three and :func:`write_planning_report` writes the table and a
+figure of the plans.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rae_nwm_jax.errors import InvalidInputError
+from rae_nwm_jax.eval import plots
+from rae_nwm_jax.eval.trajectory_metrics import summarize, trajectory_metrics
+from rae_nwm_jax.geometry import relative_pose
+from rae_nwm_jax.planning import trajectory_samplers as ts
+
+METRICS_NOTE = "ATE / RPE / final position error in waypoint-spacing units, final yaw error in rad."
+
+
+def planning_starts(lengths: Sequence[int], horizon: int, context: int, every: int) -> np.ndarray:
+    """``[M, 2]`` (trajectory, t) planning starts: ``t`` in ``[context - 1, T - horizon)`` every ``every``."""
+    starts = [(j, t) for j, n in enumerate(lengths) for t in range(context - 1, n - horizon, every)]
+    if not starts:
+        raise InvalidInputError(f"no trajectory has the {context + horizon} frames a planning problem needs "
+                                f"(context {context} + horizon {horizon})")
+    return np.asarray(starts)
+
+
+def planning_batch(trajectories, starts, horizon: int, context: int):
+    """Inputs and ground truth for problems ``starts [B, 2]`` of (trajectory, t).
+
+    Returns ``context [B, C, L, D]`` (frames t-C+1..t), ``goal [B, L, D]`` (frame t+H), ``gt [B, H, 2]``
+    (poses t+1..t+H in frame t, in each trajectory's waypoint-spacing units) and ``gt_yaw [B]``
+    (yaw of t+H in frame t).
+    """
+    ctx, goal, gt, gt_yaw = [], [], [], []
+    for j, t in starts:
+        tr = trajectories[j]
+        ctx.append(np.asarray(tr.tokens[t - context + 1:t + 1], np.float32))
+        goal.append(np.asarray(tr.tokens[t + horizon], np.float32))
+        fut = slice(t + 1, t + horizon + 1)
+        rel = relative_pose(tr.positions[t], tr.yaws[t], tr.positions[fut], tr.yaws[fut])
+        gt.append(rel[:, :2] / tr.spacing)
+        gt_yaw.append(rel[-1, 2])
+    return np.stack(ctx), np.stack(goal), np.stack(gt).astype(np.float32), np.asarray(gt_yaw, np.float32)
+
+
+class PlanningRun(NamedTuple):
+    """Per-problem results: ``metrics`` (``trajectory_metrics`` + the planner's ``score``, each ``[M]``),
+    the plans ``trajectory [M, H, 2]`` and the logged ``truth [M, H, 2]``, the problems ``starts [M, 2]``."""
+
+    metrics: dict[str, np.ndarray]
+    trajectory: np.ndarray
+    truth: np.ndarray
+    starts: np.ndarray
+
+
+def _starts(trajectories, cfg, context, every, max_problems):
+    return planning_starts([len(tr) for tr in trajectories], cfg.horizon, context, every)[:max_problems]
+
+
+def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, context: int = 4,
+                      every: int = 8, batch_size: int = 8, max_problems: int | None = None, mesh=None) -> PlanningRun:
+    """CEM-plan every problem of ``trajectories`` toward the frame ``cfg.horizon`` ahead.
+
+    Problems go through ``planning.cem.plan_sharded`` in batches of ``batch_size`` (the last batch
+    padded, so the planner compiles once); batch ``i`` uses ``fold_in(key, i)``.
+    """
+    from rae_nwm_jax.planning.cem import plan_sharded
+
+    starts = _starts(trajectories, cfg, context, every, max_problems)
+    mu0, sigma0 = prior.arrays(cfg.num_control_points)
+    out: dict[str, list] = {}
+    for i, b in enumerate(range(0, len(starts), batch_size)):
+        idx = starts[b:b + batch_size]
+        m = len(idx)
+        padded = np.concatenate([idx, np.repeat(idx[-1:], batch_size - m, axis=0)])
+        ctx, goal, gt, gt_yaw = planning_batch(trajectories, padded, cfg.horizon, context)
+        res = plan_sharded(variables, ctx, goal, mu0, sigma0, jax.random.fold_in(key, i),
+                           rollout_fn=rollout_fn, cfg=cfg, mesh=mesh)
+        metrics = trajectory_metrics(res.trajectory, gt, res.final_yaw, gt_yaw)
+        metrics |= {"score": np.asarray(res.score), "trajectory": np.asarray(res.trajectory), "truth": gt}
+        for name, v in metrics.items():
+            out.setdefault(name, []).append(v[:m])
+    out = {name: np.concatenate(v) for name, v in out.items()}
+    return PlanningRun(out, out.pop("trajectory"), out.pop("truth"), starts)
+
+
+@functools.partial(jax.jit, static_argnames=("horizon",))
+def prior_sample_plans(key, mu0, sigma0, *, horizon: int):
+    """One candidate per problem drawn from the CEM prior, expanded like a CEM candidate.
+
+    ``mu0, sigma0 [N, P, 3]`` -> ``(trajectory [N, H, 2], final_yaw [N])`` in the planner's units.
+    With ``sigma0 = 0`` this is the prior's mean candidate.
+    """
+    ctrl = mu0 + sigma0 * jax.random.normal(key, mu0.shape, mu0.dtype)
+    acts = jax.vmap(ts.candidate_actions, in_axes=(0, None))(ctrl, horizon)
+    return ts.predicted_trajectory(acts), acts[..., 2].sum(-1)
+
+
+def planning_baselines(trajectories, cfg, prior: ts.Prior, key, *, context: int = 4, every: int = 8,
+                       max_problems: int | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """World-model-free plans on the problems of :func:`evaluate_planning`, scored the same way.
+
+    "random (prior sample)": one draw from the CEM prior per problem (what CEM starts from);
+    "prior mean": the prior's mean candidate. Returns ``{name: {metric: [M]}}``.
+    """
+    starts = _starts(trajectories, cfg, context, every, max_problems)
+    _, _, gt, gt_yaw = planning_batch(trajectories, starts, cfg.horizon, context)
+    mu, sigma = (jnp.broadcast_to(a, (len(starts), *a.shape)) for a in prior.arrays(cfg.num_control_points))
+    out = {}
+    for name, sig in (("random (prior sample)", sigma), ("prior mean", jnp.zeros_like(sigma))):
+        xy, yaw = prior_sample_plans(key, mu, sig, horizon=cfg.horizon)
+        out[name] = trajectory_metrics(xy, gt, yaw, gt_yaw)
+    return out
+
+
+def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, label: str = "CEM + world model",
+                     context: int = 4, every: int = 8, batch_size: int = 8, max_problems: int | None = None,
+                     mesh=None) -> tuple[dict[str, dict[str, float]], PlanningRun]:
+    """CEM with the world model (key ``fold_in(key, 0)``) and both baselines (``fold_in(key, 1)``) on
+    the same problems: table rows ``{planner: mean metrics}`` (baselines have no score: NaN) and the
+    world model's :class:`PlanningRun`."""
+    run = evaluate_planning(variables, trajectories, rollout_fn=rollout_fn, cfg=cfg, prior=prior,
+                            key=jax.random.fold_in(key, 0), context=context, every=every, batch_size=batch_size,
+                            max_problems=max_problems, mesh=mesh)
+    rows = {label: summarize(run.metrics)}
+    base = planning_baselines(trajectories, cfg, prior, jax.random.fold_in(key, 1), context=context, every=every,
+                              max_problems=max_problems)
+    rows |= {name: {**summarize(v), "score": float("nan")} for name, v in base.items()}
+    return rows, run
+
+
+def plot_plans(path, run: PlanningRun, *, problems: int = 4) -> Path:
+    """The first ``problems`` plans next to the logged trajectories (start pose at the origin)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(problems, len(run.starts))
+    fig, axes = plt.subplots(1, n, figsize=(3 * n, 3), squeeze=False)
+    for ax, planned, true, (j, t) in zip(axes[0], run.trajectory, run.truth, run.starts):
+        for xy, style, label in ((true, "k.-", "logged"), (planned, "o-", "plan")):
+            xy = np.concatenate([[[0.0, 0.0]], np.asarray(xy)])
+            ax.plot(xy[:, 1], xy[:, 0], style, label=label)
+        ax.set_aspect("equal", "datalim"), ax.invert_xaxis(), ax.grid(alpha=0.3)
+        ax.set_title(f"trajectory {j}, t={t}", fontsize=8)
+        ax.set_xlabel("left (spacings)"), ax.set_ylabel("forward (spacings)")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Planned vs logged trajectories (start frame at the origin)", fontsize=9)
+    fig.tight_layout(), fig.savefig(path, dpi=100), plt.close(fig)
+    return Path(path)
+
+
+def write_planning_report(rows: dict[str, dict[str, float]], out_dir, *, title: str = "Planning (CEM)",
+                          run: PlanningRun | None = None, meta: dict | None = None) -> dict[str, Path]:
+    """``plan_metrics.{json,md}`` (one row per planner or dataset) and, with ``run``, ``plans.png``."""
+    paths = plots.write_report(out_dir, "plan_metrics", {"metrics": rows, **(meta or {})}, rows, title=title,
+                               intro=METRICS_NOTE, first_col="planner")
+    if run is not None:
+        paths["plans"] = plot_plans(Path(out_dir) / "plans.png", run)
+    return paths
