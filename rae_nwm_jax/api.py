@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from rae_nwm_jax import kernels as kernel_choice
-from rae_nwm_jax.encoders.dinov2 import CONVERTED_MARKER, RAE_IMAGE_SIZE
+from rae_nwm_jax.encoders.dinov2 import RAE_IMAGE_SIZE
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 from rae_nwm_jax.flow.rollout import predict, predict_direct, rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
@@ -133,7 +133,9 @@ def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: 
     p = Path(path)
     if not p.is_dir():
         raise InputFileNotFoundError(f"encoder folder {p} does not exist")
-    if (p / CONVERTED_MARKER).is_file():
+    from rae_nwm_jax.folders import folder_kind
+
+    if folder_kind(p) == "encoder":
         return Encoder.load(p, stats, image_size, matmul_precision)
     from rae_nwm_jax.convert.hf_dinov2 import load_hf_params
 

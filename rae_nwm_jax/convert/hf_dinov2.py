@@ -27,6 +27,7 @@ from rae_nwm_jax.encoders import dinov2, latent_stats
 from rae_nwm_jax.encoders.dinov2 import DinoV2Config
 from rae_nwm_jax.encoders.encoder import load_converted, save_converted
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax.folders import folder_kind
 
 WEIGHT_FILES = (
     "model.safetensors",
@@ -175,7 +176,7 @@ def convert_dinov2(src: str | Path, out: str | Path, stats: str | Path | None = 
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise InputFileNotFoundError(f"source folder {src} does not exist")
-    if (src / dinov2.CONVERTED_MARKER).is_file():
+    if folder_kind(src) == "encoder":
         _, params = load_converted(src)
         if stats is None and (src / "stats.npz").is_file():
             stats = src / "stats.npz"

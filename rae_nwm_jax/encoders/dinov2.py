@@ -30,7 +30,6 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RAE_IMAGE_SIZE = 224
 MODES = ("rae", "hf", "cls")
-CONVERTED_MARKER = "rae_nwm_encoder.json"
 
 _ACTIVATIONS = {
     "gelu": functools.partial(jax.nn.gelu, approximate=False),

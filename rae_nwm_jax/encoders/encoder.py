@@ -12,7 +12,6 @@ in ``convert/``, which this module does not import).
 from __future__ import annotations
 
 import functools
-import json
 from pathlib import Path
 
 import jax
@@ -21,7 +20,6 @@ import numpy as np
 
 from rae_nwm_jax.encoders import latent_stats
 from rae_nwm_jax.encoders.dinov2 import (
-    CONVERTED_MARKER,
     IMAGENET_MEAN,
     IMAGENET_STD,
     MODES,
@@ -33,6 +31,7 @@ from rae_nwm_jax.encoders.dinov2 import (
 )
 from rae_nwm_jax.encoders.resize import resize_bicubic
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax.folders import MARKER, folder_kind, read_folder, save_folder
 
 
 def preprocess(images: jnp.ndarray, image_size: int | None) -> jnp.ndarray:
@@ -108,8 +107,8 @@ class Encoder:
         path = Path(path)
         if not path.is_dir():
             raise InputFileNotFoundError(f"encoder folder {path} does not exist")
-        if not (path / CONVERTED_MARKER).is_file():
-            raise InvalidInputError(f"{path} is not a converted encoder folder (no {CONVERTED_MARKER}); read a "
+        if folder_kind(path) != "encoder":
+            raise InvalidInputError(f"{path} is not a converted encoder folder (no {MARKER}); read a "
                                     "Hugging Face folder with rae_nwm_jax.load_encoder, or convert it with "
                                     "`rae-nwm convert dinov2`")  # fmt: skip
         cfg, params = load_converted(path)
@@ -159,35 +158,21 @@ class Encoder:
 
 
 # ---------------------------------------------------------------------------------------------
-# The converted-folder format: config.json (the HF config) + marker + params/ (orbax) [+ stats.npz].
+# The converted folder (rae_nwm_jax.folders, kind "encoder"): the HF config.json, params/ and stats.npz.
 
 
 def save_converted(out: str | Path, hf_config_json: str, params: dict, stats=None) -> None:
     """Write a converted encoder folder that ``Encoder.load`` reads."""
-    import orbax.checkpoint as ocp
-
-    out = Path(out).absolute()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(hf_config_json)
-    ckpt = ocp.StandardCheckpointer()
-    ckpt.save(out / "params", jax.tree.map(np.asarray, params), force=True)
-    ckpt.wait_until_finished()
+    out = save_folder(out, "encoder", hf_config_json, params)
     if stats is not None:
         latent_stats.save_stats(out / "stats.npz", *stats)
-    (out / CONVERTED_MARKER).write_text(json.dumps({"format": "rae_nwm_jax.dinov2", "version": 1}) + "\n")
 
 
 def load_converted(folder: str | Path) -> tuple[DinoV2Config, dict]:
     """``(cfg, params)`` from a folder written by ``save_converted``; shapes are checked against the config."""
-    import orbax.checkpoint as ocp
-
     folder = Path(folder).absolute()
     cfg = load_hf_config(folder)
-    if not (folder / "params").is_dir():
-        raise InputFileNotFoundError(
-            f"converted encoder folder {folder} has no params/ checkpoint; re-run rae-nwm convert dinov2"
-        )
-    params = ocp.StandardCheckpointer().restore(folder / "params")
+    _, params = read_folder(folder, "encoder")
     check_params(params, cfg, str(folder / "params"))
     return cfg, params
 

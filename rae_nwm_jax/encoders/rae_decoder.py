@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from rae_nwm_jax.encoders.latent_stats import denormalize
-from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax.folders import read_folder, save_folder
+from rae_nwm_jax.errors import InvalidInputError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -172,31 +173,15 @@ def init_rae_decoder(cfg: RAEDecoderConfig, key: jax.Array) -> dict:
 
 
 def save_rae_decoder(out_dir: str | Path, cfg: RAEDecoderConfig, variables: dict) -> Path:
-    """Write ``config.json`` and an orbax checkpoint ``variables/`` under ``out_dir``."""
-    import orbax.checkpoint as ocp
-
-    out = Path(out_dir).absolute()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(cfg.to_json())
-    with ocp.StandardCheckpointer() as ckptr:
-        ckptr.save(out / "variables", jax.tree.map(np.asarray, variables), force=True)
-    return out
+    """Write the converted folder (``rae_nwm_jax.folders``, kind ``rae_decoder``): ``config.json`` +
+    ``variables/``."""
+    return save_folder(out_dir, "rae_decoder", cfg.to_json(), variables)
 
 
 def load_rae_decoder(ckpt_dir: str | Path) -> tuple[RAEDecoderConfig, dict]:
     """Read what :func:`save_rae_decoder` (or ``rae-nwm convert rae-decoder``) wrote."""
-    import orbax.checkpoint as ocp
-
-    d = Path(ckpt_dir).absolute()
-    if not (d / "config.json").is_file() or not (d / "variables").is_dir():
-        raise InputFileNotFoundError(
-            f"{d} is not a converted RAE decoder (needs config.json and variables/); "
-            "create one with `rae-nwm convert rae-decoder model.pt OUT_DIR`"
-        )
-    cfg = RAEDecoderConfig.from_dict(json.loads((d / "config.json").read_text()))
-    with ocp.StandardCheckpointer() as ckptr:
-        variables = ckptr.restore(d / "variables")
-    return cfg, variables
+    config, variables = read_folder(ckpt_dir, "rae_decoder")
+    return RAEDecoderConfig.from_dict(config), variables
 
 
 def decode_token_file(decoder_dir: str | Path, tokens_path: str | Path, out_dir: str | Path, batch_size: int = 8):
