@@ -42,7 +42,8 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
             assert im.size[0] > 100 and im.size[1] > 100
     # Every open-loop number in the table is the one in metrics.json, and the check follows from them.
     table = saved["open_loop_table"]
-    assert len(table) == 2 + 1  # direct at 4 and 8 frames, the 4-step rollout at 4 frames
+    # direct at 4 and 8 frames; the 4-step rollout at the authors' reported steps 1, 2, 3, 4
+    assert len(table) == 2 + 4
     for label, row in table.items():
         assert f"| {label} | " + " | ".join(f"{v:.3f}" for v in row.values()) + " |" in report
     name = "RAE-NWM (flow, Euler)"

@@ -66,6 +66,19 @@ def test_logit_normal_time_sampling_median():
         path.sample_time(jax.random.key(1), 3, s, "beta")
 
 
+def test_logit_normal_time_sampling_is_truncated_like_the_authors():
+    # Authors' transport.truncated_logitnormal_sample(low=0, high=0.999): with loc 6 about 18 % of
+    # an untruncated draw would exceed 0.999; here none does and the CDF is the truncated one,
+    # P(u <= x) = Phi((logit x - loc) / scale) / Phi((logit 0.999 - loc) / scale) (tolerance 0.015, n 20000).
+    from scipy.special import logit, ndtr
+
+    u = np.asarray(path.sample_time(jax.random.key(2), 20000, 1.0, "logit_normal", loc=6.0, scale=1.0))
+    assert u.max() <= path.T_MAX and u.min() >= 0.0
+    xs = np.array([0.99, 0.995, 0.998, 0.999])
+    cdf = ndtr(logit(xs) - 6.0) / ndtr(logit(path.T_MAX) - 6.0)
+    assert np.abs((u[None] <= xs[:, None]).mean(1) - cdf).max() < 0.015
+
+
 def test_mse_is_mean_over_tokens_then_batch():
     b = _batch()
     pred = b["x"] * 0.5

@@ -55,9 +55,9 @@ def _inputs(cfg, n=3, seed=0):
 def _wake(params, key, scale=0.1):
     """Add N(0, scale) to every parameter: the zero-initialized layers (adaLN outputs, final linear)
     come alive and the N(0, 0.02) embedders no longer make the action's effect vanishingly small."""
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(key, len(leaves))
-    return treedef.unflatten([x + scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+    # numpy noise: one jax.random call per leaf shape would compile a program per shape.
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+    return jax.tree.map(lambda x: x + scale * rng.normal(size=x.shape).astype(np.float32), params)
 
 
 @pytest.fixture(scope="module")

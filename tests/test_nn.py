@@ -17,9 +17,9 @@ from rae_nwm_jax.nn.swiglu import SwiGLU, swiglu_hidden
 
 def _randomize(params, key, scale=0.3):
     """Replace every leaf by N(0, scale) so zero/one inits cannot hide a wiring mistake."""
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(key, len(leaves))
-    return treedef.unflatten([scale * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
+    # numpy noise: one jax.random call per leaf shape would compile a program per shape.
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+    return jax.tree.map(lambda x: (scale * rng.normal(size=x.shape)).astype(x.dtype), params)
 
 
 def _rope_numpy(x, grid, theta=1e4):

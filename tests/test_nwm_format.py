@@ -61,7 +61,12 @@ def test_value_ranges():
 
 
 def test_spacing_table():
-    assert nf.spacing_for("recon") == 0.25 and nf.spacing_for("scand") == 0.38
+    # Authors' RAE-NWM config/data_config.yaml: recon 0.25, scand 0.36 (not NWM's 0.38), sacson 0.255,
+    # tartan_drive 0.72, go_stanford 0.12; public as rae_nwm_jax.data.spacing_for.
+    from rae_nwm_jax.data import spacing_for
+
+    assert {d: spacing_for(d) for d in ("recon", "scand", "sacson", "tartan_drive", "go_stanford")} == {
+        "recon": 0.25, "scand": 0.36, "sacson": 0.255, "tartan_drive": 0.72, "go_stanford": 0.12}
     assert nf.spacing_for("sacson") == 0.255 and nf.spacing_for("go_stanford") == 0.12
     assert nf.spacing_for("new_robot", 0.4) == 0.4
     with pytest.raises(KeyError, match="new_robot"):

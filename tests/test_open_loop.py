@@ -81,16 +81,21 @@ def test_windows_respect_context_and_horizon():
 def test_oracle_model_scores_zero_at_every_horizon_and_copy_matches_baseline():
     # Tolerance 1e-5: float32 rounding of the pose composition; any frame error gives O(0.01..1).
     trajs = [pose_trajectory(s) for s in range(3)]
-    cfg = ol.PredictionConfig(horizons=(1, 4, 8, 64), rollout_lengths=(8,), stride=5, batch_size=4, sampler=REG)
+    # Each horizon its own windows (window_frames=None); rollouts at 4 fps and at 1 fps, where each
+    # step's action is 4 logged steps composed in SE(2): the oracle is exact for both.
+    cfg = ol.PredictionConfig(horizons=(1, 4, 8, 64), rollout_lengths=(8,), rollout_fps=(4, 1), stride=5,
+                              window_frames=None, batch_size=4, sampler=REG)
     res = ol.evaluate_prediction(oracle_apply, {}, trajs, jax.random.key(0), cfg)
     assert set(res["direct"]) == {1, 4, 8} and any("64" in s for s in res["skipped"])
     for h, m in res["direct"].items():
         assert m["dino"]["mean"] < 1e-5 and m["copy_last"]["mean"] > 1e-3, h
-    roll = res["rollout_8"]
-    assert set(k for k in roll if isinstance(k, int)) == {1, 4, 8}
-    assert max(roll["per_step_dino_mean"]) < 1e-5
+    assert set(k for k in res["rollout_4fps"] if isinstance(k, int)) == {1, 2, 3, 4, 5, 8}
+    assert set(k for k in res["rollout_1fps"] if isinstance(k, int)) == {4, 8}
+    for name in ("rollout_4fps", "rollout_1fps"):
+        assert max(res[name]["per_step_dino_mean"]) < 1e-5, name
+    assert len(res["rollout_1fps"]["per_step_dino_mean"]) == 2 and res["rollout_1fps"]["seconds_per_step"] == 1.0
     copy = ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), cfg)
-    for m in [*copy["direct"].values(), *(v for k, v in copy["rollout_8"].items() if isinstance(k, int))]:
+    for m in [*copy["direct"].values(), *(v for k, v in copy["rollout_4fps"].items() if isinstance(k, int))]:
         assert m["dino"]["mean"] == pytest.approx(m["copy_last"]["mean"], abs=1e-6)
 
 
@@ -100,9 +105,10 @@ def test_decoded_metrics_equal_token_metrics_for_an_exact_decoder():
     trajs = [pose_trajectory(s) for s in range(2)]
     decode = lambda z: np.asarray(z).reshape(-1, 2, 2, D)
     encode = lambda img: np.asarray(img).reshape(-1, L, D)
-    cfg = ol.PredictionConfig(horizons=(4,), rollout_lengths=(4,), stride=7, batch_size=4, sampler=REG)
+    cfg = ol.PredictionConfig(horizons=(4,), rollout_lengths=(4,), stride=7, window_frames=4, batch_size=4,
+                              sampler=REG)
     res = ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), cfg, decode_fn=decode, encode_fn=encode)
-    for m in (res["direct"][4], res["rollout_4"][4]):
+    for m in (res["direct"][4], res["rollout_4fps"][4]):
         assert m["dino_decoded"]["mean"] == pytest.approx(m["dino"]["mean"], abs=1e-6)
     with pytest.raises(ValueError, match="encode_fn"):
         ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), cfg, decode_fn=decode)
@@ -138,17 +144,24 @@ def test_eval_cli_end_to_end(tiny_setup, capsys):
     out = tiny_setup / "out"
     rc = main(["eval", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                "--dataset", "recon", "--cache", str(tiny_setup / "cache"), "--out", str(out),
-               "--horizons", "4", "8", "64", "--rollouts", "8", "--steps", "2", "--stride", "5", "--batch", "4"])
+               "--horizons", "4", "8", "--rollouts", "8", "--steps", "2", "--stride", "5", "--window-frames", "8",
+               "--batch", "4"])
     assert rc == 0, capsys.readouterr().err
     res = json.loads((out / "open_loop.json").read_text())
     trajs = load_trajectories(tiny_setup / "data", "recon", cache=tiny_setup / "cache")
-    assert res["direct"]["4"]["dino"]["n"] == len(ol.windows(trajs, 4, 4, stride=5))
-    assert any("64" in s for s in res["skipped"])
-    assert len(res["rollout_8"]["per_step_dino_mean"]) == 8
+    n = len(ol.windows(trajs, 4, 8, stride=5))  # the same windows for both horizons and the rollout
+    assert res["direct"]["4"]["dino"]["n"] == res["direct"]["8"]["dino"]["n"] == n
+    assert res["windows"] == {"direct 4": n, "direct 8": n, "rollout_4fps": n}
+    assert len(res["rollout_4fps"]["per_step_dino_mean"]) == 8
     md = (out / "open_loop.md").read_text()
-    for row in ("direct 1s", "direct 2s", "rollout_8 1s", "rollout_8 2s"):
+    for row in ("direct 1s", "direct 2s", "rollout_4fps 1s", "rollout_4fps 2s"):
         assert f"| {row} |" in md
-    for png in ("dino_vs_horizon.png", "rollout_8_dino_per_step.png"):
+    # The authors' default windows need 64 future frames: these 20-frame trajectories have none.
+    assert main(["eval", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
+                 "--dataset", "recon", "--cache", str(tiny_setup / "cache"), "--out", str(tiny_setup / "o2"),
+                 "--steps", "1"]) == 2
+    assert "no trajectory has 68 frames" in capsys.readouterr().err
+    for png in ("dino_vs_horizon.png", "rollout_4fps_dino_per_step.png"):
         assert (out / png).stat().st_size > 1000
     assert main(["eval", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                  "--dataset", "recon", "--out", str(out)]) == 2
@@ -230,7 +243,7 @@ def test_pixel_metrics_compare_decoded_frames_with_the_real_frames(tiny_setup):
     l1 = lambda a, b: np.abs(a - b).mean(axis=(1, 2, 3))
     colour = lambda img: np.asarray(img).mean(axis=(1, 2))
     h = 4
-    cfg = ol.PredictionConfig(horizons=(h,), rollout_lengths=(), stride=3, batch_size=4, sampler=REG)
+    cfg = ol.PredictionConfig(horizons=(h,), rollout_lengths=(), stride=3, window_frames=h, batch_size=4, sampler=REG)
     res = ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), cfg, decode_fn=decode, encode_fn=encode,
                                  image_metrics={"l1": l1}, feature_fns={"fid_colour": colour})
     wins = ol.windows(trajs, 4, h, stride=3)

@@ -95,6 +95,12 @@ def test_goal_offsets_uniform_without_zero():
         counts = np.bincount(k - lo)
         counts = counts[counts > 0]
         assert counts.min() > 0.7 * counts.mean()  # roughly uniform (4000 draws over <= 16 values)
+    # The 4 goals of an observation are distinct when enough offsets exist (authors' datasets.py:
+    # np.random.choice(allowed, size=goals_per_obs, replace=len(allowed) < goals_per_obs)).
+    for seed in range(200):
+        k = pipeline.goal_offsets(np.random.default_rng(seed), 3, 9, 4, 64)  # allowed: -3..5 without 0
+        assert len(set(k.tolist())) == 4 and set(k.tolist()) <= {-3, -2, -1, 1, 2, 3, 4, 5}
+    assert sorted(pipeline.goal_offsets(rng, 0, 3, 4, 64).tolist())[0] >= 1  # only 1, 2 allowed: repeats
 
 
 def _take(it, n):

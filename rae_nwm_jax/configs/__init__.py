@@ -120,6 +120,7 @@ def cast_override(key: str, raw: str, current):
 # Range checks made before anything is built or compiled: (section, key, predicate, what it must be).
 _RANGES = [
     ("train", "num_steps", lambda v: v >= 0, ">= 0"),
+    ("train", "epochs", lambda v: v is None or v >= 1, ">= 1 or None (None: train.num_steps)"),
     ("train", "global_batch", lambda v: v >= 1, ">= 1"),
     ("train", "log_every", lambda v: v >= 1, ">= 1"),
     ("train", "checkpoint_every", lambda v: v >= 1, ">= 1"),

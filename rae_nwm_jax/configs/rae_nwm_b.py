@@ -38,6 +38,9 @@ def get_config():
             "ema_decay": 0.9999,
             # Observations per global batch; each has data.goals_per_obs goals (reference: 4 x 4 per GPU).
             "global_batch": 8,
+            # The authors define the run in epochs of the training mixture (50; the LR decays over
+            # epochs x steps per epoch); num_steps is used only when epochs is None.
+            "epochs": 50,
             "num_steps": 500_000,
             "seed": 0,
             "log_every": 50,
@@ -59,7 +62,9 @@ def get_config():
         "data": {
             "source": "nwm",  # "nwm" (token cache of NWM-format data) or "synthetic"
             "root": "data",
-            "datasets": ["recon", "scand", "sacson", "tartan_drive", "go_stanford"],
+            # The paper recipe's datasets (authors' config/raenwm.yaml); tartan_drive and go_stanford
+            # are NWM-format too and can be added.
+            "datasets": ["recon", "sacson", "scand"],
             "split": "train",
             "eval_split": "test",
             "split_root": None,

@@ -37,6 +37,7 @@ def get_config():
             "grad_clip": 1.0,
             "ema_decay": 0.99,
             "global_batch": 8,
+            "epochs": None,  # None: run num_steps
             "num_steps": 20,
             "seed": 0,
             "log_every": 1,

@@ -45,7 +45,9 @@ class DatasetSpec:
 
 DATASETS: dict[str, DatasetSpec] = {
     "recon": DatasetSpec(0.25),
-    "scand": DatasetSpec(0.38, "NWM config says 0.38; NoMaD's data_config says 0.36"),
+    # The authors' RAE-NWM config/data_config.yaml and the paper's supplement: 0.36 (NWM's and NoMaD's
+    # configs say 0.38, which puts SCAND actions 5 % off for RAE-NWM checkpoints).
+    "scand": DatasetSpec(0.36, "RAE-NWM's data_config.yaml and the paper's supplement; NWM/NoMaD say 0.38"),
     "sacson": DatasetSpec(0.255),
     "tartan_drive": DatasetSpec(0.72),
     "go_stanford": DatasetSpec(0.12),

@@ -152,9 +152,13 @@ def open_source(
 
 
 def goal_offsets(rng: np.random.Generator, t: int, length: int, count: int, max_horizon: int) -> np.ndarray:
-    """``count`` offsets uniform on ``[max(-H, -t), min(H, T-t-1)]`` without 0 (section 7): int ``[count]``."""
+    """``count`` offsets uniform on ``[max(-H, -t), min(H, T-t-1)]`` without 0 (section 7): int ``[count]``.
+
+    Drawn without replacement, as the authors' dataset does (``np.random.choice(allowed, replace=False)``),
+    unless fewer offsets than ``count`` are allowed.
+    """
     lo, hi = max(-max_horizon, -t), min(max_horizon, length - t - 1)
-    u = rng.integers(lo, hi, size=count)  # hi - lo values; shift the non-negative ones past 0
+    u = rng.choice(hi - lo, size=count, replace=count > hi - lo) + lo  # hi - lo values; shift past 0
     return (u + (u >= 0)).astype(np.int64)
 
 
@@ -228,6 +232,12 @@ class MixedRecords(grain.MapDataset):
             pos = int(order[pos])
         d = int(np.searchsorted(self._starts, pos, side="right") - 1)
         return int(index), d, int(rows[d][pos - self._starts[d]])
+
+
+def epoch_length(source: NavigationSource, balanced: bool = True) -> int:
+    """Samples in one epoch of the mixed stream (balanced: datasets x the smallest dataset's records)."""
+    return MixedRecords([len(r) for r in source.records], seed=0, shuffle=False, balanced=balanced,
+                        num_epochs=1).epoch_len
 
 
 def make_dataset(

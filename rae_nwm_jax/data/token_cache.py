@@ -91,7 +91,7 @@ def cache_tokens(
     encoder_id: dict,
     datasets: Sequence[str] | None = None,
     image_size: int = nwm_format.IMAGE_SIZE,
-    dtype: str = "bfloat16",
+    dtype: str = "float32",
     batch_size: int = 32,
     policy: str = "error",
     progress: bool = True,

@@ -83,8 +83,11 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     prior = fit_prior(nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET))
     prior_file = str(prior.save(ev.dir / "prior.json"))
     split = {"data": str(data.dir), "dataset": DATASET, "cache": str(tokens.dir / "cache")}
-    pred = PredictionConfig(horizons=tuple(d["eval_horizons"]), rollout_lengths=(d["rollout_steps"],), stride=4,
-                            max_windows=d["eval_windows"], batch_size=8)
+    horizons = tuple(d["eval_horizons"])
+    # The authors' window rule (the same windows for every horizon) with the demo's shorter horizons.
+    pred = PredictionConfig(horizons=horizons, rollout_lengths=(d["rollout_steps"],), stride=4,
+                            window_frames=max(*horizons, d["rollout_steps"]), max_windows=d["eval_windows"],
+                            batch_size=8)
     ol = {}
     for name, st, sampler in ((FLOW, flow, dict(sampler="euler", steps=d["sampler_steps"])),
                               ("DINO-Reg", reg, dict(sampler="dino_reg"))):

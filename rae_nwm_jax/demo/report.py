@@ -39,7 +39,7 @@ def open_loop_rows(ol: dict) -> dict[str, dict[str, float]]:
     """Horizon -> DINO distance of each model and of copy-last-frame (direct and rollout)."""
     rows = {}
     first = next(iter(ol.values()))
-    for mode in [m for m in first if m != "skipped"]:
+    for mode in [m for m in first if m == "direct" or m.startswith("rollout_")]:
         for h, m in first[mode].items():
             if not isinstance(m, dict):
                 continue

@@ -79,15 +79,32 @@ def _mean_std(x) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class PredictionConfig:
-    """What :func:`evaluate_prediction` measures. Horizons and rollout lengths are in frames (4 fps)."""
+    """What :func:`evaluate_prediction` measures. Horizons and rollout lengths are in frames (4 fps).
+
+    Defaults are the authors' protocol (REFERENCE.md section 12): windows every 8 frames, each needing
+    64 future frames, the same windows for every horizon; direct prediction at 1, 2, 4, 8, 16 s; a
+    64-frame rollout at 4 fps (``rollout_fps`` 1 adds the 1 fps rollout with 4-step actions composed
+    in SE(2)); Euler with the 50-point grid (49 evaluations).
+    """
 
     horizons: tuple[int, ...] = (4, 8, 16, 32, 64)  # direct prediction: 1, 2, 4, 8, 16 s
-    rollout_lengths: tuple[int, ...] = (64, 128)  # sequential rollouts: 16 s, 32 s
+    rollout_lengths: tuple[int, ...] = (64,)  # sequential rollouts, frames (16 s)
+    rollout_fps: tuple[int, ...] = (4,)  # 4: one frame per step; 1: four frames per step
     context: int = 4
-    stride: int = 16  # frames between evaluation windows along a trajectory
-    max_windows: int | None = 256  # per horizon
+    stride: int = 8  # frames between evaluation windows along a trajectory
+    window_frames: int | None = 64  # future frames every window needs (None: each horizon its own windows)
+    max_windows: int | None = None  # keep an evenly spaced subset of at most this many
     batch_size: int = 8
     sampler: SamplerConfig = SamplerConfig()
+
+
+def rollout_report_steps(length: int, fps: int) -> list[int]:
+    """Steps ahead at which a rollout is reported (the authors' ``evaluate.py``): at 4 fps the 0-based
+    frames 0-3, every 4th from 4, and the last (steps 1-5, 9, 13, ..., ``length``); at 1 fps every step."""
+    steps = length * fps // FPS
+    if fps != FPS:
+        return list(range(1, steps + 1))
+    return sorted({i + 1 for i in range(min(4, steps))} | {i + 1 for i in range(4, steps, 4)} | {steps})
 
 
 class _Decoded:
@@ -144,28 +161,49 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
 
     Direct: for each horizon ``h`` the logged per-step actions are composed in SE(2) into one
     action and ``rel_t = h / 128``; the prediction is compared with the frame ``h`` ahead.
-    Rollout: one logged action per step fed back through the context; the distance is read at
-    every step and reported at each horizon up to the rollout length. Horizons longer than every
-    trajectory allows are listed under ``"skipped"``.
+    Rollout: one logged action per step (at 1 fps, four composed) fed back through the context; the
+    distance is read at every step and reported at :func:`rollout_report_steps`. Windows follow
+    ``cfg`` (by default the same windows, with 64 future frames, for every horizon); a horizon no
+    trajectory is long enough for is listed under ``"skipped"``.
+
+    Token-space metrics only (``dino``: the distance in the model's RAE-normalized token space).
 
     Optional decoded metrics (all per horizon): with ``decode_fn`` and ``encode_fn``,
-    ``dino_decoded`` = DINO distance between ``encode_fn(decode_fn(pred))`` and the logged tokens;
+    ``dino_decoded`` = token-space distance between ``encode_fn(decode_fn(pred))`` and the logged tokens;
     with the real frames on disk, ``image_metrics`` (``fn(pred, gt) -> [B]``, e.g. LPIPS) and
     ``feature_fns`` (``fn(images) -> [B, F]``, e.g. FID's Inception features; the Frechet
     distance is taken over all windows of the horizon).
 
-    Returns a JSON-able dict ``{"direct": {frames: metrics}, "rollout_<R>": {...}, "skipped": [...]}``.
+    Returns a JSON-able dict ``{"direct": {frames: metrics}, "rollout_<fps>fps": {frames ahead: metrics,
+    per-step curves}, "windows": {mode: count}, "skipped": [...]}`` (``rollout_<R>_<fps>fps`` with
+    several rollout lengths).
     """
     if decode_fn is not None and encode_fn is None:
         raise InvalidInputError("evaluate_prediction: decode_fn needs encode_fn to re-encode the decoded frames")
     make_dec = None if decode_fn is None else (lambda: _Decoded(decode_fn, encode_fn, image_metrics, feature_fns))
     c, bs = cfg.context, cfg.batch_size
-    results: dict = {"direct": {}, "skipped": []}
+    longest = max((*cfg.horizons, *cfg.rollout_lengths), default=0)
+    if cfg.window_frames is not None and cfg.window_frames < longest:
+        raise InvalidInputError(f"window_frames={cfg.window_frames} is shorter than the longest horizon or "
+                                f"rollout ({longest} frames)")
+    for fps in cfg.rollout_fps:
+        bad = [r for r in cfg.rollout_lengths if fps not in (1, FPS) or r % (FPS // fps)]
+        if bad:
+            raise InvalidInputError(f"rollout_fps {fps}: must be 1 or {FPS}, with lengths a multiple of "
+                                    f"{FPS // max(fps, 1)} frames (got {bad})")
+
+    def windows_for(frames):
+        need = frames if cfg.window_frames is None else cfg.window_frames
+        wins = windows(trajs, c, need, stride=cfg.stride, max_windows=cfg.max_windows)
+        return wins, need
+
+    results: dict = {"direct": {}, "skipped": [], "windows": {}}
     for hi, h in enumerate(cfg.horizons):
-        wins = windows(trajs, c, h, stride=cfg.stride, max_windows=cfg.max_windows)
+        wins, need = windows_for(h)
         if not wins:
-            results["skipped"].append(f"direct {h} frames: no trajectory has {c + h} frames")
+            results["skipped"].append(f"direct {h} frames: no trajectory has {c + need} frames")
             continue
+        results["windows"][f"direct {h}"] = len(wins)
         ctx, fut, acts = _gather(trajs, wins, c, h)
         direct = np.asarray(actions_lib.compose_deltas(acts), np.float32)
         gt = fut[:, -1]
@@ -182,35 +220,52 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
                                 "copy_last": _mean_std(dino_distance(ctx[:, -1], gt)),
                                 **(dec.summary() if dec is not None else {})}
     for ri, r in enumerate(cfg.rollout_lengths):
-        wins = windows(trajs, c, r, stride=cfg.stride, max_windows=cfg.max_windows)
-        if not wins:
-            results["skipped"].append(f"rollout {r} frames: no trajectory has {c + r} frames")
-            continue
-        results[f"rollout_{r}"] = _evaluate_rollout(apply_fn, variables, trajs, wins, r, cfg,
-                                                    jax.random.fold_in(key, 1000 + ri), make_dec)
+        wins, need = windows_for(r)
+        for fi, fps in enumerate(cfg.rollout_fps):
+            name = f"rollout_{fps}fps" if len(cfg.rollout_lengths) == 1 else f"rollout_{r}_{fps}fps"
+            if not wins:
+                results["skipped"].append(f"{name} ({r} frames): no trajectory has {c + need} frames")
+                continue
+            results["windows"][name] = len(wins)
+            results[name] = _evaluate_rollout(apply_fn, variables, trajs, wins, r, fps, cfg,
+                                              jax.random.fold_in(key, 1000 + 10 * ri + fi), make_dec)
     return results
 
 
-def _evaluate_rollout(apply_fn, variables, trajs, wins, r, cfg, key, make_dec):
-    """One sequential rollout of ``r`` steps per window; metrics at every reported horizon."""
-    c, bs = cfg.context, cfg.batch_size
+def _evaluate_rollout(apply_fn, variables, trajs, wins, r, fps, cfg, key, make_dec):
+    """One sequential rollout over ``r`` frames per window at ``fps`` (1 fps: the 4 per-frame actions of
+    each step composed in SE(2), as the authors' ``generate_rollout``); metrics at the reported steps.
+    Entries are keyed by frames ahead."""
+    c, bs, per = cfg.context, cfg.batch_size, FPS // fps
     ctx, fut, acts = _gather(trajs, wins, c, r)
-    dists = np.zeros((len(wins), r), np.float32)
-    report = sorted({h for h in cfg.horizons if h <= r} | {r})
-    decs = {h: make_dec() if make_dec else None for h in report}
+    if per > 1:
+        acts = np.asarray(actions_lib.compose_deltas(acts.reshape(len(wins), r // per, per, 3)), np.float32)
+        fut = fut[:, per - 1::per]
+    steps = fut.shape[1]
+    dists = np.zeros((len(wins), steps), np.float32)
+    report = rollout_report_steps(r, fps)
+    decs = {s: make_dec() if make_dec else None for s in report}
     for b, (idx, pad) in enumerate(_batches(len(wins), bs)):
         pred = rollout(apply_fn, variables, jax.random.fold_in(key, b), jnp.asarray(ctx[pad]),
-                       jnp.asarray(acts[pad]), 1, cfg.sampler)[: len(idx)]
+                       jnp.asarray(acts[pad]), per, cfg.sampler)[: len(idx)]
         dists[idx] = np.asarray(dino_distance(pred, fut[idx]))
-        for h, d in decs.items():
+        for s, d in decs.items():
             if d is not None:
-                d.add(np.asarray(pred[:, h - 1]), fut[idx, h - 1], _gt_loader(trajs, [wins[j] for j in idx], h))
-    copy = np.asarray(dino_distance(ctx[:, -1:], fut))  # [N, r]
-    out = {h: {"seconds": h / FPS, "dino": _mean_std(dists[:, h - 1]), "copy_last": _mean_std(copy[:, h - 1]),
-               **(decs[h].summary() if decs[h] is not None else {})} for h in report}
+                d.add(np.asarray(pred[:, s - 1]), fut[idx, s - 1],
+                      _gt_loader(trajs, [wins[j] for j in idx], s * per))
+    copy = np.asarray(dino_distance(ctx[:, -1:], fut))  # [N, steps]
+    out = {s * per: {"seconds": s * per / FPS, "dino": _mean_std(dists[:, s - 1]),
+                     "copy_last": _mean_std(copy[:, s - 1]), **(decs[s].summary() if decs[s] is not None else {})}
+           for s in report}
     out["per_step_dino_mean"] = dists.mean(axis=0).tolist()
     out["per_step_copy_mean"] = copy.mean(axis=0).tolist()
+    out["seconds_per_step"] = per / FPS
     return out
+
+
+def _modes(results: dict):
+    """``(mode, {frames: metrics})`` of the direct prediction and each rollout."""
+    return [(mode, v) for mode, v in results.items() if mode == "direct" or mode.startswith("rollout_")]
 
 
 def prediction_rows(results: dict) -> dict[str, dict[str, float]]:
@@ -219,9 +274,7 @@ def prediction_rows(results: dict) -> dict[str, dict[str, float]]:
     Per-window metrics give their mean; set metrics (FID-like) their value; NaN where absent.
     """
     rows = {}
-    for mode, per_h in results.items():
-        if mode == "skipped":
-            continue
+    for mode, per_h in _modes(results):
         for m in per_h.values():
             if not isinstance(m, dict):
                 continue
@@ -236,15 +289,13 @@ def prediction_rows(results: dict) -> dict[str, dict[str, float]]:
 def plot_prediction(results: dict, out_dir) -> list[Path]:
     """One PNG per metric: value vs horizon (s) for direct, each rollout and the copy baseline."""
     out_dir = Path(out_dir)
-    metrics = sorted({name for mode, per_h in results.items() if mode != "skipped"
+    metrics = sorted({name for mode, per_h in _modes(results)
                       for m in per_h.values() if isinstance(m, dict)
                       for name, v in m.items() if isinstance(v, dict) and name != "copy_last"})
     paths = []
     for metric in metrics:
         curves = {}
-        for mode, per_h in results.items():
-            if mode == "skipped":
-                continue
+        for mode, per_h in _modes(results):
             pts = [(m["seconds"], m[metric].get("mean", m[metric].get("value")))
                    for m in per_h.values() if isinstance(m, dict) and metric in m]
             if pts:
@@ -257,7 +308,7 @@ def plot_prediction(results: dict, out_dir) -> list[Path]:
         paths.append(path)
     for mode, per_h in results.items():
         if mode.startswith("rollout_"):
-            steps = np.arange(1, len(per_h["per_step_dino_mean"]) + 1) / FPS
+            steps = np.arange(1, len(per_h["per_step_dino_mean"]) + 1) * per_h["seconds_per_step"]
             path = out_dir / f"{mode}_dino_per_step.png"
             plots.plot_curves(path, steps, {"rollout": {"y": per_h["per_step_dino_mean"]},
                                             "copy last frame": {"y": per_h["per_step_copy_mean"]}},

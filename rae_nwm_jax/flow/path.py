@@ -55,12 +55,17 @@ def sample_time(key, n: int, shift: float, method: str = "uniform", loc: float =
     """Training flow times ``t [n]``: ``u`` then ``shift_time(u)`` (section 5).
 
     ``method="uniform"``: ``u ~ U[0, 0.999)`` (reference code). ``method="logit_normal"``:
-    ``u = sigmoid(N(loc, scale^2))`` (RAE's recipe).
+    ``u = sigmoid(z)``, ``z ~ N(loc, scale^2)`` truncated so that ``u`` lies in ``[0, 0.999]`` (the
+    authors' ``truncated_logitnormal_sample``: inverse-CDF sampling of the truncated normal).
     """
     if method == "uniform":
         u = jax.random.uniform(key, (n,), maxval=T_MAX)
     elif method == "logit_normal":
-        u = jax.nn.sigmoid(loc + scale * jax.random.normal(key, (n,)))
+        from jax.scipy.special import logit, ndtr, ndtri
+
+        top = ndtr((logit(T_MAX) - loc) / scale)  # the lower bound 0 is logit -inf, CDF 0
+        z = loc + scale * ndtri(top * jax.random.uniform(key, (n,)))
+        u = jnp.clip(jax.nn.sigmoid(z), 0.0, T_MAX)
     else:
         raise ValueError(f"time sampling method must be 'uniform' or 'logit_normal', got {method!r}")
     return shift_time(u, shift)

@@ -87,7 +87,8 @@ class CacheTokensJob:
     out: str = option(help="cache directory (resumes if it already holds a partial cache)", path="dir")
     stats: str | None = option(None, "RAE latent statistics (stat.pt or .npz) to normalize tokens")
     datasets: tuple[str, ...] | None = option(None, "dataset folders (default: all under --data)", nargs="+")
-    dtype: str = option("bfloat16", "storage dtype", choices=("bfloat16", "float16", "float32"))
+    dtype: str = option("float32", "storage dtype (float32: the authors' latents; bfloat16 halves the disk)",
+                        choices=("bfloat16", "float16", "float32"))
     batch: int = option(32, "frames per encoder call")
     image_size: int = option(224, "frames are resized to this before encoding")
     on_bad_input: str = option("error", "stop at the first defective trajectory, or skip it and report the count "

@@ -100,10 +100,12 @@ class EvalJob:
     prediction: PredictionConfig = option(PredictionConfig(), flags={
         "horizons": ("--horizons", "direct horizons, frames at 4 fps"),
         "rollout_lengths": ("--rollouts", "sequential rollout lengths, frames"),
+        "rollout_fps": ("--rollout-fps", "rollout rates: 4 (a frame per step) and/or 1 (4 composed actions per step)"),
         "stride": ("--stride", "frames between evaluation windows"),
-        "max_windows": ("--max-windows", "windows per horizon"),
+        "window_frames": ("--window-frames", "future frames every window needs; the same windows serve every horizon"),
+        "max_windows": ("--max-windows", "keep at most this many windows (evenly spaced)"),
         "batch_size": ("--batch", "prediction problems per compiled call"),
-    })
+    }, max_windows={"type": count})
     sampler: str = option(SamplerConfig().method, "velocity sampler", choices=("euler", "heun", "dino_reg"))
     steps: int = option(SamplerConfig().num_steps, "sampler steps per prediction (49 = reference)")
     split: str = option("test", "split to evaluate")

@@ -73,19 +73,49 @@ def _per_host_batch(global_batch: int, process_count: int) -> int:
     return global_batch // process_count
 
 
-def nwm_iterator(config: dict, process_index: int, process_count: int, split: str = "train"):
-    """Token-cache batches of the NWM-format datasets (``data.pipeline``), this host's shard."""
+def _nwm_source(config: dict, split: str):
     from rae_nwm_jax.data import pipeline
 
-    m, d, t = config["model"], config["data"], config["train"]
+    m, d = config["model"], config["data"]
     if d["token_cache"] is None:
         raise InvalidInputError("data.token_cache is required for training: build it with the token-cache command "
                          "(the model is trained on encoder tokens, not images)")
     sampling = pipeline.SamplingConfig(context=m["context"], goals_per_obs=d["goals_per_obs"],
                                        max_horizon=d["max_horizon"], image_size=d["image_size"])
-    source = pipeline.open_source(d["root"], d["datasets"], d["split"] if split == "train" else d["eval_split"],
-                                  cfg=sampling, split_root=d["split_root"], token_cache=d["token_cache"],
-                                  spacings=d["spacings"], policy=d["policy"])
+    return pipeline.open_source(d["root"], d["datasets"], d["split"] if split == "train" else d["eval_split"],
+                                cfg=sampling, split_root=d["split_root"], token_cache=d["token_cache"],
+                                spacings=d["spacings"], policy=d["policy"])
+
+
+def resolve_epochs(config: dict) -> dict:
+    """With ``train.epochs`` set, ``num_steps`` (and a ``decay_steps`` of None) become ``epochs`` times
+    the steps of one epoch of the training mixture, as the authors define their schedule
+    (``epochs x len(loader)``); otherwise ``config`` unchanged."""
+    epochs = config["train"].get("epochs")
+    if epochs is None:
+        return config
+    from rae_nwm_jax.data import pipeline
+
+    if config["data"]["source"] != "nwm":
+        raise InvalidInputError("train.epochs needs data.source='nwm' (a synthetic stream has no epochs); "
+                                "set train.num_steps instead")
+    per_epoch = pipeline.epoch_length(_nwm_source(config, "train")) // int(config["train"]["global_batch"])
+    if per_epoch < 1:
+        raise InvalidInputError(f"one epoch of the training mixture is smaller than train.global_batch="
+                                f"{config['train']['global_batch']}")
+    t = dict(config["train"], num_steps=int(epochs) * per_epoch)
+    if t["decay_steps"] is None:
+        t["decay_steps"] = t["num_steps"]
+    _say(f"train.epochs={epochs}: {per_epoch} steps per epoch, {t['num_steps']} steps")
+    return {**config, "train": t}
+
+
+def nwm_iterator(config: dict, process_index: int, process_count: int, split: str = "train"):
+    """Token-cache batches of the NWM-format datasets (``data.pipeline``), this host's shard."""
+    from rae_nwm_jax.data import pipeline
+
+    d, t = config["data"], config["train"]
+    source = _nwm_source(config, split)
     return pipeline.make_iterator(source, _per_host_batch(t["global_batch"], process_count), seed=int(d["seed"]),
                                   shuffle=split == "train", shard_index=process_index, shard_count=process_count,
                                   num_threads=int(d["num_threads"]), prefetch=int(d["prefetch"]),
@@ -200,6 +230,7 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Ca
     steps), "state": TrainState}``.
     """
     check_train_config(config)
+    config = resolve_epochs(config)
     tcfg, mcfg = config["train"], config["mesh"]
     mesh = shd.make_mesh(mcfg, devices)
     init_fn, apply_fn, condition_fn = model or build_world_model(config)
