@@ -54,6 +54,7 @@ class WorldModel:
 
     cfg: WorldModelConfig
     variables: dict
+    normalized_tokens: bool | None = None  # trained on RAE-normalized tokens (None: not recorded)
 
     @property
     def apply_fn(self):
@@ -113,12 +114,29 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
         from rae_nwm_jax.convert.torch_raenwm import convert_raenwm
 
         conv = convert_raenwm(p, weights="ema" if weights == "ema" else "model", trust=trust_checkpoint)
-        return WorldModel(conv.cfg, conv.variables)
+        return WorldModel(conv.cfg, conv.variables, normalized_tokens=True)  # the authors' always are
     if store.is_world_model_dir(p):
-        return WorldModel(*store.load_world_model(p))
-    from rae_nwm_jax.train.checkpoint import load_trained_world_model
+        return WorldModel(*store.load_world_model(p), normalized_tokens=store.token_normalization(p))
+    from rae_nwm_jax.train.checkpoint import load_trained_world_model, trained_token_normalization
 
-    return WorldModel(*load_trained_world_model(p, weights="ema" if weights == "ema" else "params"))
+    return WorldModel(*load_trained_world_model(p, weights="ema" if weights == "ema" else "params"),
+                      normalized_tokens=trained_token_normalization(p))
+
+
+class NormalizationMismatch(InvalidInputError):
+    """Tokens normalized differently from the ones the world model was trained on."""
+
+
+def check_token_normalization(wm: WorldModel, tokens_normalized: bool | None, source: str,
+                              flag: str = "--ignore-normalization") -> None:
+    """Refuse tokens whose RAE normalization differs from the model's training tokens (both known)."""
+    if wm.normalized_tokens is None or tokens_normalized is None or wm.normalized_tokens == tokens_normalized:
+        return
+    kind = {True: "RAE-normalized", False: "raw (un-normalized)"}
+    raise NormalizationMismatch(
+        f"{source} gives {kind[tokens_normalized]} tokens but the world model was trained on "
+        f"{kind[wm.normalized_tokens]} ones: use the encoder statistics the model was trained with "
+        f"(--stats), or pass {flag} to evaluate anyway")
 
 
 def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: int | None = RAE_IMAGE_SIZE,

@@ -61,6 +61,13 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     assert json.loads((ev / "navigation" / "navigation.json").read_text())["summary"] == saved["navigation"]
     assert json.loads((ev / "prior.json").read_text()) == saved["prior"]
     assert saved["prior"]["mu"][0] > 0  # the collection drives forward
+    # The random encoder has no RAE statistics: the demo caches raw tokens, said so in the cache, and
+    # training records it, so eval/plan/navigate accept the pair.
+    from rae_nwm_jax.data.token_cache import TokenCache
+    from rae_nwm_jax.train.checkpoint import trained_token_normalization
+
+    assert TokenCache(out / "tokens" / "cache").normalized is False
+    assert trained_token_normalization(out / "train_flow") is False
     assert '"num_steps": 4' in report  # the exact configs are in the report
 
 

@@ -32,7 +32,8 @@ def write_images(folder, sizes, seed=0):
 def test_encode_cli_matches_encoder_in_order(tmp_path, model_dir):
     paths = write_images(tmp_path, [(150, 200), (224, 224), (150, 200)])
     out = tmp_path / "tokens.npy"
-    assert cli.main(["encode", str(model_dir), *map(str, paths), "--out", str(out), "--batch-size", "2"]) == 0
+    assert cli.main(["encode", str(model_dir), *map(str, paths), "--out", str(out), "--batch-size", "2",
+                     "--unnormalized"]) == 0
     tokens = np.load(out)
     assert tokens.shape == (3, 256, 32)
     enc = load_encoder(model_dir)
@@ -65,7 +66,7 @@ def test_modes_stats_and_no_resize(tmp_path, model_dir):
     mean = np.ones((32, 8, 6), np.float32)
     latent_stats.save_stats(tmp_path / "stats.npz", mean, var)
     runs = {
-        "rae": [],
+        "rae": ["--unnormalized"],
         "hf": ["--mode", "hf"],
         "cls": ["--mode", "cls"],
         "norm": ["--stats", str(tmp_path / "stats.npz")],
@@ -77,7 +78,8 @@ def test_modes_stats_and_no_resize(tmp_path, model_dir):
         got[name] = np.load(out)
     assert got["rae"].shape == (2, 48, 32)
     # The path printed is the path written, whatever its suffix (np.save(path) would add ".npy").
-    assert cli.main(["encode", str(model_dir), *map(str, paths), "--out", str(tmp_path / "e.txt"), "--no-resize"]) == 0
+    assert cli.main(["encode", str(model_dir), *map(str, paths), "--out", str(tmp_path / "e.txt"), "--no-resize",
+                     "--unnormalized"]) == 0
     assert (tmp_path / "e.txt").is_file() and not (tmp_path / "e.txt.npy").exists()
     np.testing.assert_array_equal(np.load(tmp_path / "e.txt"), got["rae"])
     assert got["hf"].shape == (2, 1 + 4 + 48, 32)
@@ -108,16 +110,23 @@ def test_bad_input_gives_clear_errors(tmp_path, model_dir, capsys):
     no_weights.mkdir()
     (no_weights / "config.json").write_text((model_dir / "config.json").read_text())
     enc = str(model_dir)
-    _run_expecting_error(capsys, ["encode", enc, str(gray), "--out", out], "has mode 'L', not RGB")
-    _run_expecting_error(capsys, ["encode", enc, str(rgba), "--out", out], "has mode 'RGBA', not RGB")
-    _run_expecting_error(capsys, ["encode", enc, str(corrupt), "--out", out], "could not be read")
-    _run_expecting_error(capsys, ["encode", enc, str(tmp_path / "nope.png"), "--out", out], "does not exist")
-    _run_expecting_error(capsys, ["encode", enc, str(odd), "--out", out, "--no-resize"],
+    # Authors: the model always sees RAE-normalized tokens, so rae tokens without statistics are
+    # refused unless asked for, and asking for raw tokens while giving statistics is a contradiction.
+    _run_expecting_error(capsys, ["encode", enc, str(good), "--out", out], "no RAE latent statistics: pass --stats")
+    stats = tmp_path / "stats.npz"
+    latent_stats.save_stats(stats, np.zeros((32, 4, 4), np.float32), np.ones((32, 4, 4), np.float32))
+    _run_expecting_error(capsys, ["encode", enc, str(good), "--out", out, "--unnormalized", "--stats", str(stats)],
+                         "--unnormalized asks for raw tokens")
+    _run_expecting_error(capsys, ["encode", enc, str(gray), "--out", out, "--unnormalized"], "has mode 'L', not RGB")
+    _run_expecting_error(capsys, ["encode", enc, str(rgba), "--out", out, "--unnormalized"], "has mode 'RGBA', not RGB")
+    _run_expecting_error(capsys, ["encode", enc, str(corrupt), "--out", out, "--unnormalized"], "could not be read")
+    _run_expecting_error(capsys, ["encode", enc, str(tmp_path / "nope.png"), "--out", out, "--unnormalized"], "does not exist")
+    _run_expecting_error(capsys, ["encode", enc, str(odd), "--out", out, "--unnormalized", "--no-resize"],
                          "image size 100x100 is not a multiple of the patch size 14")
-    _run_expecting_error(capsys, ["encode", str(no_weights), str(good), "--out", out], "has no weights")
+    _run_expecting_error(capsys, ["encode", str(no_weights), str(good), "--out", out, "--unnormalized"], "has no weights")
     _run_expecting_error(capsys, ["encode", enc, str(good), "--out", out, "--mode", "hf", "--stats", out],
                          "--stats normalizes rae tokens")
     (tmp_path / "mixed").mkdir()
     mixed = write_images(tmp_path / "mixed", [(56, 56), (84, 84)])
-    _run_expecting_error(capsys, ["encode", enc, *map(str, mixed), "--out", out, "--no-resize"],
+    _run_expecting_error(capsys, ["encode", enc, *map(str, mixed), "--out", out, "--unnormalized", "--no-resize"],
                          "tokens of different shapes")

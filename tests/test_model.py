@@ -124,6 +124,7 @@ def test_gate_in_unit_interval_and_depends_on_t(tiny):
     assert p_dyn.shape == (2,) and np.all((p_dyn > 0) & (p_dyn < 1)) and np.all(r_dyn > 0)
 
 
+@pytest.mark.slow  # compiles one model per conditioning kind
 def test_conditioning_variants_run_and_differ():
     t, y, rel_t = jnp.array([0.1, 0.9]), jnp.array([[0.3, -0.2, 0.5], [-0.1, 0.4, -1.0]]), jnp.array([0.25, -0.125])
     conds = {}
@@ -281,6 +282,7 @@ def test_full_size_forward_compiles_ahead_of_time():
     assert out.shape == (2, 256, 768) and out.dtype == jnp.float32
 
 
+@pytest.mark.slow  # two gradient compiles
 def test_every_parameter_gets_gradient_and_remat_changes_nothing(tiny):
     _, awake, _ = tiny
     args = _inputs(TINY, n=2)

@@ -76,6 +76,7 @@ def test_episodes_are_seeded_and_valid(env):
     assert env.min_x < a.goal_pos[0] < env.max_x and env.min_z < -a.goal_pos[1] < env.max_z
 
 
+@pytest.mark.slow  # compiles CEM with the tiny CDiT-DH
 def test_navigate_end_to_end_with_baselines(env, tmp_path):
     wm = WorldModelConfig(in_dim=32, grid=2, hidden=32, depth=1, heads=2, head_hidden=32, head_depth=1,
                           head_heads=2, fourier_dim=8)

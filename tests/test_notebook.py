@@ -14,6 +14,7 @@ from helpers import random_variables, tiny_encode
 NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "evaluate_checkpoint.ipynb"
 
 
+@pytest.mark.slow  # a kernel running every cell
 def test_notebook_executes(tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

@@ -137,3 +137,38 @@ def test_eval_cli_uses_stride_8_windows_with_64_future_frames(tmp_path, capsys):
     res = json.loads((tmp_path / "out" / "open_loop.json").read_text())
     # 2 test trajectories of 84 frames: t in range(3, 84 - 64, 8) = 3, 11, 19 each.
     assert res["windows"] == {"direct 4": 6, "direct 64": 6, "rollout_4fps": 6}
+
+
+def test_tokens_normalized_unlike_the_checkpoint_are_refused(tmp_path, capsys):
+    # Authors: the model always sees RAE-normalized tokens (stat.pt is part of the encoder config).
+    # A cache of raw tokens fed to a checkpoint trained on normalized ones is refused, naming both and
+    # the flag that overrides it; a matching cache goes through.
+    from rae_nwm_jax.cli import main
+    from rae_nwm_jax.model.store import save_world_model, token_normalization
+    from rae_nwm_jax.model.world_model import WorldModelConfig
+
+    from helpers import random_variables
+
+    root = tmp_path / "data"
+    nwm_format.write_synthetic_dataset(root, "recon", 2, 12, image_hw=(12, 16), num_test=1)
+    for name, stats in (("raw", None), ("normed", "0" * 64)):
+        token_cache.cache_tokens(root, tmp_path / name, tiny_encode, encoder_id={"tiny": 1, "stats_sha256": stats},
+                                 image_size=8, batch_size=16, progress=False)
+    assert token_cache.TokenCache(tmp_path / "raw").normalized is False
+    assert token_cache.TokenCache(tmp_path / "normed").normalized is True
+    wm = WorldModelConfig(in_dim=32, grid=2, hidden=32, depth=1, heads=2, head_hidden=32, head_depth=1,
+                          head_heads=2, fourier_dim=8)
+    save_world_model(tmp_path / "wm", wm, random_variables(wm), tokens={"normalized": True})
+    assert token_normalization(tmp_path / "wm") is True
+
+    def run(cache, *extra):
+        return main(["eval", "--checkpoint", str(tmp_path / "wm"), "--data", str(root), "--dataset", "recon",
+                     "--cache", str(tmp_path / cache), "--out", str(tmp_path / f"out_{cache}"), "--horizons", "4",
+                     "--rollouts", "4", "--window-frames", "4", "--steps", "1", *extra])
+
+    assert run("raw") == 2
+    err = capsys.readouterr().err
+    assert "raw (un-normalized) tokens but the world model was trained on RAE-normalized" in err
+    assert "--ignore-normalization" in err
+    assert run("raw", "--ignore-normalization") == 0
+    assert run("normed") == 0

@@ -131,8 +131,12 @@ def test_cache_tokens_cli_with_a_tiny_dinov2(tmp_path):
     nf.write_synthetic_dataset(tmp_path / "data", "recon", 2, 5, image_hw=(24, 32), num_test=1)
     argv = ["cache-tokens", "--data", str(tmp_path / "data"), "--encoder", str(tmp_path / "enc"),
             "--out", str(tmp_path / "cache"), "--dtype", "float32", "--batch", "4", "--image-size", "56"]
+    # No RAE statistics: refused (the authors' models expect normalized tokens) unless asked for.
+    assert cli.main(argv) == 2 and not (tmp_path / "cache").exists()
+    argv.append("--unnormalized")
     assert cli.main(argv) == 0
     cache = token_cache.TokenCache(tmp_path / "cache")
+    assert cache.normalized is False and cache.index["normalized"] is False
     # --image-size reaches the encoder: 56 px frames are 4x4 patches of 14 px, not upsampled to 224
     assert cache.token_shape == (16, 32) and set(cache.index["datasets"]["recon"]) == {"traj_0", "traj_1"}
     assert cache.index["encoder"]["config_sha256"] is not None and cache.index["encoder"]["weights_sha256"]
@@ -176,7 +180,7 @@ def test_cache_inputs_are_checked_and_damaged_entries_repaired(root, tmp_path):
     log = _cache(root, tmp_path / "n", nan_fn, policy="skip")
     assert log.counts == {"missing_traj_data": 1, "nonfinite_tokens": 3} and "NaN" in log.report()
     bad = np.load(npy)
-    bad[3] = np.uint16(0x7FC0)  # a bfloat16 NaN in frame 3
+    bad[3] = np.nan  # a NaN in frame 3 (float32 storage, the default)
     np.save(npy, bad)
     traj = nf.load_trajectory(root, "toy", "traj_1")
     with pytest.raises(DataError, match="traj_1.npy") as info:

@@ -267,7 +267,8 @@ def convert_raenwm(src, weights: str | None = None, heads: int | None = None, he
 def convert_raenwm_to_dir(src, out_dir, weights=None, heads=None, head_heads=None, trust=False) -> Conversion:
     """``rae-nwm convert raenwm``: convert ``src`` and write the folder."""
     conv = convert_raenwm(src, weights, heads, head_heads, trust)
-    save_world_model(out_dir, conv.cfg, conv.variables, source=str(Path(src).absolute()), notes=conv.notes)
+    save_world_model(out_dir, conv.cfg, conv.variables, source=str(Path(src).absolute()), notes=conv.notes,
+                     tokens={"normalized": True})  # the authors' model always sees RAE-normalized tokens
     return conv
 
 

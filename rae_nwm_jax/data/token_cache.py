@@ -98,6 +98,9 @@ def cache_tokens(
 ) -> BadInputLog:
     """Encode every frame of every trajectory under ``data_root`` into the cache at ``out``.
 
+    The index records whether the tokens are RAE-normalized: ``encoder_id["stats_sha256"]`` (as
+    ``encoder_identity`` gives it) set means normalized, None means raw tokens.
+
     Args:
       encode_fn: ``images float32 [B, S, S, 3] in [0, 1] -> tokens [B, L, D]``; always called
         with ``B = batch_size`` (the last batch is padded) so a jitted encoder compiles once.
@@ -114,8 +117,11 @@ def cache_tokens(
     out.mkdir(parents=True, exist_ok=True)
     log = BadInputLog(policy)
     meta = {"encoder": encoder_id, "image_size": image_size, "dtype": dtype}
+    if "stats_sha256" in encoder_id:
+        meta["normalized"] = encoder_id["stats_sha256"] is not None
     index_path = out / INDEX
     index = json.loads(index_path.read_text()) if index_path.is_file() else {**meta, "datasets": {}}
+    index.setdefault("normalized", meta.get("normalized"))  # caches from before the field: the stats digest decides
     for key, want in meta.items():
         if not (_same_encoder(index.get(key), want) if key == "encoder" else index.get(key) == want):
             raise InvalidInputError(
@@ -219,6 +225,14 @@ class TokenCache:
 
     def __getstate__(self):
         return {**self.__dict__, "_maps": {}}
+
+    @property
+    def normalized(self) -> bool | None:
+        """Whether the tokens are RAE-normalized (None: the index does not say, e.g. a test encoder)."""
+        if "normalized" in self.index:
+            return bool(self.index["normalized"])
+        stats = self.index.get("encoder", {}).get("stats_sha256", ...)
+        return None if stats is ... else stats is not None
 
     @property
     def token_shape(self) -> tuple[int, int]:

@@ -100,7 +100,10 @@ def cache_tokens(out: Path, d: dict, data: Stage, encoder_dir: Path) -> Stage:
     st = Stage(out, "tokens", {"data": data.key, "encoder": ident, "image_size": d["image_size"]})
     if not st.done:
         res = run_cache_tokens(CacheTokensJob(data=str(data.dir), encoder=str(encoder_dir), out=str(st.dir / "cache"),
-                                              dtype="float32", batch=32, image_size=d["image_size"]))  # fmt: skip
+                                              dtype="float32", batch=32, image_size=d["image_size"],
+                                              # the demo's models train on what it caches: raw tokens
+                                              # unless the encoder folder brings its statistics
+                                              unnormalized=not (encoder_dir / "stats.npz").is_file()))  # fmt: skip
         st.finish({"skipped": sum(res.results["skipped"].values()), "skip_report": res.text})
     return st
 

@@ -21,8 +21,15 @@ def is_world_model_dir(path: str | Path) -> bool:
     return Path(path).is_dir() and folder_kind(path) == "world_model"
 
 
+def token_normalization(path) -> bool | None:
+    """``config.json``'s ``tokens.normalized``: whether the model was trained on RAE-normalized tokens."""
+    value = read_config(path).get("tokens", {}).get("normalized")
+    return None if value is None else bool(value)
+
+
 def save_world_model(out_dir: str | Path, cfg: WorldModelConfig, variables: dict, **meta) -> Path:
-    """Write ``out_dir``; ``meta`` entries go into ``config.json`` beside ``model``."""
+    """Write ``out_dir``; ``meta`` entries go into ``config.json`` beside ``model`` (e.g.
+    ``tokens={"normalized": True}``, which ``eval``/``plan``/``navigate`` check their tokens against)."""
     return save_folder(out_dir, "world_model", json.dumps({"model": dataclasses.asdict(cfg), **meta}, indent=2),
                        variables)
 

@@ -10,6 +10,17 @@ from rae_nwm_jax.options import option
 from rae_nwm_jax.runners import RunResult
 
 
+def require_statistics(encoder, unnormalized: bool, how: str, where: str = "") -> None:
+    """RAE tokens without latent statistics are raw DINOv2 features, which a model trained on
+    normalized tokens (the authors' all are) silently mis-reads: an error unless asked for."""
+    if encoder.raw_stats is None and not unnormalized:
+        raise InputError(f"the encoder{where} has no RAE latent statistics: pass {how}, or --unnormalized "
+                         "for raw (un-normalized) tokens")
+    if encoder.raw_stats is not None and unnormalized:
+        raise InputError("--unnormalized asks for raw tokens, but latent statistics were given (--stats or the "
+                         "encoder folder's stats.npz)")
+
+
 @dataclasses.dataclass(frozen=True)
 class CollectMiniworldJob:
     """``rae-nwm collect miniworld``: drive an exploring agent and write NWM-format trajectories."""
@@ -40,6 +51,7 @@ class EncodeJob:
     out: str = option(help="output .npy: [N, L, D] (rae), [N, 1+R+L, D] (hf) or [N, D] (cls)", path="file")
     mode: str = option("rae", "token layout", choices=("rae", "hf", "cls"))
     stats: str | None = option(None, "RAE latent statistics (stat.pt or .npz); rae mode only")
+    unnormalized: bool = option(False, "rae mode without RAE latent statistics: raw tokens (by default an error)")
     no_resize: bool = option(False, "keep each image's size (must be a multiple of 14)")
     batch_size: int = option(16, "images per encoder call")
 
@@ -54,6 +66,9 @@ def run_encode(job: EncodeJob) -> RunResult:
     if job.stats and job.mode != "rae":
         raise InputError(f"--stats normalizes rae tokens; it cannot be used with --mode {job.mode}")
     encoder = load_encoder(job.encoder_dir, stats=job.stats, image_size=None if job.no_resize else RAE_IMAGE_SIZE)
+    if job.mode == "rae":
+        require_statistics(encoder, job.unnormalized, "--stats stat.pt (or stats.npz in the encoder folder)",
+                           f" {job.encoder_dir}")
     tokens = encode_image_files(encoder, job.images, mode=job.mode, batch_size=job.batch_size)
     with open(job.out, "wb") as f:  # np.save(path) would append ".npy" to another suffix
         np.save(f, tokens)
@@ -93,6 +108,8 @@ class CacheTokensJob:
     image_size: int = option(224, "frames are resized to this before encoding")
     on_bad_input: str = option("error", "stop at the first defective trajectory, or skip it and report the count "
                                "at the end", choices=("error", "skip"))
+    unnormalized: bool = option(False, "cache raw tokens without RAE latent statistics (the authors' checkpoints "
+                                "expect normalized ones; by default missing statistics are an error)")
 
 
 def run_cache_tokens(job: CacheTokensJob) -> RunResult:
@@ -100,6 +117,8 @@ def run_cache_tokens(job: CacheTokensJob) -> RunResult:
     from rae_nwm_jax.api import load_encoder
 
     encoder = load_encoder(job.encoder, stats=job.stats, image_size=job.image_size)
+    require_statistics(encoder, job.unnormalized, "--stats stat.pt (or stats.npz in the encoder folder)",
+                       f" {job.encoder}")
     log = token_cache.cache_tokens(
         job.data, job.out, encoder.encode, encoder_id=token_cache.encoder_identity(job.encoder, job.stats),
         datasets=job.datasets, image_size=job.image_size, dtype=job.dtype, batch_size=job.batch,

@@ -14,6 +14,8 @@ from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 
 CHECKPOINT_HELP = "converted world-model folder, training workdir, or the authors' .pth.tar"
+NORM_HELP = ("go on when the tokens' RAE normalization differs from the one the world model was trained on "
+             "(by default an error)")
 TRUST_HELP = ("open a PyTorch checkpoint with the full unpickler, which runs any code the file carries; "
               "by default only tensors and plain containers are read")
 CEM_FLAGS = {
@@ -39,6 +41,7 @@ class PlanJob:
     out: str = option(help="output directory for plan_metrics.{json,md}", path="dir")
     weights: str = option("ema", "ema | params (workdir) | model (PyTorch checkpoint)")
     trust_checkpoint: bool = option(False, TRUST_HELP)
+    ignore_normalization: bool = option(False, NORM_HELP)
     split: str = option("test", "split to plan on")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
     spacing: float | None = option(None, "metric_waypoint_spacing (m) override", type=float)
@@ -55,12 +58,15 @@ class PlanJob:
 def run_plan(job: PlanJob) -> RunResult:
     import jax
 
-    from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.api import check_token_normalization, load_world_model
+    from rae_nwm_jax.data.token_cache import TokenCache
     from rae_nwm_jax.eval.planning import compare_planners, write_planning_report
     from rae_nwm_jax.eval.trajectories import load_trajectories
     from rae_nwm_jax.planning import PRIORS, WorldModelRollout, get_prior
 
     wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
+    if not job.ignore_normalization:
+        check_token_normalization(wm, TokenCache(job.cache).normalized, f"token cache {job.cache}")
     prior = get_prior(job.prior or (job.dataset if job.dataset in PRIORS else "default"))
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=job.split_root,
                               spacing=job.spacing, dtype=None)
@@ -90,6 +96,7 @@ class EvalJob:
     dataset: str = option(help="dataset folder, e.g. recon")
     out: str = option(help="output directory: open_loop.{json,md} and PNG curves", path="dir")
     trust_checkpoint: bool = option(False, TRUST_HELP)
+    ignore_normalization: bool = option(False, NORM_HELP)
     cache: str | None = option(None, "token cache (`rae-nwm cache-tokens`); else frames are encoded with --encoder")
     encoder: str | None = option(None, "encoder folder: tokens without --cache, and re-encoding with --decoder")
     stats: str | None = option(None, "RAE latent statistics for --encoder")
@@ -142,6 +149,14 @@ def run_eval(job: EvalJob) -> RunResult:
 
         image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics)
     wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
+    if not job.ignore_normalization:
+        from rae_nwm_jax.api import check_token_normalization
+        from rae_nwm_jax.data.token_cache import TokenCache
+
+        if job.cache is not None:
+            check_token_normalization(wm, TokenCache(job.cache).normalized, f"token cache {job.cache}")
+        else:
+            check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
     encode_fn = encoder.encode if encoder else None
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
                               split_root=job.split_root)

@@ -10,7 +10,7 @@ from rae_nwm_jax.options import option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.errors import UnknownKeyError
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, TRUST_HELP, _text
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, TRUST_HELP, _text
 
 POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
@@ -22,6 +22,7 @@ class NavigateJob:
     encoder: str = option(help="encoder folder (the one the world model's tokens came from)")
     out: str = option(help="output directory: navigation.{json,md}", path="dir")
     trust_checkpoint: bool = option(False, TRUST_HELP)
+    ignore_normalization: bool = option(False, NORM_HELP)
     stats: str | None = option(None, "RAE latent statistics for --encoder")
     nav: NavConfig = option(NavConfig(), flags={
         "env": ("--env", "MiniWorld environment"),
@@ -45,7 +46,7 @@ class NavigateJob:
 def run_navigate(job: NavigateJob) -> RunResult:
     import jax
 
-    from rae_nwm_jax.api import load_encoder, load_world_model
+    from rae_nwm_jax.api import check_token_normalization, load_encoder, load_world_model
     from rae_nwm_jax.eval import navigation as nav
     from rae_nwm_jax.flow.samplers import SamplerConfig
     from rae_nwm_jax.planning.cem import WorldModelRollout
@@ -61,6 +62,8 @@ def run_navigate(job: NavigateJob) -> RunResult:
             "greedy": lambda: nav.greedy_policy(cfg.greedy_step, cfg.greedy_turn)}
     if "cem" in job.policies:
         wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
+        if not job.ignore_normalization:
+            check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
         cfg = dataclasses.replace(cfg, context=wm.cfg.context)
         rollout_fn = WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=job.steps))
         make["cem"] = lambda: nav.cem_policy(rollout_fn, wm.variables, cem, prior, cfg.spacing)

@@ -215,6 +215,17 @@ def _step_dirs(d: Path) -> list[Path]:
     return []
 
 
+def trained_token_normalization(workdir) -> bool | None:
+    """Whether the run trained on RAE-normalized tokens (its config's ``data.normalized_tokens``,
+    recorded from the token cache at the start of training); None when not recorded."""
+    for step in _step_dirs(Path(workdir).absolute()):
+        saved = _saved_config(step)
+        if saved is not None:
+            value = saved.get("data", {}).get("normalized_tokens")
+            return None if value is None else bool(value)
+    return None
+
+
 def load_trained_world_model(workdir, weights: str = "ema"):
     """The world model of a training run: ``<workdir>``, ``<workdir>/checkpoints`` or one ``<step>``
     (the newest step) -> ``(WorldModelConfig, {"params", "constants"})``; ``weights`` is ``"ema"``

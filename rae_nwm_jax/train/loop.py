@@ -231,6 +231,12 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Ca
     """
     check_train_config(config)
     config = resolve_epochs(config)
+    if config["data"].get("source") == "nwm" and config["data"].get("token_cache"):
+        from rae_nwm_jax.data.token_cache import TokenCache
+
+        # Recorded in every checkpoint's config: eval/plan/navigate check their tokens against it.
+        normalized = TokenCache(config["data"]["token_cache"]).normalized
+        config = {**config, "data": {**config["data"], "normalized_tokens": normalized}}
     tcfg, mcfg = config["train"], config["mesh"]
     mesh = shd.make_mesh(mcfg, devices)
     init_fn, apply_fn, condition_fn = model or build_world_model(config)
