@@ -4,10 +4,6 @@ Tiny-config convention: every test builds its model from a config small enough t
 in seconds on two CPU cores (widths 32-64, 1-2 layers, a few heads). Full-size parity or compile
 checks, and tests that take over ~10 s on two cores, carry ``@pytest.mark.slow``; they run by
 default and ``-m "not slow"`` skips them.
-
-Scheduling (two xdist workers): the wheel group (the install and the demo through it) goes first,
-then the slow tests, then the rest, so that the long items start early and the short ones fill in
-at the end instead of one long test finishing alone.
 """
 
 import os
@@ -35,15 +31,6 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def pytest_collection_modifyitems(config, items):
-    def rank(item):
-        if any(m.args == ("wheel",) for m in item.iter_markers("xdist_group")):
-            return 0
-        return 1 if item.get_closest_marker("slow") else 2
-
-    items.sort(key=rank)  # stable: file order within each rank
 
 
 @pytest.fixture(scope="session")

@@ -52,3 +52,16 @@ def test_help_imports_no_runner_and_no_jax():
             "print('LOADED', sorted(m for m in sys.modules if m.startswith('rae_nwm_jax.runners') or m == 'jax'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert "plan" in out.stdout and "LOADED []" in out.stdout, out.stdout[-500:] + out.stderr[-500:]
+
+
+def test_train_and_params_user_errors_exit_2_without_a_traceback(tmp_path, capsys):
+    # Moved from test_install.py (the same CLI in-process): a --set typo and an unknown preset.
+    from rae_nwm_jax.cli import main
+
+    assert main(["train", "--config", "tiny_cpu", "--workdir", str(tmp_path / "w"), "--set", "train.lrr=1"]) == 2
+    err = capsys.readouterr().err
+    assert "no key 'lrr' under train" in err and "Traceback" not in err
+    assert main(["params", "--config", "no_such_preset"]) == 2
+    err = capsys.readouterr().err
+    assert "rae_nwm_b" in err and "Traceback" not in err
+    assert not (tmp_path / "w").exists()  # nothing was created for the refused run

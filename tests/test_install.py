@@ -21,8 +21,8 @@ def test_wheel_install_runs_params_and_train_from_an_empty_folder(installed, tmp
                            capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
     assert str(installed.venv / "lib") in probe.stdout, probe  # the installed copy, not this checkout
     # A few steps of the real tiny CDiT-DH through the console script (this also is the CLI training
-    # test): JSONL metrics with the gate statistics, TensorBoard events, a final checkpoint; a
-    # second call resumes, says so and has nothing to do; a typo in --set is a user error.
+    # test): JSONL metrics with the gate statistics, TensorBoard events, a final checkpoint. (Resuming
+    # is tested in-process in test_resume.py, user errors of `train` / `params` in test_cli.py.)
     workdir = tmp_path / "run"
     argv = ["train", "--config", "tiny_cpu", "--workdir", str(workdir), "--set", "train.num_steps=2",
             "--set", "train.progress=False", "--set", "model.depth=1"]
@@ -36,10 +36,3 @@ def test_wheel_install_runs_params_and_train_from_an_empty_folder(installed, tmp
     assert 0.0 < records[0]["gate/mean"] < 1.0  # a sigmoid gate
     assert records[0]["lr"] == pytest.approx(1e-3)
     assert os.listdir(workdir / "tensorboard") and (workdir / "checkpoints" / "2").is_dir()
-    again = installed(argv)
-    assert again.returncode == 0 and f"resumed from {workdir / 'checkpoints'}/2" in again.stdout
-    assert len((workdir / "metrics.jsonl").read_text().splitlines()) == 2
-    typo = installed(["train", "--config", "tiny_cpu", "--workdir", str(workdir), "--set", "train.lrr=1"])
-    assert typo.returncode == 2 and "no key 'lrr' under train" in typo.stderr and "Traceback" not in typo.stderr
-    bad = installed(["params", "--config", "no_such_preset"])
-    assert bad.returncode == 2 and "rae_nwm_b" in bad.stderr and "Traceback" not in bad.stderr

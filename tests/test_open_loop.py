@@ -139,13 +139,27 @@ def test_cached_tokens_equal_encoded_frames(tiny_setup):
 
 
 def test_eval_cli_end_to_end(tiny_setup, capsys):
-    from rae_nwm_jax.cli import main
+    # With a decoder, the encoder to re-encode its frames and a DINOv2 without registers (random weights
+    # of the right kinds): the token-space distance and the authors' image DINO under distinct names.
+    import transformers
 
+    from rae_nwm_jax.cli import main
+    from rae_nwm_jax.encoders.rae_decoder import RAEDecoderConfig, init_rae_decoder, save_rae_decoder
+    from rae_nwm_jax.eval.pixel_metrics import DINO_METRIC_DIR
+
+    small = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, image_size=224)
+    transformers.Dinov2WithRegistersModel(transformers.Dinov2WithRegistersConfig(
+        num_register_tokens=2, patch_size=112, **small)).save_pretrained(tiny_setup / "enc")  # 2x2 tokens of 32
+    transformers.Dinov2Model(transformers.Dinov2Config(patch_size=14, **small)).save_pretrained(
+        tiny_setup / "weights" / DINO_METRIC_DIR)
+    dec = RAEDecoderConfig(in_dim=32, hidden=32, depth=1, heads=2, mlp_dim=64, patch=4, grid=2)
+    save_rae_decoder(tiny_setup / "dec", dec, init_rae_decoder(dec, jax.random.key(0)))
     out = tiny_setup / "out"
     rc = main(["eval", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                "--dataset", "recon", "--cache", str(tiny_setup / "cache"), "--out", str(out),
                "--horizons", "4", "8", "--rollouts", "8", "--steps", "2", "--stride", "5", "--window-frames", "8",
-               "--batch", "4"])
+               "--batch", "4", "--encoder", str(tiny_setup / "enc"), "--decoder", str(tiny_setup / "dec"),
+               "--pixel-weights", str(tiny_setup / "weights"), "--pixel-metrics", "dino_image"])
     assert rc == 0, capsys.readouterr().err
     res = json.loads((out / "open_loop.json").read_text())
     trajs = load_trajectories(tiny_setup / "data", "recon", cache=tiny_setup / "cache")
@@ -153,9 +167,14 @@ def test_eval_cli_end_to_end(tiny_setup, capsys):
     assert res["direct"]["4"]["dino"]["n"] == res["direct"]["8"]["dino"]["n"] == n
     assert res["windows"] == {"direct 4": n, "direct 8": n, "rollout_4fps": n}
     assert len(res["rollout_4fps"]["per_step_dino_mean"]) == 8
+    m = res["direct"]["4"]
+    assert {"dino", "dino_decoded", "dino_image"} <= set(m) and m["dino_image"]["n"] == n
+    assert 0 < m["dino_image"]["mean"] < 2
     md = (out / "open_loop.md").read_text()
     for row in ("direct 1s", "direct 2s", "rollout_4fps 1s", "rollout_4fps 2s"):
         assert f"| {row} |" in md
+    assert "| dino (tokens) | dino (tokens) std | copy last (tokens) | dino_decoded | dino_image |" in md
+    assert "token space" in md and "image-space DINO" in md
     # The authors' default windows need 64 future frames: these 20-frame trajectories have none.
     assert main(["eval", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                  "--dataset", "recon", "--cache", str(tiny_setup / "cache"), "--out", str(tiny_setup / "o2"),
@@ -243,7 +262,8 @@ def test_pixel_metrics_compare_decoded_frames_with_the_real_frames(tiny_setup):
     l1 = lambda a, b: np.abs(a - b).mean(axis=(1, 2, 3))
     colour = lambda img: np.asarray(img).mean(axis=(1, 2))
     h = 4
-    cfg = ol.PredictionConfig(horizons=(h,), rollout_lengths=(), stride=3, window_frames=h, batch_size=4, sampler=REG)
+    cfg = ol.PredictionConfig(horizons=(h,), rollout_lengths=(), stride=3, window_frames=h, batch_size=4, sampler=REG,
+                              metric_size=8)
     res = ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), cfg, decode_fn=decode, encode_fn=encode,
                                  image_metrics={"l1": l1}, feature_fns={"fid_colour": colour})
     wins = ol.windows(trajs, 4, h, stride=3)

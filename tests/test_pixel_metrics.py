@@ -72,3 +72,72 @@ def test_fid_of_shifted_features_is_the_squared_shift():
     c = np.array([1.0, -2.0, 0.5, 0.0])
     assert pm.fid(x, x + c) == pytest.approx(np.sum(c ** 2), rel=1e-9)
     assert pm.fid(x, x) == pytest.approx(0.0, abs=1e-9)
+
+
+def _dinov2_folder(path, registers=0):
+    import transformers
+
+    kw = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, patch_size=14,
+              image_size=224)
+    if registers:
+        model = transformers.Dinov2WithRegistersModel(
+            transformers.Dinov2WithRegistersConfig(num_register_tokens=registers, **kw))
+    else:
+        model = transformers.Dinov2Model(transformers.Dinov2Config(**kw))
+    model.save_pretrained(path)
+    return model.eval()
+
+
+def test_image_dino_metric_is_the_authors(tmp_path):
+    # Against the authors' evaluate.py DINOMetric written out in torch on the same random-weight
+    # DINOv2 without registers: antialiased bicubic to 224, ImageNet mean/std, patch tokens after the
+    # final LayerNorm with affine, mean over tokens of 1 - cos. Tolerance 1e-4 (float32, two frameworks).
+    import torch
+    import torch.nn.functional as F
+
+    model = _dinov2_folder(tmp_path / "dino")
+    fn = pm.dino_image_metric(tmp_path / "dino")
+    rng = np.random.default_rng(0)
+    pred, gt = rng.uniform(size=(2, 2, 256, 256, 3)).astype(np.float32)
+    gt[1] = pred[1]
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+
+    def feats(x):
+        x = F.interpolate(torch.from_numpy(x.transpose(0, 3, 1, 2)), size=(224, 224), mode="bicubic",
+                          align_corners=False, antialias=True)
+        with torch.no_grad():
+            out = model(pixel_values=(x - mean) / std).last_hidden_state[:, 1:]
+        return F.normalize(out, dim=-1)
+
+    want = (1 - (feats(pred) * feats(gt)).sum(-1)).mean(-1).numpy()
+    got = fn(pred, gt)
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    assert got[0] > 1e-3 and abs(got[1]) < 1e-5
+    _dinov2_folder(tmp_path / "reg", registers=4)
+    with pytest.raises(ValueError, match="without registers"):
+        pm.dino_image_metric(tmp_path / "reg")
+    with pytest.raises(pm.MissingWeightsError, match="facebook/dinov2-base"):
+        pm.dino_image_metric(tmp_path / "nothing")
+
+
+def test_images_are_compared_after_the_authors_png_round_trip():
+    # Authors' infer.py: predictions resized to 224 with torch bicubic (no antialias), clamped,
+    # `(x * 255).astype(uint8)`; truth: ToTensor -> Normalize(0.5, 0.5) -> x * 0.5 + 0.5 -> same save.
+    import torch
+    import torch.nn.functional as F
+
+    from rae_nwm_jax.eval.open_loop import saved_prediction, saved_truth
+
+    rng = np.random.default_rng(1)
+    pred = rng.uniform(-0.1, 1.1, size=(2, 256, 256, 3)).astype(np.float32)
+    t = F.interpolate(torch.from_numpy(pred.transpose(0, 3, 1, 2)), size=(224, 224), mode="bicubic",
+                      align_corners=False).clamp(0, 1)
+    want = (t.numpy().transpose(0, 2, 3, 1) * 255).astype(np.uint8).astype(np.float32) / 255
+    got = saved_prediction(pred, 224)
+    assert np.mean(got != want) < 1e-3 and np.abs(got - want).max() <= 1 / 255 + 1e-7  # float ties at a level
+    frames = np.arange(256, dtype=np.uint8).reshape(1, 16, 16, 1).repeat(3, -1)
+    x = torch.from_numpy(frames.transpose(0, 3, 1, 2).astype(np.float32) / 255)
+    x = ((x - 0.5) / 0.5) * 0.5 + 0.5
+    want = (x.clamp(0, 1).numpy().transpose(0, 2, 3, 1) * 255).astype(np.uint8).astype(np.float32) / 255
+    np.testing.assert_array_equal(saved_truth(frames), want)

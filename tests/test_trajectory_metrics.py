@@ -161,8 +161,7 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
     assert set(saved["metrics"]) == {"CEM + world model", "random (prior sample)", "prior mean"}
     assert set(saved["metrics"]["CEM + world model"]) == {"ate", "rpe", "final_pos_err", "final_yaw_err", "score"}
 
-    # The same weights as a training workdir whose newest step (2) is truncated: plan uses step 1,
-    # says so, and gives the same table as the folder.
+    # The same weights as a training workdir whose newest step (2) is truncated.
     import dataclasses
     import os
 
@@ -183,11 +182,11 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
         for f in files if os.path.basename(d) == "d" else ():
             with open(os.path.join(d, f), "r+b") as fh:
                 fh.truncate(3)
-    argv = ["plan", "--checkpoint", str(tmp_path / "work"), "--cache", str(tmp_path / "cache"), "--data", str(data),
-            "--dataset", "recon", "--out", str(tmp_path / "plan2"), "--traj-sampler", "line", "--samples", "4",
-            "--elites", "2", "--horizon", "2", "--sampler-steps", "1", "--every", "2", "--batch", "2",
-            "--max-problems", "3"]
+    # What `plan --checkpoint <workdir>` loads (the runner calls load_world_model): step 1's weights,
+    # said so, which are the folder's, so the table is the one above.
+    from rae_nwm_jax.api import load_world_model
+
     with pytest.warns(RuntimeWarning, match=r"checkpoints/2 is unreadable.*using checkpoint .*checkpoints/1"):
-        assert main(argv) == 0
-    again = json.loads((tmp_path / "plan2" / "plan_metrics.json").read_text())
-    assert json.dumps(again["metrics"], sort_keys=True) == json.dumps(saved["metrics"], sort_keys=True)  # NaN-safe
+        loaded = load_world_model(tmp_path / "work")
+    assert loaded.cfg == wm
+    jax.tree.map(np.testing.assert_array_equal, loaded.variables, variables)

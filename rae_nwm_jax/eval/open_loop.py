@@ -96,6 +96,7 @@ class PredictionConfig:
     max_windows: int | None = None  # keep an evenly spaced subset of at most this many
     batch_size: int = 8
     sampler: SamplerConfig = SamplerConfig()
+    metric_size: int = 224  # image metrics compare decoded predictions and real frames at this size
 
 
 def rollout_report_steps(length: int, fps: int) -> list[int]:
@@ -107,24 +108,47 @@ def rollout_report_steps(length: int, fps: int) -> list[int]:
     return sorted({i + 1 for i in range(min(4, steps))} | {i + 1 for i in range(4, steps, 4)} | {steps})
 
 
-class _Decoded:
-    """Accumulates the metrics of decoded predictions for one horizon."""
+def saved_prediction(images, size: int) -> np.ndarray:
+    """Decoded frames as the authors score them (``infer.py``): resized to ``size`` (torch bicubic,
+    no antialias) when they differ, clamped, stored as a uint8 PNG (``x * 255`` truncated), read back."""
+    from rae_nwm_jax.encoders.resize import resize_bicubic
 
-    def __init__(self, decode_fn, encode_fn, image_metrics, feature_fns):
+    x = np.asarray(images, np.float32)
+    if x.shape[1:3] != (size, size):
+        x = np.asarray(resize_bicubic(jnp.asarray(x), (size, size)))
+    return (np.clip(np.nan_to_num(x), 0.0, 1.0) * 255).astype(np.uint8).astype(np.float32) / 255.0
+
+
+def saved_truth(frames_u8) -> np.ndarray:
+    """Real frames as the authors score them: ToTensor, Normalize(0.5, 0.5), ``x * 0.5 + 0.5``, saved as
+    uint8 PNG, read back (in float32, so the rare value that rounds below its level truncates as theirs)."""
+    x = np.asarray(frames_u8, np.float32) / np.float32(255)
+    x = ((x - np.float32(0.5)) / np.float32(0.5)) * np.float32(0.5) + np.float32(0.5)
+    return (np.clip(x, 0.0, 1.0) * np.float32(255)).astype(np.uint8).astype(np.float32) / 255.0
+
+
+class _Decoded:
+    """Accumulates the metrics of decoded predictions for one horizon. The token-space
+    ``dino_decoded`` reads the decoder's output as it is; image metrics compare it with the real
+    frame at ``metric_size`` after both pass the authors' PNG round trip."""
+
+    def __init__(self, decode_fn, encode_fn, image_metrics, feature_fns, metric_size: int = 224):
+        self.metric_size = metric_size
         self.decode_fn, self.encode_fn = decode_fn, encode_fn
         self.image_metrics, self.feature_fns = image_metrics or {}, feature_fns or {}
         self.values: dict[str, list] = {"dino_decoded": []}
         self.feats: dict[str, tuple[list, list]] = {k: ([], []) for k in self.feature_fns}
 
-    def add(self, pred_tokens, gt_tokens, load_gt_images):
-        """``load_gt_images(size)``: the real frames at the decoder's resolution, or None."""
+    def add(self, pred_tokens, gt_tokens, load_gt_frames):
+        """``load_gt_frames(size)``: the real frames, uint8 at ``size``, or None when not on disk."""
         images = np.asarray(self.decode_fn(pred_tokens), np.float32)
         self.values["dino_decoded"].append(np.asarray(dino_distance(self.encode_fn(images), gt_tokens)))
         if not (self.image_metrics or self.feature_fns):
             return
-        gt_images = load_gt_images(images.shape[1])
-        if gt_images is None:
+        frames = load_gt_frames(self.metric_size)
+        if frames is None:
             return
+        images, gt_images = saved_prediction(images, self.metric_size), saved_truth(frames)
         for name, fn in self.image_metrics.items():
             self.values.setdefault(name, []).append(np.asarray(fn(images, gt_images)))
         for name, fn in self.feature_fns.items():
@@ -141,13 +165,12 @@ class _Decoded:
 
 
 def _gt_loader(trajs, wins, offset: int):
-    """``size -> frames [N, size, size, 3]`` in [0, 1] at ``t + offset`` per window (None if not on disk)."""
+    """``size -> frames uint8 [N, size, size, 3]`` at ``t + offset`` per window (None if not on disk)."""
 
     def load(size):
         if any(trajs[i].frames_dir is None for i, _ in wins):
             return None
-        return np.stack([nwm_format.load_frame(trajs[i].frames_dir / f"{t + offset}.jpg", size)
-                         for i, t in wins]).astype(np.float32) / 255.0
+        return np.stack([nwm_format.load_frame(trajs[i].frames_dir / f"{t + offset}.jpg", size) for i, t in wins])
 
     return load
 
@@ -180,7 +203,8 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
     """
     if decode_fn is not None and encode_fn is None:
         raise InvalidInputError("evaluate_prediction: decode_fn needs encode_fn to re-encode the decoded frames")
-    make_dec = None if decode_fn is None else (lambda: _Decoded(decode_fn, encode_fn, image_metrics, feature_fns))
+    make_dec = None if decode_fn is None else (lambda: _Decoded(decode_fn, encode_fn, image_metrics, feature_fns,
+                                                                cfg.metric_size))
     c, bs = cfg.context, cfg.batch_size
     longest = max((*cfg.horizons, *cfg.rollout_lengths), default=0)
     if cfg.window_frames is not None and cfg.window_frames < longest:
@@ -278,7 +302,8 @@ def prediction_rows(results: dict) -> dict[str, dict[str, float]]:
         for m in per_h.values():
             if not isinstance(m, dict):
                 continue
-            row = {"dino": m["dino"]["mean"], "dino std": m["dino"]["std"], "copy last": m["copy_last"]["mean"]}
+            row = {"dino (tokens)": m["dino"]["mean"], "dino (tokens) std": m["dino"]["std"],
+                   "copy last (tokens)": m["copy_last"]["mean"]}
             row.update({name: v.get("mean", v.get("value")) for name, v in m.items()
                         if isinstance(v, dict) and name not in ("dino", "copy_last")})
             rows[f"{mode} {m['seconds']:g}s"] = row
@@ -330,6 +355,9 @@ def write_prediction_report(results: dict, out_dir, *, title: str) -> dict[str, 
     rows = prediction_rows(results)
     if not rows:
         raise InvalidInputError("no horizon fits the test trajectories: " + "; ".join(results["skipped"]))
+    intro = ("dino (tokens): the distance in the model's RAE-normalized token space; dino_decoded: the same "
+             "on re-encoded decoded frames; dino_image: the authors' image-space DINO (ViT-B/14 without "
+             "registers) between decoded and real frames at 224 px.")
     paths = plots.write_report(out_dir, "open_loop", results, rows, title=title,
-                               intro="\n".join(f"skipped: {s}" for s in results["skipped"]))
+                               intro="\n".join([intro, *(f"skipped: {s}" for s in results["skipped"])]))
     return paths | {p.stem: p for p in plot_prediction(results, out_dir)}

@@ -29,6 +29,10 @@ ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 FID_INCEPTION_FILE = "pt_inception-2015-12-05-6726825d.pth"
 # dreamsim unpacks dreamsim_checkpoint.zip into <cache_dir>/ensemble_lora (plus backbone .pth files).
 DREAMSIM_DIR = "ensemble_lora"
+# The image-space DINO metric's network: a Hugging Face DINOv2 ViT-B/14 folder without registers
+# (facebook/dinov2-base: the same weights as torch.hub's dinov2_vitb14, which the authors load).
+DINO_METRIC_DIR = "dinov2_vitb14"
+METRICS = ("lpips", "dreamsim", "fid", "dino_image")
 
 
 class MissingWeightsError(InputFileNotFoundError):
@@ -134,21 +138,64 @@ def fid_features(torch_home, device: str = "cpu"):
     return fn
 
 
+def dino_image_metric(model_dir):
+    """The authors' image-space DINO distance (their ``evaluate.py`` ``DINOMetric``), in JAX:
+    ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]``.
+
+    Both images are resized to 224 with antialiased bicubic (torch's, exactly), ImageNet-normalized,
+    encoded by DINOv2 ViT-B/14 *without* registers, and compared on its patch tokens after the final
+    LayerNorm with its affine (``x_norm_patchtokens``): per token ``1 - cos``, averaged over tokens.
+    This is not the token-space ``dino`` of the model's own RAE-normalized latents.
+    """
+    import jax.numpy as jnp
+
+    from rae_nwm_jax.api import load_encoder
+    from rae_nwm_jax.encoders.resize import resize_bicubic
+    from rae_nwm_jax.planning.scores import dino_distance
+
+    folder = Path(model_dir) if model_dir is not None else None
+    if folder is None or not (folder / "config.json").is_file():
+        raise MissingWeightsError(f"image DINO metric: {folder or '<weights>/' + DINO_METRIC_DIR} is not a Hugging Face "
+                                  "DINOv2 folder; save facebook/dinov2-base (ViT-B/14, no registers) there on a "
+                                  "machine with internet (nothing is downloaded here)")
+    encoder = load_encoder(folder, image_size=None)
+    if encoder.cfg.num_register_tokens:
+        raise InvalidInputError(f"{folder} is a DINOv2 with {encoder.cfg.num_register_tokens} registers; the authors' "
+                                "image DINO metric uses ViT-B/14 without registers (facebook/dinov2-base)")
+
+    def features(images):
+        x = jnp.asarray(_images(images))
+        return encoder.encode(resize_bicubic(x, (224, 224), antialias=True), mode="hf")[:, 1:]
+
+    def fn(pred, gt):
+        return np.asarray(dino_distance(features(pred), features(gt)))
+
+    return fn
+
+
+def _images(images) -> np.ndarray:
+    x = np.asarray(images, np.float32)
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise InvalidInputError(f"images must be [B, H, W, 3] in [0, 1], got shape {x.shape}")
+    return x
+
+
 def fid(pred_features, gt_features) -> float:
     """FID between two sets of Inception features ``[N1, 2048]``, ``[N2, 2048]`` (``eval.frechet``)."""
     return frechet_distance_from_features(pred_features, gt_features)
 
 
-def load_metrics(weights_dir, names=("lpips", "dreamsim", "fid"), device: str = "cpu"):
+def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
     """``(image_metrics, feature_fns)`` for ``open_loop.evaluate_prediction`` from one folder.
 
     Layout of ``weights_dir``: ``torch/hub/checkpoints/{alexnet..., pt_inception...}.pth`` (a
-    TORCH_HOME) and ``dreamsim/ensemble_lora/...`` (a dreamsim cache_dir).
+    TORCH_HOME), ``dreamsim/ensemble_lora/...`` (a dreamsim cache_dir) and ``dinov2_vitb14/`` (a
+    Hugging Face facebook/dinov2-base folder, for ``dino_image``).
     """
     root = Path(weights_dir)
-    unknown = set(names) - {"lpips", "dreamsim", "fid"}
+    unknown = set(names) - set(METRICS)
     if unknown:
-        raise InvalidInputError(f"unknown pixel metrics {sorted(unknown)}; choose from lpips, dreamsim, fid")
+        raise InvalidInputError(f"unknown pixel metrics {sorted(unknown)}; choose from {', '.join(METRICS)}")
     image_metrics, feature_fns = {}, {}
     if "lpips" in names:
         image_metrics["lpips"] = lpips_metric(root / "torch", device)
@@ -156,4 +203,6 @@ def load_metrics(weights_dir, names=("lpips", "dreamsim", "fid"), device: str = 
         image_metrics["dreamsim"] = dreamsim_metric(root / "dreamsim", device)
     if "fid" in names:
         feature_fns["fid"] = fid_features(root / "torch", device)
+    if "dino_image" in names:
+        image_metrics["dino_image"] = dino_image_metric(root / DINO_METRIC_DIR)
     return image_metrics, feature_fns

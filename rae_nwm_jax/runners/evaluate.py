@@ -102,8 +102,10 @@ class EvalJob:
     stats: str | None = option(None, "RAE latent statistics for --encoder")
     decoder: str | None = option(None, "RAE decoder folder: adds DINO distance of decoded, re-encoded frames")
     pixel_weights: str | None = option(
-        None, "folder with torch/hub/checkpoints/*.pth and dreamsim/ (see eval.pixel_metrics); needs --decoder")
-    pixel_metrics: tuple[str, ...] = option(("lpips", "dreamsim", "fid"), "pixel metrics to compute")
+        None, "folder with torch/hub/checkpoints/*.pth, dreamsim/ and dinov2_vitb14/ (see eval.pixel_metrics); "
+        "needs --decoder")
+    pixel_metrics: tuple[str, ...] = option(("lpips", "dreamsim", "fid", "dino_image"),
+                                            "image metrics of decoded frames (dino_image: the authors' image DINO)")
     prediction: PredictionConfig = option(PredictionConfig(), flags={
         "horizons": ("--horizons", "direct horizons, frames at 4 fps"),
         "rollout_lengths": ("--rollouts", "sequential rollout lengths, frames"),
