@@ -31,6 +31,15 @@ from rae_nwm_jax.errors import InputError, InputFileNotFoundError, InvalidInputE
 
 log = logging.getLogger(__name__)
 
+# Orbax splits each replicated array among its replicas to write in parallel, slicing it eagerly
+# (one small XLA program per new slice shape). For shards under a few MiB that costs far more than
+# it saves (11 s of a 12 s save of the tiny model on 8 CPU devices); bigger shards still split.
+# Registered for jax.Array in orbax's process-wide registry when this module is imported.
+MIN_REPLICA_SLICE_BYTES = 4 << 20
+ocp.type_handlers.register_type_handler(
+    jax.Array, ocp.type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=MIN_REPLICA_SLICE_BYTES),
+    override=True)
+
 
 class CheckpointError(InputError, RuntimeError):
     """No readable checkpoint although step directories exist."""
