@@ -36,9 +36,21 @@ log = logging.getLogger(__name__)
 # it saves (11 s of a 12 s save of the tiny model on 8 CPU devices); bigger shards still split.
 # Registered for jax.Array in orbax's process-wide registry when this module is imported.
 MIN_REPLICA_SLICE_BYTES = 4 << 20
-ocp.type_handlers.register_type_handler(
-    jax.Array, ocp.type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=MIN_REPLICA_SLICE_BYTES),
-    override=True)
+
+
+def _register_array_handler() -> None:
+    absl_log = logging.getLogger("absl")
+    level = absl_log.level
+    absl_log.setLevel(logging.ERROR)  # orbax logs a warning for every override; this one is on purpose
+    try:
+        ocp.type_handlers.register_type_handler(
+            jax.Array, ocp.type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=MIN_REPLICA_SLICE_BYTES),
+            override=True)
+    finally:
+        absl_log.setLevel(level)
+
+
+_register_array_handler()
 
 
 class CheckpointError(InputError, RuntimeError):
