@@ -59,12 +59,18 @@ def _require(module: str, pip_name: str, what: str):
                           f"install it with `pip install {pip_name}`") from None
 
 
-def _to_torch(images, scale_to_signed: bool, device):
-    import torch
-
+def _images(images) -> np.ndarray:
+    """Channels-last float32 images ``[B, H, W, 3]``, or an error naming the shape received."""
     x = np.asarray(images, np.float32)
     if x.ndim != 4 or x.shape[-1] != 3:
         raise InvalidInputError(f"images must be [B, H, W, 3] in [0, 1], got shape {x.shape}")
+    return x
+
+
+def _to_torch(images, scale_to_signed: bool, device):
+    import torch
+
+    x = _images(images)
     x = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2))).to(device)
     return x * 2 - 1 if scale_to_signed else x
 
@@ -171,13 +177,6 @@ def dino_image_metric(model_dir):
         return np.asarray(dino_distance(features(pred), features(gt)))
 
     return fn
-
-
-def _images(images) -> np.ndarray:
-    x = np.asarray(images, np.float32)
-    if x.ndim != 4 or x.shape[-1] != 3:
-        raise InvalidInputError(f"images must be [B, H, W, 3] in [0, 1], got shape {x.shape}")
-    return x
 
 
 def fid(pred_features, gt_features) -> float:
