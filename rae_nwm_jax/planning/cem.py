@@ -168,6 +168,17 @@ def _check_inputs(context, goal, mu0, sigma0, cfg: CEMConfig):
                              f"needs [{want[0]}, 3] or [N, {want[0]}, 3] (see Prior.arrays)")
 
 
+def problem_keys(key, n: int):
+    """``n`` typed keys from one key (``fold_in(key, i)``) or checked as given (``[n]`` keys)."""
+    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)
+    if key.ndim == 0:
+        return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(n))
+    if key.shape != (n,):
+        raise InvalidInputError(f"cem_plan: got keys of shape {key.shape} for {n} problems; pass one key or {n}")
+    return key
+
+
 @functools.partial(jax.jit, static_argnames=("rollout_fn", "cfg"))
 def cem_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEMConfig) -> CEMResult:
     """Plan ``N`` problems at once.
@@ -176,7 +187,9 @@ def cem_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEM
       variables: world-model variables, passed to ``rollout_fn`` unchanged.
       context: ``[N, C, L, D]`` context tokens; goal: ``[N, L, D]`` goal tokens.
       mu0, sigma0: prior ``[P, 3]`` (shared) or ``[N, P, 3]`` (per problem), normalized units.
-      key: PRNG key; problem ``i`` uses ``fold_in(key, i)``, so results do not depend on ``N``.
+      key: one PRNG key (problem ``i`` uses ``fold_in(key, i)``, so results do not depend on ``N``),
+        or ``N`` keys, one per problem (a typed key array ``[N]`` or raw ``uint32 [N, 2]``): then a
+        problem's answer depends only on its own inputs and key, whatever its neighbours.
     Returns:
       :class:`CEMResult` with a leading problem axis.
     """
@@ -184,7 +197,7 @@ def cem_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEM
     n = context.shape[0]
     mu0 = jnp.broadcast_to(mu0, (n, *mu0.shape[-2:])).astype(jnp.float32)
     sigma0 = jnp.broadcast_to(sigma0, (n, *sigma0.shape[-2:])).astype(jnp.float32)
-    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(n))
+    keys = problem_keys(key, n)
     plan_one = functools.partial(_plan_one, rollout_fn=rollout_fn, cfg=cfg)
     return jax.vmap(plan_one, in_axes=(None, 0, 0, 0, 0, 0))(
         variables, context, goal, mu0, sigma0, keys)
@@ -201,7 +214,8 @@ def plan_sharded(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg:
     """:func:`cem_plan` with problems sharded over a 1-D mesh and variables replicated.
 
     ``N`` is padded (repeating the last problem) to a multiple of the mesh size; the padding is
-    dropped from the result, which equals the unsharded result for the same ``key``.
+    dropped from the result, which equals the unsharded result for the same ``key`` (one key, or
+    ``N`` per-problem keys, as :func:`cem_plan` takes them).
     """
     mesh = problem_mesh() if mesh is None else mesh
     n = context.shape[0]
@@ -214,6 +228,9 @@ def plan_sharded(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg:
         return jax.device_put(a, NamedSharding(mesh, PartitionSpec("problems")))
 
     per_problem = [padded(a) if a.ndim == 3 else a for a in (mu0, sigma0)]
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if key.ndim > (0 if typed else 1):  # one key per problem: padded and sharded like the problems
+        key = padded(jax.random.key_data(key) if typed else key)
     variables = jax.device_put(variables, NamedSharding(mesh, PartitionSpec()))
     result = cem_plan(variables, padded(context), padded(goal), *per_problem, key,
                       rollout_fn=rollout_fn, cfg=cfg)
