@@ -5,7 +5,8 @@
 #   bash bench/run_gpu.sh [OUT_DIR]          # from the repository root; OUT_DIR defaults to $OUT or bench/gpu_out
 #   PYTHON=/path/to/python bash bench/run_gpu.sh
 #
-# Needs a Python with jax[cuda] and this package's dependencies (flax, einops, numpy); torch is not
+# Needs a Python with jax[cuda] and this package's dependencies (flax, einops, numpy; fastapi, uvicorn,
+# httpx for the serve stage); torch is not
 # needed (every script runs with --no-torch: random JAX weights, JAX timings only). Each stage has
 # its own timeout so a slow stage cannot eat the device budget; the whole script is sized for
 # ~8 minutes on one H100. Afterwards paste OUT_DIR/summary.md into bench/RESULTS.md (device named).
@@ -35,5 +36,8 @@ run forward_kernels 180 bench/bench_forward.py --no-torch --batches 120 --dtypes
 run cudnn_check 120 bench/check_cudnn_attention.py
 run sampling 120 bench/bench_sampling.py --no-torch --size paper --batch 8 --dtypes bfloat16 --full --repeats 2
 run cem 180 bench/bench_cem.py --no-torch --sizes tiny paper --full --dtype bfloat16 --evals 49 --repeats 1
+# The planning server at the paper size: 4 evaluations per prediction (49 costs 12x more: one
+# decision for 4 sessions is ~33 PFLOP), 1 and 4 concurrent sessions, 2 steps each.
+run serve 240 bench/bench_serve.py --size paper --evals 4 --sessions 1 4 --requests 2 --max-batch 4
 echo "device: $(head -1 "$OUT_DIR/device.txt")" >> "$OUT_DIR/summary.md"
 cat "$OUT_DIR/summary.md"

@@ -210,6 +210,15 @@ def test_plan_sharded_matches_unsharded():
     five = plan_sharded(variables, context[:5], goal[:5], mu0, sigma0, key, rollout_fn=stub_rollout, cfg=cfg)
     for a, b in zip(ref, five):
         np.testing.assert_allclose(a[:5], b, atol=1e-5)
+    # Per-problem keys (the planning server's): the keys fold_in would make give the same plans,
+    # typed or raw, padded like the problems; the wrong number of keys is refused.
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(5))
+    for given in (keys, jax.random.key_data(keys)):
+        per = plan_sharded(variables, context[:5], goal[:5], mu0, sigma0, given, rollout_fn=stub_rollout, cfg=cfg)
+        for a, b in zip(five, per):
+            np.testing.assert_allclose(a, b, atol=1e-5)
+    with pytest.raises(ValueError, match="keys of shape"):
+        cem_plan(variables, context[:5], goal[:5], mu0, sigma0, keys[:4], rollout_fn=stub_rollout, cfg=cfg)
 
 
 def test_cem_plan_shape_errors():

@@ -169,7 +169,21 @@ def test_bad_requests_get_4xx_and_the_good_session_goes_on(server, planner):
         assert got["step"] == 1
         np.testing.assert_array_equal(np.asarray(got["actions"], np.float32),
                                       direct(planner, views, goal, 7, 1).actions[0])
-        assert client.delete(f"{url}/sessions/{sid}").json() == {"closed": sid, "steps": 2}
+        # Two steps of one session at once: the batcher holds the first for its wait, the second is refused.
+        codes = []
+
+        def step():
+            with httpx.Client(timeout=60) as c:
+                codes.append(c.post(f"{url}/sessions/{sid}/step", content=views[0],
+                                    headers={"content-type": "image/png"}).status_code)  # fmt: skip
+
+        threads = [threading.Thread(target=step) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert sorted(codes) == [200, 409]
+        assert client.delete(f"{url}/sessions/{sid}").json() == {"closed": sid, "steps": 3}
         assert client.post(f"{url}/sessions/{sid}/step", content=views[1],
                            headers={"content-type": "image/png"}).status_code == 404  # fmt: skip
         counts = client.get(f"{url}/metrics").json()["requests"]
