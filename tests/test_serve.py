@@ -245,3 +245,40 @@ np.savez({str(tmp_path / "out.npz")!r}, *load_planner({str(out)!r})(z["ctx"], z[
     np.testing.assert_allclose(got["arr_0"], live.actions, rtol=0, atol=1e-5)
     np.testing.assert_allclose(got["arr_1"], live.actions_normalized, rtol=0, atol=1e-5)
     np.testing.assert_allclose(got["arr_2"], live.score, rtol=0, atol=1e-5)
+
+
+def test_cli_serve_reports_ready_answers_and_stops_on_sigint(folders):
+    """`rae-nwm serve` as a user starts it: compiled before it says ready, serves, stops cleanly."""
+    import signal
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [sys.executable, "-m", "rae_nwm_jax.cli", "serve", "--checkpoint", str(folders / "wm"), "--encoder",
+           str(folders / "enc"), "--spacing", "0.25", "--samples", "6", "--elites", "2", "--horizon", "2",
+           "--traj-sampler", "line", "--sampler-steps", "1", "--max-batch", "1", "--ignore-normalization",
+           "--port", str(port)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while True:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate(timeout=5)
+            try:
+                health = httpx.get(f"http://127.0.0.1:{port}/health", timeout=5).json()
+                break
+            except httpx.TransportError:
+                time.sleep(0.2)
+        assert health["status"] == "ready" and health["max_batch"] == 1
+        rng = np.random.default_rng(5)
+        with httpx.Client(timeout=60) as client:
+            sid = open_session(client, f"http://127.0.0.1:{port}", png(rng), seed=1)["session"]
+            r = client.post(f"http://127.0.0.1:{port}/sessions/{sid}/step", content=png(rng),
+                            headers={"content-type": "image/png"})  # fmt: skip
+            assert r.status_code == 200 and len(r.json()["actions"]) == 2
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-2000:]
+    assert "ready on http://127.0.0.1" in out and "stopped" in out
