@@ -20,6 +20,9 @@ from PIL import Image
 
 pytest.importorskip("fastapi")
 httpx = pytest.importorskip("httpx")
+# One worker for the module: the compiled planner fixture is built once, and the CLI test's
+# subprocess finds the same programs in the persistent compilation cache.
+pytestmark = pytest.mark.xdist_group("serve")
 
 from rae_nwm_jax.planning.cem import CEMConfig  # noqa: E402
 from rae_nwm_jax.runners.serve import ServeJob, build_planner  # noqa: E402
@@ -81,8 +84,8 @@ def direct(planner, views, goal, seed, step):
 
 @pytest.fixture(scope="module")
 def server(planner):
-    # A long wait and batches of 2: two concurrent steps always share one planner call.
-    app = create_app(planner, ServerLimits(Limits(max_samples=8), max_body_bytes=32 << 10, max_wait_s=2.0))
+    # A long wait (for loopback) and batches of 2: two concurrent steps share one planner call.
+    app = create_app(planner, ServerLimits(Limits(max_samples=8), max_body_bytes=32 << 10, max_wait_s=0.5))
     with BackgroundServer(app) as url:
         yield url, app
 
