@@ -55,6 +55,7 @@ class WorldModel:
     cfg: WorldModelConfig
     variables: dict
     normalized_tokens: bool | None = None  # trained on RAE-normalized tokens (None: not recorded)
+    source: str = ""  # what was loaded: the folder, or the training step and which weights
 
     @property
     def apply_fn(self):
@@ -113,14 +114,19 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
     if p.is_file():
         from rae_nwm_jax.convert.torch_raenwm import convert_raenwm
 
-        conv = convert_raenwm(p, weights="ema" if weights == "ema" else "model", trust=trust_checkpoint)
-        return WorldModel(conv.cfg, conv.variables, normalized_tokens=True)  # the authors' always are
+        kind = "ema" if weights == "ema" else "model"
+        conv = convert_raenwm(p, weights=kind, trust=trust_checkpoint)
+        return WorldModel(conv.cfg, conv.variables, normalized_tokens=True,  # the authors' always are
+                          source=f"PyTorch checkpoint {p} ({kind} weights)")
     if store.is_world_model_dir(p):
-        return WorldModel(*store.load_world_model(p), normalized_tokens=store.token_normalization(p))
+        return WorldModel(*store.load_world_model(p), normalized_tokens=store.token_normalization(p),
+                          source=f"world-model folder {p}")
     from rae_nwm_jax.train.checkpoint import load_trained_world_model, trained_token_normalization
 
-    return WorldModel(*load_trained_world_model(p, weights="ema" if weights == "ema" else "params"),
-                      normalized_tokens=trained_token_normalization(p))
+    kind = "ema" if weights == "ema" else "params"
+    cfg, variables, step = load_trained_world_model(p, weights=kind)
+    return WorldModel(cfg, variables, normalized_tokens=trained_token_normalization(p),
+                      source=f"training checkpoint {step} (step {step.name}, {'EMA' if kind == 'ema' else 'raw'} weights)")
 
 
 class NormalizationMismatch(InvalidInputError):
@@ -159,3 +165,17 @@ def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: 
 
     cfg, params = load_hf_params(p)
     return Encoder.from_params(cfg, params, p, stats, image_size, matmul_precision)
+
+
+def encoder_for(world_model: WorldModel, path: str | Path, stats: str | Path | None = None,
+                matmul_precision: str = "highest"):
+    """:func:`load_encoder` at the input size that gives ``world_model``'s tokens: ``grid x patch``
+    pixels (224 for the paper's 16x16 grid of ViT-B/14 patches, 56 for the demo's 4x4); its width
+    must be the model's ``in_dim``."""
+    probe = load_encoder(path, stats, image_size=None, matmul_precision=matmul_precision)
+    if probe.hidden_size != world_model.cfg.in_dim:
+        raise InvalidInputError(f"encoder {path} gives {probe.hidden_size}-channel tokens; the world model "
+                                f"({world_model.source or 'given'}) needs {world_model.cfg.in_dim}")
+    probe.image_size = world_model.cfg.grid * probe.patch_size
+    return probe
+

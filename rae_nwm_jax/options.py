@@ -134,3 +134,31 @@ def from_args(job_cls, ns: argparse.Namespace):
             value = values[f.name]
             kwargs[f.name] = tuple(value) if isinstance(value, list) else value
     return job_cls(**kwargs)
+
+
+def _from_plain(default, value):
+    """``value`` (JSON: dicts, lists) shaped like ``default`` (dataclasses, tuples)."""
+    if dataclasses.is_dataclass(default) and isinstance(value, dict):
+        names = {f.name for f in dataclasses.fields(default)}
+        unknown = set(value) - names
+        if unknown:
+            from rae_nwm_jax.errors import UnknownKeyError
+
+            raise UnknownKeyError(f"{type(default).__name__} has no fields {sorted(unknown)}")
+        return dataclasses.replace(default, **{k: _from_plain(getattr(default, k), v) for k, v in value.items()})
+    return tuple(value) if isinstance(value, list) else value
+
+
+def job_from_dict(job_cls, data: dict):
+    """The job that ``dataclasses.asdict(job)`` (e.g. read back from JSON) describes."""
+    fields = {f.name: f for f in dataclasses.fields(job_cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        from rae_nwm_jax.errors import UnknownKeyError
+
+        raise UnknownKeyError(f"{job_cls.__name__} has no fields {sorted(unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        default = _default_of(fields[name])
+        kwargs[name] = _from_plain(default, value) if default is not _REQUIRED else value
+    return job_cls(**kwargs)

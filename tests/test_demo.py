@@ -97,3 +97,48 @@ def test_stage_redoes_only_what_changed(tmp_path):
     assert not changed.done and not (changed.dir / "result.txt").exists() and changed.key != up.key
     redo = Stage(tmp_path, "down", {"up": changed.key, "k": 2})
     assert not redo.done and not (redo.dir / "partial.txt").exists()
+
+
+FIGURES = ("figure:open_loop", "figure:rollout_curve", "figure:rollout_strip", "figure:plans", "figure:gate")
+
+
+def test_notebook_on_the_demo_reproduces_its_report(demo_dir, tmp_path, monkeypatch):
+    """notebooks/evaluate_checkpoint.ipynb with RAE_NWM_DEMO: every named figure is shown, the
+    kernel's backend stays inline after every cell, and its saved numbers are the demo report's
+    (which are what run_eval / run_plan returned for these settings), exactly."""
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+    from pathlib import Path
+
+    out, metrics = demo_dir
+    root = Path(__file__).parents[1]
+    monkeypatch.setenv("RAE_NWM_DEMO", str(out))
+    monkeypatch.setenv("RAE_NWM_OUT", str(tmp_path / "nb"))
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")  # one device, as the demo ran
+    nb = nbformat.read(root / "notebooks" / "evaluate_checkpoint.ipynb", as_version=4)
+    probe = "import matplotlib; print('BACKEND=' + matplotlib.get_backend())"
+    cells = []
+    for cell in nb.cells:
+        cells.append(cell)
+        if cell.cell_type == "code":
+            cells.append(nbformat.v4.new_code_cell(probe, metadata={"tags": ["probe"]}))
+    nb.cells = cells
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(root)}}).execute()
+    outputs = {tag: [o for c in nb.cells if tag in c.metadata.get("tags", []) for o in c.get("outputs", [])]
+               for tag in {t for c in nb.cells for t in c.metadata.get("tags", [])}}
+    assert not [o for outs in outputs.values() for o in outs if o.get("output_type") == "error"]
+    for tag in FIGURES:
+        assert any("image/png" in o.get("data", {}) for o in outputs[tag]), f"{tag} shows no figure"
+    backends = [o["text"].strip() for o in outputs["probe"]]
+    assert len(backends) == sum(c.cell_type == "code" for c in nb.cells) // 2
+    assert all(b.split("=", 1)[1] in ("inline", "module://matplotlib_inline.backend_inline") for b in backends), backends
+    saved = json.loads((tmp_path / "nb" / "notebook_results.json").read_text())
+    assert "step 4" in saved["checkpoint"]  # which checkpoint step was loaded is said
+    assert json.dumps(saved["open_loop"], sort_keys=True) == json.dumps(metrics["open_loop"]["RAE-NWM (flow, Euler)"],
+                                                                        sort_keys=True)  # fmt: skip
+    assert json.dumps(saved["planning"], sort_keys=True) == json.dumps(metrics["planning"], sort_keys=True)
+    train_names = (out / "data" / "data_splits" / "miniworld" / "train" / "traj_names.txt").read_text().split()
+    retrieved = saved["rollout_strip"]["retrieved"]
+    assert all(name in train_names for name, _ in retrieved), (retrieved, train_names)  # never the query's frames
+    assert saved["rollout_strip"]["trajectory"] not in train_names

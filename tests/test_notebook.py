@@ -1,49 +1,61 @@
-"""notebooks/evaluate_checkpoint.ipynb executes top to bottom (nbclient) on a tiny checkpoint,
-a synthetic data root and its token cache, all made here; nothing is downloaded."""
+"""The notebook's settings (``runners.notebook``): ``RAE_NWM_*`` variables -> the runner jobs it runs.
 
-from pathlib import Path
+The notebook itself runs on the reduced demo's outputs in ``tests/test_demo.py`` (figures by tag,
+inline backend after every cell, numbers equal to the demo report's)."""
+
+import dataclasses
+import json
 
 import pytest
 
 from rae_nwm_jax.data import nwm_format
-from rae_nwm_jax.data.token_cache import cache_tokens
-from rae_nwm_jax.model.world_model import WorldModelConfig
+from rae_nwm_jax.errors import InputError
+from rae_nwm_jax.eval.open_loop import PredictionConfig
+from rae_nwm_jax.options import job_from_dict
+from rae_nwm_jax.planning.cem import CEMConfig
+from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob
+from rae_nwm_jax.runners.notebook import notebook_settings
 
-from helpers import random_variables, tiny_encode
 
-NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "evaluate_checkpoint.ipynb"
+def test_settings_from_variables_default_to_the_protocol_and_the_data(tmp_path):
+    nwm_format.write_synthetic_dataset(tmp_path / "data", "recon", 2, 10, image_hw=(12, 16), num_test=1)
+    env = {"RAE_NWM_CHECKPOINT": "ckpt", "RAE_NWM_DATA": str(tmp_path / "data"), "RAE_NWM_CACHE": "cache",
+           "RAE_NWM_OUT": str(tmp_path / "nb"), "RAE_NWM_HORIZONS": "4 8", "RAE_NWM_ROLLOUT": "8",
+           "RAE_NWM_CEM_SAMPLES": "2", "RAE_NWM_SEED": "3"}
+    s = notebook_settings(env)
+    assert s.eval_job.dataset == "recon"  # the only dataset under the data root
+    assert s.eval_job.prediction.horizons == (4, 8) and s.eval_job.prediction.rollout_lengths == (8,)
+    assert s.eval_job.prediction.stride == PredictionConfig().stride and s.eval_job.steps == 49
+    assert s.plan_job.cem.num_samples == 2 and s.plan_job.cem.num_elites == 2  # elites clipped to the samples
+    assert s.eval_job.seed == s.plan_job.seed == 3 and s.eval_job.out == str(tmp_path / "nb" / "open_loop")
+    assert "| CEM | 2 samples" in s.table()
+    assert notebook_settings({**env, "RAE_NWM_CACHE": ""}).plan_job is None  # planning needs a cache
+    for bad, match in (({"RAE_NWM_SEED": "x"}, "RAE_NWM_SEED"), ({"RAE_NWM_HORIZON": "4"}, "unknown notebook variables")):
+        with pytest.raises(InputError, match=match):
+            notebook_settings({**env, **bad})
+    nwm_format.write_synthetic_dataset(tmp_path / "data", "scand", 2, 10, image_hw=(12, 16), num_test=1)
+    with pytest.raises(InputError, match="set RAE_NWM_DATASET"):
+        notebook_settings(env)  # two datasets: which one is not guessed
+    with pytest.raises(InputError, match="RAE_NWM_DEMO"):
+        notebook_settings({})
 
 
-@pytest.mark.slow  # a kernel running every cell
-def test_notebook_executes(tmp_path, monkeypatch):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    pytest.importorskip("ipykernel")
-    from rae_nwm_jax.model.store import save_world_model
-
-    nwm_format.write_synthetic_dataset(tmp_path / "data", "recon", 3, 20, image_hw=(12, 16), num_test=2)
-    cache_tokens(tmp_path / "data", tmp_path / "cache", tiny_encode, encoder_id={"tiny": 1}, image_size=8,
-                 dtype="float32", batch_size=8, progress=False)
-    wm = WorldModelConfig(in_dim=32, grid=2, hidden=32, depth=1, heads=2, head_hidden=32, head_depth=1,
-                          head_heads=2, fourier_dim=8)
-    save_world_model(tmp_path / "ckpt", wm, random_variables(wm))
-    env = {"RAE_NWM_CHECKPOINT": tmp_path / "ckpt", "RAE_NWM_DATA": tmp_path / "data", "RAE_NWM_DATASET": "recon",
-           "RAE_NWM_CACHE": tmp_path / "cache", "RAE_NWM_SAMPLER_STEPS": 2, "RAE_NWM_HORIZONS": "4 8",
-           "RAE_NWM_ROLLOUT": 8, "RAE_NWM_MAX_WINDOWS": 2, "RAE_NWM_CEM_SAMPLES": 4, "RAE_NWM_PLAN_HORIZON": 4,
-           "RAE_NWM_PLAN_PROBLEMS": 2}
-    for k, v in env.items():
-        monkeypatch.setenv(k, str(v))
-    # Kernel "python3": jupyter_client starts it with this interpreter (sys.executable, the project's
-    # virtualenv), in the repository root.
-    nb = nbformat.read(NOTEBOOK, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                                     resources={"metadata": {"path": str(NOTEBOOK.parents[1])}})
-    client.execute()
-    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert not [o for o in outputs if o.get("output_type") == "error"]
-    text = "".join(o.get("text", "") for o in outputs)
-    assert "2 test trajectories" in text
-    images = [o for o in outputs if "image/png" in o.get("data", {})]
-    assert len(images) >= 4  # rollout curve, frame grid, metric plot(s), plan plot
-    markdown = "".join(o.get("data", {}).get("text/markdown", "") for o in outputs)
-    assert "| direct 1s |" in markdown and "| CEM + world model |" in markdown and "| prior mean |" in markdown
+def test_demo_jobs_round_trip_and_variables_override_them(tmp_path):
+    ev = EvalJob(checkpoint="c", data="d", dataset="miniworld", out="o", cache="k", steps=12, seed=5,
+                 prediction=PredictionConfig(horizons=(4, 8, 16), rollout_lengths=(8,), stride=4, window_frames=16))
+    plan = PlanJob(checkpoint="c", cache="k", data="d", dataset="miniworld", out="p", prior="prior.json",
+                   cem=CEMConfig(num_samples=48, horizon=8, opt_steps=2, rollout_stride=4), sampler_steps=12)
+    jobs = {"eval": dataclasses.asdict(ev), "plan": dataclasses.asdict(plan)}
+    assert job_from_dict(EvalJob, json.loads(json.dumps(jobs["eval"]))) == ev
+    assert job_from_dict(PlanJob, json.loads(json.dumps(jobs["plan"]))) == plan
+    (tmp_path / "demo" / "eval").mkdir(parents=True)
+    (tmp_path / "demo" / "eval" / "jobs.json").write_text(json.dumps(jobs))
+    s = notebook_settings({"RAE_NWM_DEMO": str(tmp_path / "demo"), "RAE_NWM_OUT": str(tmp_path / "nb")})
+    assert dataclasses.replace(s.eval_job, out="o") == ev and dataclasses.replace(s.plan_job, out="p") == plan
+    assert s.encoder == str(tmp_path / "demo" / "encoder" / "dinov2")
+    s = notebook_settings({"RAE_NWM_DEMO": str(tmp_path / "demo"), "RAE_NWM_SAMPLER_STEPS": "4"})
+    assert s.eval_job.steps == s.plan_job.sampler_steps == 4
+    with pytest.raises(InputError, match="jobs.json"):
+        notebook_settings({"RAE_NWM_DEMO": str(tmp_path)})
+    with pytest.raises(InputError, match="no fields"):
+        job_from_dict(EvalJob, {**jobs["eval"], "color": 1})

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
-from rae_nwm_jax.demo.report import _plt, open_loop_rows, plot_losses, plot_open_loop
+from rae_nwm_jax.demo.report import open_loop_rows, plot_losses, plot_open_loop
+from rae_nwm_jax.eval import plots
 from rae_nwm_jax.demo.stages import CEM, FLOW, Stage, _log
 
 
@@ -40,8 +43,7 @@ def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dic
     pred = np.asarray(flow.rollout(ctx, jnp.asarray(acts[None], jnp.float32), key,
                                    sampler=SamplerConfig("euler", d["sampler_steps"])))[0]
     nearest = _retrieve_frames(pred, tr.tokens)
-    plt = _plt()
-    fig, axes = plt.subplots(2, steps, figsize=(1.6 * steps, 3.6))
+    fig, axes = plots.figure(2, steps, figsize=(1.6 * steps, 3.6), squeeze=False)
     for i in range(steps):
         for row, idx, label in ((0, t + 1 + i, "true"), (1, int(nearest[i]), "predicted (nearest frame)")):
             ax = axes[row, i]
@@ -53,9 +55,7 @@ def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dic
     fig.suptitle(f"Rollout on held-out {tr.name}: true frames (top) vs the logged frame nearest to each "
                  "predicted token map (bottom)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return plots.save(fig, path, dpi=90)
 
 
 def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, flow: Stage, reg: Stage):
@@ -88,13 +88,14 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     pred = PredictionConfig(horizons=horizons, rollout_lengths=(d["rollout_steps"],), stride=4,
                             window_frames=max(*horizons, d["rollout_steps"]), max_windows=d["eval_windows"],
                             batch_size=8)
-    ol = {}
+    ol, jobs = {}, {}
     for name, st, sampler in ((FLOW, flow, dict(sampler="euler", steps=d["sampler_steps"])),
                               ("DINO-Reg", reg, dict(sampler="dino_reg"))):
         _log(f"open-loop evaluation: {name}")
         job = EvalJob(checkpoint=str(st.dir), out=str(ev.dir / "open_loop" / st.name), prediction=pred,
                       seed=d["seed"], **sampler, **split)
         ol[name] = timed(f"open-loop eval ({name})", run_eval, job).results
+        jobs.setdefault("eval", dataclasses.asdict(job))  # the flow model's: the notebook reruns it
     figures = {"open_loop": plot_open_loop(ev.dir / "dino_vs_horizon.png", ol).name,
                "rollout_strip": timed("rollout strip", rollout_strip, ev.dir / "rollout_strip.png", data, tokens,
                                       flow.dir, d, jax.random.key(d["seed"])).name,
@@ -103,9 +104,13 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     _log(f"CEM planning on {d['plan_problems']} held-out problems")
     cem = CEMConfig(num_samples=d["plan_samples"], horizon=d["plan_horizon"], opt_steps=d["plan_iterations"],
                     rollout_stride=d["plan_stride"])
-    plan = timed("planning", run_plan, PlanJob(
-        checkpoint=str(flow.dir), out=str(ev.dir / "planning"), prior=prior_file, cem=cem,
-        sampler_steps=d["sampler_steps"], every=4, batch=8, max_problems=d["plan_problems"], seed=d["seed"], **split))
+    plan_job = PlanJob(checkpoint=str(flow.dir), out=str(ev.dir / "planning"), prior=prior_file, cem=cem,
+                       sampler_steps=d["sampler_steps"], every=4, batch=8, max_problems=d["plan_problems"],
+                       seed=d["seed"], **split)
+    jobs["plan"] = dataclasses.asdict(plan_job)
+    # The exact runner jobs, so notebooks/evaluate_checkpoint.ipynb reproduces this report's numbers.
+    (ev.dir / "jobs.json").write_text(json.dumps(jobs, indent=1))
+    plan = timed("planning", run_plan, plan_job)
     shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
     figures["plans"] = "plans.png"
     _log(f"closed-loop navigation: {d['nav_episodes']} episodes")

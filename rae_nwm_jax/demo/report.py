@@ -7,14 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from rae_nwm_jax.eval import plots
 
 
 def _losses(workdir: Path) -> tuple[list[int], list[float]]:
@@ -26,13 +19,12 @@ def _losses(workdir: Path) -> tuple[list[int], list[float]]:
 
 
 def plot_losses(path: Path, runs: dict[str, Path]) -> Path:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = plots.figure(figsize=(6, 3.5))
     for name, wd in runs.items():
         ax.plot(*_losses(wd), label=name)
     ax.set_xlabel("step"), ax.set_ylabel("training loss"), ax.set_yscale("log"), ax.legend(), ax.grid(alpha=0.3)
-    fig.tight_layout(), fig.savefig(path, dpi=100), plt.close(fig)
-    return path
+    fig.tight_layout()
+    return plots.save(fig, path)
 
 
 def open_loop_rows(ol: dict) -> dict[str, dict[str, float]]:
@@ -50,8 +42,7 @@ def open_loop_rows(ol: dict) -> dict[str, dict[str, float]]:
 
 
 def plot_open_loop(path: Path, ol: dict) -> Path:
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plots.figure(1, 2, figsize=(10, 3.6))
     for name, res in ol.items():
         hs = sorted(res["direct"], key=int)
         axes[0].plot([res["direct"][h]["seconds"] for h in hs], [res["direct"][h]["dino"]["mean"] for h in hs],
@@ -68,8 +59,8 @@ def plot_open_loop(path: Path, ol: dict) -> Path:
     for ax, title in zip(axes, ("direct prediction", "sequential rollout")):
         ax.set_xlabel("horizon (s, 4 fps)"), ax.set_ylabel("DINO distance (lower is better)")
         ax.set_title(title), ax.grid(alpha=0.3), ax.legend(fontsize=8)
-    fig.tight_layout(), fig.savefig(path, dpi=100), plt.close(fig)
-    return path
+    fig.tight_layout()
+    return plots.save(fig, path)
 
 
 def _table(rows: dict[str, dict[str, float]], first: str) -> str:

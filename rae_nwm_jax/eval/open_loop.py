@@ -311,42 +311,66 @@ def prediction_rows(results: dict) -> dict[str, dict[str, float]]:
     return {k: {c: r.get(c, float("nan")) for c in cols} for k, r in rows.items()}
 
 
+def _ci95(m: dict) -> float:
+    """Half-width of the normal 95 % interval of a per-window mean (``{"std", "n"}``)."""
+    return 1.96 * m["std"] / np.sqrt(m["n"]) if m.get("n", 0) > 1 else float("nan")
+
+
+def _mode_label(mode: str, per_h: dict) -> str:
+    if mode == "direct":
+        return "direct prediction"
+    fps = round(1 / per_h["seconds_per_step"]) if "seconds_per_step" in per_h else FPS
+    return f"sequential rollout, {fps} fps"
+
+
+def horizon_figure(results: dict, metric: str = "dino"):
+    """``metric`` vs horizon (s) for direct prediction and each rollout, mean with 95 % intervals
+    over windows, the copy-last-frame baseline on the same windows, window counts in the legend."""
+    label = {"dino": "DINO distance (token space)", "dino_decoded": "DINO distance (decoded, re-encoded)",
+             "dino_image": "image DINO distance (224 px)"}.get(metric, metric)
+    curves = {}
+    for mode, per_h in _modes(results):
+        ms = [m for m in per_h.values() if isinstance(m, dict) and metric in m]
+        if not ms:
+            continue
+        n = results.get("windows", {}).get(mode if mode != "direct" else f"direct {next(iter(per_h))}")
+        name = _mode_label(mode, per_h) + (f" ({n} windows)" if n else "")
+        per_window = "std" in ms[0][metric]
+        curves[name] = {"x": [m["seconds"] for m in ms], "y": [m[metric].get("mean", m[metric].get("value")) for m in ms],
+                        **({"err": [_ci95(m[metric]) for m in ms]} if per_window else {})}
+        if metric == "dino":
+            curves[f"copy last frame ({_mode_label(mode, per_h)})"] = {
+                "x": [m["seconds"] for m in ms], "y": [m["copy_last"]["mean"] for m in ms],
+                "err": [_ci95(m["copy_last"]) for m in ms]}
+    fig = plots.curves_figure([], curves, xlabel="horizon (s)", ylabel=label,
+                              title=f"{label} vs horizon, mean and 95 % interval over windows")
+    fig.axes[0].title.set_fontsize(8)
+    return fig
+
+
+def rollout_figure(results: dict, mode: str):
+    """A rollout's DINO distance at every step (mean over its windows) against copy-last-frame."""
+    per_h = results[mode]
+    steps = np.arange(1, len(per_h["per_step_dino_mean"]) + 1) * per_h["seconds_per_step"]
+    n = results.get("windows", {}).get(mode)
+    return plots.curves_figure(steps, {"rollout": {"y": per_h["per_step_dino_mean"]},
+                                       "copy last frame": {"y": per_h["per_step_copy_mean"]}},
+                               xlabel="time (s)", ylabel="DINO distance (token space)",
+                               title=f"{_mode_label(mode, per_h).capitalize()}: every step"
+                                     + (f" ({n} windows)" if n else ""))  # fmt: skip
+
+
 def plot_prediction(results: dict, out_dir) -> list[Path]:
-    """One PNG per metric: value vs horizon (s) for direct, each rollout and the copy baseline."""
+    """One PNG per metric (:func:`horizon_figure`) and one per rollout (:func:`rollout_figure`)."""
     out_dir = Path(out_dir)
     metrics = sorted({name for mode, per_h in _modes(results)
                       for m in per_h.values() if isinstance(m, dict)
                       for name, v in m.items() if isinstance(v, dict) and name != "copy_last"})
-    paths = []
-    for metric in metrics:
-        curves = {}
-        for mode, per_h in _modes(results):
-            pts = [(m["seconds"], m[metric].get("mean", m[metric].get("value")))
-                   for m in per_h.values() if isinstance(m, dict) and metric in m]
-            if pts:
-                curves[mode] = {"x": [p[0] for p in pts], "y": [p[1] for p in pts]}
-            if metric == "dino" and mode == "direct":
-                curves["copy last frame"] = {"x": [m["seconds"] for m in per_h.values()],
-                                             "y": [m["copy_last"]["mean"] for m in per_h.values()]}
-        path = out_dir / f"{metric}_vs_horizon.png"
-        _plot_xy(path, curves, xlabel="horizon (s)", ylabel=metric)
-        paths.append(path)
-    for mode, per_h in results.items():
+    paths = [plots.save(horizon_figure(results, metric), out_dir / f"{metric}_vs_horizon.png") for metric in metrics]
+    for mode in results:
         if mode.startswith("rollout_"):
-            steps = np.arange(1, len(per_h["per_step_dino_mean"]) + 1) * per_h["seconds_per_step"]
-            path = out_dir / f"{mode}_dino_per_step.png"
-            plots.plot_curves(path, steps, {"rollout": {"y": per_h["per_step_dino_mean"]},
-                                            "copy last frame": {"y": per_h["per_step_copy_mean"]}},
-                              xlabel="time (s)", ylabel="dino", title=mode)
-            paths.append(path)
+            paths.append(plots.save(rollout_figure(results, mode), out_dir / f"{mode}_dino_per_step.png"))
     return paths
-
-
-def _plot_xy(path, curves, *, xlabel, ylabel):
-    """``plots.plot_curves`` for curves that each have their own x values (resampled on the union)."""
-    xs = sorted({x for c in curves.values() for x in c["x"]})
-    resampled = {name: {"y": [dict(zip(c["x"], c["y"])).get(x, np.nan) for x in xs]} for name, c in curves.items()}
-    plots.plot_curves(path, xs, resampled, xlabel=xlabel, ylabel=ylabel, logx=len(xs) > 1)
 
 
 def write_prediction_report(results: dict, out_dir, *, title: str) -> dict[str, Path]:

@@ -66,6 +66,8 @@ class PlanningRun(NamedTuple):
     trajectory: np.ndarray
     truth: np.ndarray
     starts: np.ndarray
+    # compare_planners: each baseline's per-problem metrics and paths, {name: {metric: [M], "trajectory": [M, H, 2]}}
+    baselines: dict | None = None
 
 
 def _starts(trajectories, cfg, context, every, max_problems):
@@ -116,7 +118,7 @@ def planning_baselines(trajectories, cfg, prior: ts.Prior, key, *, context: int 
     """World-model-free plans on the problems of :func:`evaluate_planning`, scored the same way.
 
     "random (prior sample)": one draw from the CEM prior per problem (what CEM starts from);
-    "prior mean": the prior's mean candidate. Returns ``{name: {metric: [M]}}``.
+    "prior mean": the prior's mean candidate. Returns ``{name: {metric: [M], "trajectory": [M, H, 2]}}``.
     """
     starts = _starts(trajectories, cfg, context, every, max_problems)
     _, _, gt, gt_yaw = planning_batch(trajectories, starts, cfg.horizon, context)
@@ -124,7 +126,7 @@ def planning_baselines(trajectories, cfg, prior: ts.Prior, key, *, context: int 
     out = {}
     for name, sig in (("random (prior sample)", sigma), ("prior mean", jnp.zeros_like(sigma))):
         xy, yaw = prior_sample_plans(key, mu, sig, horizon=cfg.horizon)
-        out[name] = trajectory_metrics(xy, gt, yaw, gt_yaw)
+        out[name] = {**trajectory_metrics(xy, gt, yaw, gt_yaw), "trajectory": np.asarray(xy)}
     return out
 
 
@@ -140,30 +142,49 @@ def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prio
     rows = {label: summarize(run.metrics)}
     base = planning_baselines(trajectories, cfg, prior, jax.random.fold_in(key, 1), context=context, every=every,
                               max_problems=max_problems)
-    rows |= {name: {**summarize(v), "score": float("nan")} for name, v in base.items()}
-    return rows, run
+    rows |= {name: {**summarize({k: a for k, a in v.items() if k != "trajectory"}), "score": float("nan")}
+             for name, v in base.items()}
+    return rows, run._replace(baselines=base)
+
+
+def plans_figure(run: PlanningRun, *, problems=4, baselines: dict | None = None):
+    """Plans next to the logged trajectories (start pose at the origin, the goal marked):
+    ``problems`` is a count (the first ones) or a list of problem indices; ``baselines`` maps a
+    name to ``[N, H, 2]`` paths drawn beside the plan (e.g. the prior mean's)."""
+    idx = list(range(min(problems, len(run.starts)))) if isinstance(problems, int) else list(problems)
+    fig, axes = plots.figure(1, len(idx), figsize=(3 * len(idx), 3), squeeze=False)
+    for ax, i in zip(axes[0], idx):
+        paths = [(run.truth[i], "k.-", "logged"), (run.trajectory[i], "o-", "CEM plan")]
+        paths += [(np.asarray(b)[i], "--", name) for name, b in (baselines or {}).items()]
+        for xy, style, label in paths:
+            xy = np.concatenate([[[0.0, 0.0]], np.asarray(xy)])
+            ax.plot(xy[:, 1], xy[:, 0], style, ms=3, label=label)
+        goal = np.asarray(run.truth[i])[-1]
+        ax.plot([0], [0], "ks", ms=5, label="start")
+        ax.plot([goal[1]], [goal[0]], "r*", ms=10, label="goal")
+        ax.set_aspect("equal", "datalim"), ax.invert_xaxis(), ax.grid(alpha=0.3)
+        j, t = run.starts[i]
+        ax.set_title(f"problem {i}: trajectory {j}, t={t}", fontsize=8)
+        ax.set_xlabel("left (spacings)"), ax.set_ylabel("forward (spacings)")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Planned vs logged trajectories (start frame at the origin)", fontsize=9)
+    fig.tight_layout()
+    return fig
 
 
 def plot_plans(path, run: PlanningRun, *, problems: int = 4) -> Path:
-    """The first ``problems`` plans next to the logged trajectories (start pose at the origin)."""
-    import matplotlib
+    """:func:`plans_figure` of the first ``problems`` plans (with the prior mean's path when the run
+    has its baselines), saved to a PNG."""
+    base = {"prior mean": run.baselines["prior mean"]["trajectory"]} if run.baselines else None
+    return plots.save(plans_figure(run, problems=problems, baselines=base), path)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    n = min(problems, len(run.starts))
-    fig, axes = plt.subplots(1, n, figsize=(3 * n, 3), squeeze=False)
-    for ax, planned, true, (j, t) in zip(axes[0], run.trajectory, run.truth, run.starts):
-        for xy, style, label in ((true, "k.-", "logged"), (planned, "o-", "plan")):
-            xy = np.concatenate([[[0.0, 0.0]], np.asarray(xy)])
-            ax.plot(xy[:, 1], xy[:, 0], style, label=label)
-        ax.set_aspect("equal", "datalim"), ax.invert_xaxis(), ax.grid(alpha=0.3)
-        ax.set_title(f"trajectory {j}, t={t}", fontsize=8)
-        ax.set_xlabel("left (spacings)"), ax.set_ylabel("forward (spacings)")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle("Planned vs logged trajectories (start frame at the origin)", fontsize=9)
-    fig.tight_layout(), fig.savefig(path, dpi=100), plt.close(fig)
-    return Path(path)
+def per_problem(run: PlanningRun, label: str = "CEM + world model") -> dict:
+    """JSON-able per-problem results: ``{"problems": [[trajectory, t], ...], planner: {metric: [M]}}``."""
+    out = {"problems": np.asarray(run.starts).tolist(), label: {k: np.asarray(v).tolist() for k, v in run.metrics.items()}}
+    for name, v in (run.baselines or {}).items():
+        out[name] = {k: np.asarray(a).tolist() for k, a in v.items() if k != "trajectory"}
+    return out
 
 
 def write_planning_report(rows: dict[str, dict[str, float]], out_dir, *, title: str = "Planning (CEM)",

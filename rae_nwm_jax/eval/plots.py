@@ -1,8 +1,12 @@
-"""Writing evaluation results: the report convention, markdown tables and PNG curves (matplotlib, Agg).
+"""Writing evaluation results: the report convention, markdown tables and figures.
 
 Every evaluation writes ``<out>/<name>.json`` (all its numbers) and ``<out>/<name>.md`` (the table a
 person reads) through :func:`write_report`, plus its PNG figures, and returns the written paths as
 one ``{label: Path}`` dict: ``"json"``, ``"md"``, then one entry per figure.
+
+Figures are matplotlib ``Figure`` objects made without ``pyplot`` (:func:`figure`), so the library
+never switches or uses the global backend: a notebook keeps its inline backend and shows a returned
+figure with ``display(fig)``; :func:`save` writes one to PNG.
 """
 
 from __future__ import annotations
@@ -42,25 +46,37 @@ def write_report(out_dir, name: str, results: Mapping, rows: Mapping[str, Mappin
     return paths
 
 
-def plot_curves(path: str | os.PathLike, x: Sequence[float], curves: Mapping[str, dict], *,
-                xlabel: str, ylabel: str, title: str = "", logx: bool = False) -> None:
-    """Plot named curves to a PNG.
+def figure(nrows: int = 1, ncols: int = 1, *, figsize=(5, 3.5), dpi: int = 100, squeeze: bool = True, **kw):
+    """``(Figure, axes)`` without pyplot: no global backend or figure registry is touched."""
+    from matplotlib.figure import Figure
 
-    Each curve is ``{"y": [X]}`` and optionally ``{"lo": [X], "hi": [X]}`` drawn as a shaded band
-    (e.g. the inter-quartile range around a median).
-    """
-    import matplotlib
+    fig = Figure(figsize=figsize, dpi=dpi)
+    return fig, fig.subplots(nrows, ncols, squeeze=squeeze, **kw)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
-    x = np.asarray(x)
+def save(fig, path: str | os.PathLike, dpi: int | None = None) -> Path:
+    """Write ``fig`` as a PNG (its folder is created); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi or fig.dpi)
+    return path
+
+
+def curves_figure(x: Sequence[float], curves: Mapping[str, dict], *, xlabel: str, ylabel: str, title: str = "",
+                  logx: bool = False):
+    """Named curves on one axis. Each curve is ``{"y": [X]}`` and optionally ``{"lo": [X], "hi": [X]}``
+    (a shaded band, e.g. an interval) or ``{"err": [X]}`` (error bars), and ``{"x": [X']}`` for its own x."""
+    fig, ax = figure(figsize=(5, 3.5), dpi=120)
     for name, c in curves.items():
-        (line,) = ax.plot(x, np.asarray(c["y"]), marker="o", ms=3, label=name)
+        cx = np.asarray(c.get("x", x))
+        if "err" in c:
+            line = ax.errorbar(cx, np.asarray(c["y"]), yerr=np.asarray(c["err"]), marker="o", ms=3, capsize=3,
+                               label=name).lines[0]
+        else:
+            (line,) = ax.plot(cx, np.asarray(c["y"]), marker="o", ms=3, label=name)
         if "lo" in c and "hi" in c:
-            ax.fill_between(x, np.asarray(c["lo"]), np.asarray(c["hi"]), alpha=0.25,
-                            color=line.get_color(), linewidth=0)
+            ax.fill_between(cx, np.asarray(c["lo"]), np.asarray(c["hi"]), alpha=0.25, color=line.get_color(),
+                            linewidth=0)
     if logx:
         ax.set_xscale("log")
     ax.set_xlabel(xlabel)
@@ -70,6 +86,10 @@ def plot_curves(path: str | os.PathLike, x: Sequence[float], curves: Mapping[str
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    return fig
+
+
+def plot_curves(path: str | os.PathLike, x: Sequence[float], curves: Mapping[str, dict], *,
+                xlabel: str, ylabel: str, title: str = "", logx: bool = False) -> Path:
+    """:func:`curves_figure` saved to a PNG."""
+    return save(curves_figure(x, curves, xlabel=xlabel, ylabel=ylabel, title=title, logx=logx), path)

@@ -18,8 +18,10 @@ from pathlib import Path
 @dataclasses.dataclass
 class RunResult:
     """``results``: the job's numbers (JSON-able); ``paths``: the files it wrote; ``text``: what the
-    command line prints (a report table, the paths)."""
+    command line prints (a report table, the paths); ``objects``: arrays and records a notebook may
+    want beside the numbers (e.g. ``run_plan``'s ``PlanningRun``)."""
 
     results: dict
     paths: list[Path] = dataclasses.field(default_factory=list)
     text: str = ""
+    objects: dict = dataclasses.field(default_factory=dict)  # what is not JSON (e.g. the planning run), for notebooks

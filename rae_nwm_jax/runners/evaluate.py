@@ -60,7 +60,7 @@ def run_plan(job: PlanJob) -> RunResult:
 
     from rae_nwm_jax.api import check_token_normalization, load_world_model
     from rae_nwm_jax.data.token_cache import TokenCache
-    from rae_nwm_jax.eval.planning import compare_planners, write_planning_report
+    from rae_nwm_jax.eval.planning import compare_planners, per_problem, write_planning_report
     from rae_nwm_jax.eval.trajectories import load_trajectories
     from rae_nwm_jax.planning import PRIORS, WorldModelRollout, get_prior
 
@@ -75,10 +75,12 @@ def run_plan(job: PlanJob) -> RunResult:
         cfg=job.cem, prior=prior, key=jax.random.key(job.seed), context=wm.cfg.context, every=job.every,
         batch_size=job.batch, max_problems=job.max_problems)
     meta = {"problems": len(run.starts), "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
-            "prior": dataclasses.asdict(prior), "sampler_steps": job.sampler_steps, "seed": job.seed}
+            "prior": dataclasses.asdict(prior), "sampler_steps": job.sampler_steps, "seed": job.seed,
+            "per_problem": per_problem(run)}
     paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
                                   f"{len(run.starts)} problems", run=run, meta=meta)
-    return RunResult({"metrics": rows, **meta}, list(paths.values()), _text(paths))
+    return RunResult({"metrics": rows, **meta}, list(paths.values()), _text(paths), {"run": run, "trajectories": trajs,
+                                                                                "world_model": wm})
 
 
 def _text(paths) -> str:
@@ -136,10 +138,11 @@ def run_eval(job: EvalJob) -> RunResult:
     if job.pixel_weights and not job.decoder:
         raise InputError("--pixel-weights needs --decoder (pixel metrics compare decoded frames)")
     encoder = decode_fn = None
+    wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
     if job.encoder:
-        from rae_nwm_jax.api import load_encoder
+        from rae_nwm_jax.api import encoder_for
 
-        encoder = load_encoder(job.encoder, stats=job.stats)
+        encoder = encoder_for(wm, job.encoder, stats=job.stats)  # at the model's token grid
     if job.decoder:
         from rae_nwm_jax.encoders.rae_decoder import decode, load_rae_decoder
 
@@ -150,7 +153,6 @@ def run_eval(job: EvalJob) -> RunResult:
         from rae_nwm_jax.eval.pixel_metrics import load_metrics
 
         image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics)
-    wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
     if not job.ignore_normalization:
         from rae_nwm_jax.api import check_token_normalization
         from rae_nwm_jax.data.token_cache import TokenCache
@@ -168,7 +170,7 @@ def run_eval(job: EvalJob) -> RunResult:
                                  image_metrics=image_metrics, feature_fns=feature_fns)
     paths = ol.write_prediction_report(res, job.out, title=f"Open-loop prediction, {job.dataset} {job.split} "
                                        "(DINO distance, token space)")
-    return RunResult(res, list(paths.values()), _text(paths))
+    return RunResult(res, list(paths.values()), _text(paths), {"world_model": wm, "trajectories": trajs})
 
 
 @dataclasses.dataclass(frozen=True)

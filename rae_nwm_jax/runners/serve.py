@@ -61,7 +61,7 @@ class ExportPlannerJob(PlannerOptions):
 def build_planner(job: PlannerOptions):
     """The :class:`Planner` a job describes: the world model, the encoder at the model's grid, the
     dataset's waypoint spacing, the prior and the CEM settings."""
-    from rae_nwm_jax.api import check_token_normalization, load_encoder, load_world_model
+    from rae_nwm_jax.api import check_token_normalization, encoder_for, load_world_model
     from rae_nwm_jax.data.nwm_format import spacing_for
     from rae_nwm_jax.errors import InvalidInputError
     from rae_nwm_jax.planning.trajectory_samplers import get_prior
@@ -72,8 +72,7 @@ def build_planner(job: PlannerOptions):
                                 "and the model's units depend on the data it was trained on")  # fmt: skip
     spacing = spacing_for(job.dataset, job.spacing)
     wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
-    probe = load_encoder(job.encoder, stats=job.stats, image_size=None)
-    encoder = load_encoder(job.encoder, stats=job.stats, image_size=wm.cfg.grid * probe.patch_size)
+    encoder = encoder_for(wm, job.encoder, stats=job.stats)
     if not job.ignore_normalization:
         check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
     default = PlanSettings(job.cem.num_samples, job.cem.opt_steps, job.sampler_steps)

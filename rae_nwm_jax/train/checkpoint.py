@@ -249,8 +249,8 @@ def trained_token_normalization(workdir) -> bool | None:
 
 def load_trained_world_model(workdir, weights: str = "ema"):
     """The world model of a training run: ``<workdir>``, ``<workdir>/checkpoints`` or one ``<step>``
-    (the newest step) -> ``(WorldModelConfig, {"params", "constants"})``; ``weights`` is ``"ema"``
-    (EMA parameters, what inference uses) or ``"params"`` (the raw trained parameters)."""
+    (the newest step) -> ``(WorldModelConfig, {"params", "constants"}, step folder)``; ``weights`` is
+    ``"ema"`` (EMA parameters, what inference uses) or ``"params"`` (the raw trained parameters)."""
     from rae_nwm_jax.model.world_model import config_from_dict
 
     if weights not in ("ema", "params"):
@@ -277,5 +277,5 @@ def load_trained_world_model(workdir, weights: str = "ema"):
             continue
         if failures:
             warnings.warn("; ".join(failures) + f"; using checkpoint {step}", RuntimeWarning, stacklevel=2)
-        return cfg, leaves
+        return cfg, leaves, step
     raise CheckpointError(f"no readable checkpoint in {d}:\n  " + "\n  ".join(failures))
