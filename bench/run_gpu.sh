@@ -36,8 +36,9 @@ run forward_kernels 180 bench/bench_forward.py --no-torch --batches 120 --dtypes
 run cudnn_check 120 bench/check_cudnn_attention.py
 run sampling 120 bench/bench_sampling.py --no-torch --size paper --batch 8 --dtypes bfloat16 --full --repeats 2
 run cem 180 bench/bench_cem.py --no-torch --sizes tiny paper --full --dtype bfloat16 --evals 49 --repeats 1
-# The planning server at the paper size: 4 evaluations per prediction (49 costs 12x more: one
-# decision for 4 sessions is ~33 PFLOP), 1 and 4 concurrent sessions, 2 steps each.
+# The planning server at the paper size: 4 evaluations per prediction with 1 and 4 concurrent
+# sessions; 49 (the reference; one decision is ~8.4 PFLOP) with one session only.
 run serve 240 bench/bench_serve.py --size paper --evals 4 --sessions 1 4 --requests 2 --max-batch 4
+run serve49 240 bench/bench_serve.py --size paper --evals 49 --sessions 1 --requests 2 --max-batch 1
 echo "device: $(head -1 "$OUT_DIR/device.txt")" >> "$OUT_DIR/summary.md"
 cat "$OUT_DIR/summary.md"
