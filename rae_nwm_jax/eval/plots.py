@@ -46,11 +46,12 @@ def write_report(out_dir, name: str, results: Mapping, rows: Mapping[str, Mappin
     return paths
 
 
-def figure(nrows: int = 1, ncols: int = 1, *, figsize=(5, 3.5), dpi: int = 100, squeeze: bool = True, **kw):
+def figure(nrows: int = 1, ncols: int = 1, *, figsize=(5, 3.5), dpi: int = 100, squeeze: bool = True,
+           layout: str | None = None, **kw):
     """``(Figure, axes)`` without pyplot: no global backend or figure registry is touched."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=figsize, dpi=dpi)
+    fig = Figure(figsize=figsize, dpi=dpi, layout=layout)
     return fig, fig.subplots(nrows, ncols, squeeze=squeeze, **kw)
 
 

@@ -58,7 +58,7 @@ def rollout_strip(world_model, traj, steps: int, key, sampler, *, pool=(), decod
         labels = [f"{n} #{j}\nd(pred)={dp:.3f} d(truth)={d_truth[k - 1]:.3f}"
                   for n, j, dp, k in zip(names, frames, dists, shown)]
         info |= {"retrieved": [[n, j] for n, j in zip(names, frames)], "dino_retrieved_to_prediction": dists}
-    fig, axes = plots.figure(2, len(shown), figsize=(2.0 * len(shown), 4.4), squeeze=False)
+    fig, axes = plots.figure(2, len(shown), figsize=(2.0 * len(shown), 4.8), squeeze=False, layout="constrained")
     for i, k in enumerate(shown):
         axes[0, i].imshow(nwm_format.load_frame(traj.frames_dir / f"{t + k}.jpg"))
         axes[0, i].set_title(f"logged, +{k / FPS:g} s", fontsize=7)
@@ -68,7 +68,6 @@ def rollout_strip(world_model, traj, steps: int, key, sampler, *, pool=(), decod
         ax.set_xticks([]), ax.set_yticks([])
     how = "decoded predictions" if decode_fn is not None else "nearest frame of other trajectories (retrieval)"
     fig.suptitle(f"Rollout on {traj.name}: logged frames (top) vs {how} (bottom)", fontsize=8)
-    fig.tight_layout()
     return fig, info
 
 
