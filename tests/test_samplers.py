@@ -126,3 +126,52 @@ def test_sampler_jits_with_variables_as_arguments():
 def test_dino_reg_config_has_no_ode():
     with pytest.raises(ValueError, match="dino_reg"):
         sample(lambda x, t: x, _x1(), SamplerConfig("dino_reg"))
+
+
+def _interior_error(method, steps, t0=0.9, t1=0.1):
+    """Max error on dx/dt = cos(t) x over a uniform grid from t0 to t1 (float64 reference)."""
+    x1, grid = _x1(), jnp.linspace(t0, t1, steps + 1)
+    exact = np.asarray(x1, np.float64) * np.exp(np.sin(t1) - np.sin(t0))
+    out = method(lambda x, t: jnp.cos(t)[:, None, None] * x, x1, grid)
+    return float(np.abs(np.asarray(out, np.float64) - exact).max())
+
+
+@pytest.mark.parametrize("name", ["ab2", "dpm2m"])
+def test_multistep_solvers_are_second_order_at_one_evaluation_per_step(name):
+    """AB2 and DPM-Solver++(2M) on dx/dt = cos(t) x (float64 reference), one evaluation per step:
+    on a uniform grid inside (0, 1) the error at least quarters when the step halves (order >= 2,
+    like Heun at half its cost; DPM does better on this field) and is below a third of Euler's at
+    equal evaluations. On the reference grid AB2 keeps
+    its order; DPM's steps in lambda = log((1 - t) / t) do not shrink near t = 1 and at the shifted
+    end point t ~ 0.007 (its last step is first order), so there it is only checked to converge."""
+    from rae_nwm_jax.flow.samplers import SAMPLERS
+
+    method = SAMPLERS[name]
+    err = {s: _interior_error(method, s) for s in (10, 20, 40)}
+    print(name, "interior steps->err", err)
+    assert err[10] / err[20] > 3.3 and err[20] / err[40] > 3.3  # at least second order
+    assert err[10] < _interior_error(euler_sample, 10) / 3
+    ref = {s: _nonlinear_error(method, s) for s in (25, 50, 100)}
+    print(name, "reference-grid steps->err", ref)
+    if name == "ab2":
+        assert 3.3 < ref[25] / ref[50] < 4.7 and 3.3 < ref[50] / ref[100] < 4.7
+    assert ref[25] > ref[50] > ref[100] and ref[25] < _nonlinear_error(euler_sample, 25)
+    assert SamplerConfig(name, 8).num_evaluations == 8
+
+
+def test_dpm2m_is_exact_for_a_constant_data_prediction_and_starts_as_euler():
+    """With the velocity of a point mass (D(x, t) = x0 for every x, t), the exponential integrator
+    lands on x0's path exactly at any step count; its first step equals Euler's."""
+    from rae_nwm_jax.flow.samplers import dpm2m_sample
+
+    x1, x0 = _x1(), _x1(seed=2)
+
+    def velocity(x, t):  # v = (x - x0) / t, i.e. D = x - t v = x0
+        return (x - x0) / t[:, None, None]
+
+    for steps in (1, 3, 8):
+        grid = time_grid(steps, SHIFT)
+        t_end = float(grid[-1])
+        np.testing.assert_allclose(dpm2m_sample(velocity, x1, grid), (1 - t_end) * x0 + t_end * x1, atol=1e-5)
+    one = time_grid(1, SHIFT)
+    np.testing.assert_allclose(dpm2m_sample(velocity, x1, one), euler_sample(velocity, x1, one), atol=1e-6)

@@ -8,7 +8,9 @@ import dataclasses
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.eval.open_loop import PredictionConfig
 from rae_nwm_jax.eval.probe import CONTROLS, ProbeConfig
-from rae_nwm_jax.flow.samplers import SamplerConfig
+from rae_nwm_jax.flow.samplers import METHODS, SamplerConfig
+
+ODE_METHODS = tuple(m for m in METHODS if m != "dino_reg")
 from rae_nwm_jax.options import count, option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
@@ -48,7 +50,8 @@ class PlanJob:
     prior: str | None = option(None, "CEM prior: a name (recon, scand, sacson, default) or a prior .json "
                                                 "(default: the dataset's, else 'default')")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
-    sampler_steps: int = option(49, "Euler steps per prediction (49 = reference)")
+    sampler: str = option(SamplerConfig().method, "ODE sampler of each prediction", choices=ODE_METHODS)
+    sampler_steps: int = option(49, "sampler steps per prediction (49 = reference)")
     every: int = option(8, "frames between planning starts")
     batch: int = option(8, "planning problems per compiled call")
     max_problems: int | None = option(None, "stop after this many problems", type=count)
@@ -71,11 +74,12 @@ def run_plan(job: PlanJob) -> RunResult:
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=job.split_root,
                               spacing=job.spacing, dtype=None)
     rows, run = compare_planners(
-        wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=job.sampler_steps)),
+        wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, SamplerConfig(job.sampler, job.sampler_steps)),
         cfg=job.cem, prior=prior, key=jax.random.key(job.seed), context=wm.cfg.context, every=job.every,
         batch_size=job.batch, max_problems=job.max_problems)
     meta = {"problems": len(run.starts), "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
-            "prior": dataclasses.asdict(prior), "sampler_steps": job.sampler_steps, "seed": job.seed,
+            "prior": dataclasses.asdict(prior), "sampler": job.sampler, "sampler_steps": job.sampler_steps,
+            "seed": job.seed,
             "per_problem": per_problem(run)}
     paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
                                   f"{len(run.starts)} problems", run=run, meta=meta)
@@ -117,7 +121,8 @@ class EvalJob:
         "max_windows": ("--max-windows", "keep at most this many windows (evenly spaced)"),
         "batch_size": ("--batch", "prediction problems per compiled call"),
     }, max_windows={"type": count})
-    sampler: str = option(SamplerConfig().method, "velocity sampler", choices=("euler", "heun", "dino_reg"))
+    sampler: str = option(SamplerConfig().method, "velocity sampler (ab2, dpm2m: 2nd-order multistep, one evaluation "
+                          "per step)", choices=METHODS)
     steps: int = option(SamplerConfig().num_steps, "sampler steps per prediction (49 = reference)")
     split: str = option("test", "split to evaluate")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")

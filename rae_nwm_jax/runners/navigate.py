@@ -10,7 +10,7 @@ from rae_nwm_jax.options import option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.errors import UnknownKeyError
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, TRUST_HELP, _text
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, ODE_METHODS, TRUST_HELP, _text
 
 POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
@@ -40,6 +40,7 @@ class NavigateJob:
     prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
                                                                           "horizon")})
+    sampler: str = option("euler", "ODE sampler of each prediction", choices=ODE_METHODS)
     steps: int = option(49, "sampler steps per prediction (49 = reference)")
 
 
@@ -65,7 +66,7 @@ def run_navigate(job: NavigateJob) -> RunResult:
         if not job.ignore_normalization:
             check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
         cfg = dataclasses.replace(cfg, context=wm.cfg.context)
-        rollout_fn = WorldModelRollout(wm.apply_fn, SamplerConfig(num_steps=job.steps))
+        rollout_fn = WorldModelRollout(wm.apply_fn, SamplerConfig(job.sampler, job.steps))
         make["cem"] = lambda: nav.cem_policy(rollout_fn, wm.variables, cem, prior, cfg.spacing)
     policies = {POLICY_LABELS[name]: make[name]() for name in POLICIES if name in job.policies}
     report = nav.navigate(encoder.encode, cfg, jax.random.key(cfg.seed), policies=policies)

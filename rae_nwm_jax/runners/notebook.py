@@ -29,7 +29,8 @@ VARIABLES = {
     "RAE_NWM_STATS": "RAE latent statistics for the encoder [the folder's stats.npz]",
     "RAE_NWM_DECODER": "RAE decoder folder: decoded frames in the rollout strip [none: retrieval]",
     "RAE_NWM_SPLIT": "evaluated split [test]",
-    "RAE_NWM_SAMPLER_STEPS": "Euler steps per prediction [49]",
+    "RAE_NWM_SAMPLER": "ODE sampler: euler, heun, ab2 or dpm2m [euler]",
+    "RAE_NWM_SAMPLER_STEPS": "sampler steps per prediction [49]",
     "RAE_NWM_HORIZONS": "direct-prediction horizons, frames at 4 fps [4 8 16 32 64]",
     "RAE_NWM_ROLLOUT": "rollout length, frames [64]",
     "RAE_NWM_MAX_WINDOWS": "at most this many evaluation windows [all]",
@@ -63,7 +64,7 @@ class NotebookSettings:
                 ("seed", e.seed), ("output", self.out)]  # fmt: skip
         if p is not None:
             rows += [("CEM", f"{p.cem.num_samples} samples, {p.cem.opt_steps} iterations, horizon {p.cem.horizon}, "
-                             f"stride {p.cem.rollout_stride}, {p.sampler_steps} sampler steps"),
+                             f"stride {p.cem.rollout_stride}, {p.sampler} x {p.sampler_steps} steps"),
                      ("planning problems", f"every {p.every} frames, at most {p.max_problems}"), ("prior", p.prior)]
         return "| setting | value |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows) + "\n"
 
@@ -138,6 +139,7 @@ def notebook_settings(env=None) -> NotebookSettings:
     decoder = _get(env, "RAE_NWM_DECODER")
     stats = _get(env, "RAE_NWM_STATS")
     ev = dataclasses.replace(ev, out=str(out / "open_loop"), prediction=pred, seed=seed, split=split,
+                             sampler=pick("RAE_NWM_SAMPLER", str, ev.sampler),
                              steps=pick("RAE_NWM_SAMPLER_STEPS", int, ev.steps), stats=stats or ev.stats)
     if plan is not None:
         cem, samples = plan.cem, pick("RAE_NWM_CEM_SAMPLES", int, plan.cem.num_samples)
@@ -147,6 +149,7 @@ def notebook_settings(env=None) -> NotebookSettings:
                                   horizon=pick("RAE_NWM_PLAN_HORIZON", int, cem.horizon))
         plan = dataclasses.replace(plan, out=str(out / "planning"), cem=cem, seed=pick("RAE_NWM_SEED", int, plan.seed),
                                    split=split,
+                                   sampler=pick("RAE_NWM_SAMPLER", str, plan.sampler),
                                    sampler_steps=pick("RAE_NWM_SAMPLER_STEPS", int, plan.sampler_steps),
                                    every=pick("RAE_NWM_PLAN_EVERY", int, plan.every),
                                    max_problems=pick("RAE_NWM_PLAN_PROBLEMS", int, plan.max_problems))

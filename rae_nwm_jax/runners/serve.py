@@ -8,7 +8,7 @@ import dataclasses
 from rae_nwm_jax.options import option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, TRUST_HELP
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, ODE_METHODS, TRUST_HELP
 from rae_nwm_jax.serve.planner import Limits
 
 @dataclasses.dataclass(frozen=True)
@@ -20,7 +20,8 @@ class PlannerOptions:
     spacing: float | None = option(None, "metres per model waypoint unit (overrides --dataset)", type=float)
     prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
-    sampler_steps: int = option(49, "Euler steps per prediction (49 = reference)")
+    sampler: str = option("euler", "ODE sampler of each prediction", choices=ODE_METHODS)
+    sampler_steps: int = option(49, "sampler steps per prediction (49 = reference)")
     max_batch: int = option(8, "planning problems per compiled call (batches are padded to powers of two)")
     weights: str = option("ema", "ema | params (workdir) | model (PyTorch checkpoint)")
     trust_checkpoint: bool = option(False, TRUST_HELP)
@@ -76,7 +77,7 @@ def build_planner(job: PlannerOptions):
     if not job.ignore_normalization:
         check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
     default = PlanSettings(job.cem.num_samples, job.cem.opt_steps, job.sampler_steps)
-    return Planner(wm, encoder, job.cem, get_prior(job.prior), spacing, default, job.max_batch)
+    return Planner(wm, encoder, job.cem, get_prior(job.prior), spacing, default, job.max_batch, job.sampler)
 
 
 def _need(*modules: str) -> None:

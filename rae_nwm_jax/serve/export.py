@@ -112,6 +112,7 @@ def export_planner(planner: Planner, out: str | Path, platforms=("cpu",), settin
     (out / "planner.bin").write_bytes(exported.serialize())
     np.savez(out / "weights.npz", **{f"w{i:05d}": x for i, x in enumerate(weights)})
     meta = {"platforms": list(platforms), "num_weights": len(weights), "settings": dataclasses.asdict(settings),
+            "sampler": planner.sampler,
             "cem": dataclasses.asdict(planner.cem_config(settings)), "spacing_m": planner.spacing,
             "context": c, "view_hw": list(view_hw), "encoder_image_size": planner.image_size,
             "inputs": ["context_images uint8 [B, C, H, W, 3]", "goal_image uint8 [B, H, W, 3]", "keys uint32 [B, 2]"],
