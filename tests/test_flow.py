@@ -127,17 +127,62 @@ def test_flow_loss_rejects_mismatched_shapes():
         path.flow_matching_loss(None, {}, jax.random.key(0), b["x"], b["x_cond"], b["y"][:, :2], b["rel_t"])
 
 
-def test_dino_reg_feeds_zero_input_at_t_one_and_regresses_the_target():
+def test_dino_reg_feeds_the_last_context_frame_at_t_one_and_regresses_the_target():
     b = _batch()
 
     def net(variables, x_t, t, y, x_cond, rel_t):
-        # Equals x_cond[:, -1] exactly iff x_t = 0 and t = 1.
+        # Equals 2 x_cond[:, -1] exactly iff x_t = x_cond[:, -1] and t = 1.
         return x_cond[:, -1] + x_t + (t - 1.0)[:, None, None]
 
     pred = path.dino_reg_predict(net, {}, b["x_cond"], b["y"], b["rel_t"])
-    np.testing.assert_array_equal(pred, b["x_cond"][:, -1])
+    np.testing.assert_array_equal(pred, 2 * b["x_cond"][:, -1])
     loss = path.dino_reg_loss(net, {}, b["x"], b["x_cond"], b["y"], b["rel_t"])
-    assert float(loss) == pytest.approx(float(jnp.mean((b["x_cond"][:, -1] - b["x"]) ** 2)), rel=1e-6)
+    assert float(loss) == pytest.approx(float(jnp.mean((2 * b["x_cond"][:, -1] - b["x"]) ** 2)), rel=1e-6)
+
+
+@pytest.mark.slow  # compiles the tiny model's training step
+def test_dino_reg_trains_the_real_network_below_the_constant_mean_predictor():
+    """DINO-Reg on the tiny CDiT-DH (one block): the target depends on the context and the action,
+    so a network whose only trained leaf is the final bias (what the zero fixed input gave: the
+    per-channel token mean whatever the inputs) cannot go below the constant-mean predictor's MSE.
+    150 Adam steps must go well below it and train most parameter leaves."""
+    import optax
+
+    from rae_nwm_jax.configs import apply_overrides, load_config
+    from rae_nwm_jax.model.world_model import CDiTDH, config_from_dict, init_world_model
+
+    cfg = config_from_dict(apply_overrides(load_config("tiny_cpu"), ["model.depth=1"]), "tiny_cpu")
+    model = CDiTDH(cfg)
+    variables = init_world_model(cfg, jax.random.key(0))
+    ks = jax.random.split(jax.random.key(1), 2)
+    x_cond = jax.random.normal(ks[0], (16, cfg.context, cfg.tokens, cfg.in_dim))
+    y = jax.random.uniform(ks[1], (16, 3), minval=-1, maxval=1)
+    rel_t = jnp.full((16,), 1 / 128)
+    x = 0.7 * x_cond[:, -1] + y[:, :1, None]  # the current frame, shifted by the action
+    constant_mean = float(jnp.mean((x - x.mean(axis=0)) ** 2))
+    opt = optax.adam(3e-3)
+
+    def loss(params):
+        return path.dino_reg_loss(model.apply, {**variables, "params": params}, x, x_cond, y, rel_t)
+
+    @jax.jit
+    def train(params):
+        def step(carry, _):
+            params, opt_state = carry
+            value, grads = jax.value_and_grad(loss)(params)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), value
+
+        (trained, _), _ = jax.lax.scan(step, (params, opt.init(params)), None, length=150)
+        return trained, loss(trained)
+
+    trained, end = train(variables["params"])
+    changed = [a for a, b in zip(jax.tree.leaves(trained), jax.tree.leaves(variables["params"]))
+               if not np.array_equal(np.asarray(a), np.asarray(b))]
+    print(f"DINO-Reg MSE {float(end):.3f} vs constant mean {constant_mean:.3f}; "
+          f"{len(changed)} of {len(jax.tree.leaves(trained))} leaves trained")
+    assert float(end) < 0.5 * constant_mean
+    assert len(changed) > 0.5 * len(jax.tree.leaves(trained))
 
 
 @pytest.mark.slow  # ~40 s of CPU, mostly compiling the tiny model's training step

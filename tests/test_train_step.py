@@ -156,15 +156,16 @@ def test_step_updates_params_not_constants_and_folds_the_step_into_the_key():
                                d * state.params["out"]["kernel"] + (1 - d) * new.params["out"]["kernel"], rtol=1e-6)
 
 
-def test_dino_reg_objective_regresses_the_goal_tokens_at_t1_x0():
-    """DINO-Reg (supplement C): loss = MSE(f(x_t=0, t=1 | context, action, k), goal), no noise drawn."""
+def test_dino_reg_objective_regresses_the_goal_tokens_from_the_last_context_frame():
+    """DINO-Reg (supplement C): loss = MSE(f(x_t=last context frame, t=1 | context, action, k), goal),
+    no noise drawn."""
     config = standin_config(**{"train.objective": "dino_reg"})
     init_fn, apply_fn, _ = standin_model(config)
     variables = init_fn(jax.random.PRNGKey(0))
     loss_fn = jax.jit(make_world_model_loss(apply_fn, config["train"]))
     batch = jax.tree.map(jnp.asarray, _toy_batch())
     f = flatten_goals(batch)
-    pred = apply_fn(variables, jnp.zeros_like(f["x"]), jnp.ones(4), f["y"], f["x_cond"], f["rel_t"])
+    pred = apply_fn(variables, f["x_cond"][:, -1], jnp.ones(4), f["y"], f["x_cond"], f["rel_t"])
     expected = float(jnp.mean((pred - f["x"]) ** 2))
     for key in (0, 1):  # deterministic: the key does not matter
         loss, _ = loss_fn(variables["params"], variables["constants"], batch, jax.random.PRNGKey(key))

@@ -121,7 +121,11 @@ def train_config(config: dict, data: Stage, tokens: Stage, objective: str) -> di
 def train_model(out: Path, name: str, cfg: dict) -> Stage:
     from rae_nwm_jax.runners.train import TrainJob, run_train
 
-    st = Stage(out, name, {"config": cfg})
+    from rae_nwm_jax.flow.path import DINO_REG_INPUT
+
+    # DINO-Reg's fixed input is part of what the stage trained (a change retrains it).
+    extra = {"dino_reg_input": DINO_REG_INPUT} if cfg["train"]["objective"] == "dino_reg" else {}
+    st = Stage(out, name, {"config": cfg, **extra})
     if not st.done:
         _log(f"{name}: training {cfg['train']['num_steps']} steps ({cfg['train']['objective']})")
         res = run_train(TrainJob(config=cfg, workdir=str(st.dir)))

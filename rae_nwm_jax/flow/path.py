@@ -114,21 +114,29 @@ def flow_matching_loss(
     return mse(v, target_velocity(x, eps))
 
 
-def dino_reg_inputs(n: int, num_tokens: int, dim: int, dtype=jnp.float32):
-    """The fixed ``(x_t, t)`` the DINO-Reg network sees: ``x_t = 0 [N, L, D]``, ``t = 1 [N]``.
+# What DINO-Reg's network sees in place of the noisy target; recorded by the demo's stage key.
+DINO_REG_INPUT = "last_context"
+
+
+def dino_reg_inputs(x_cond):
+    """The fixed ``(x_t, t)`` the DINO-Reg network sees: the **last context frame** ``x_cond[:, -1]``
+    ``[N, L, D]`` at ``t = 1 [N]``.
 
     Supplement C writes the regressor as ``Pred(z_cond, a, k)``: no noisy input and no flow time.
-    The network is the flow model's, so those two inputs are held constant: ``t = 1`` (the "nothing
-    known about the target" end of the path) with ``x_t`` at the mean of the t = 1 marginal, zero,
-    instead of a noise sample, so the prediction is deterministic.
+    The network is the flow model's, so those two inputs are held fixed, deterministically. Not at
+    ``x_t = 0``: with a zero input the DDT head's stream is exactly zero (zero-initialised embedding
+    bias and adaLN gates) and the final layer's zero-initialised shift and kernel sit at a saddle with
+    exactly zero gradient, so only the final bias ever trains and the "prediction" is the per-channel
+    token mean whatever the context, action or horizon. The current frame is non-zero, is what the
+    target most resembles, and needs no noise.
     """
-    return jnp.zeros((n, num_tokens, dim), dtype), jnp.ones((n,), dtype)
+    n = x_cond.shape[0]
+    return x_cond[:, -1], jnp.ones((n,), x_cond.dtype)
 
 
 def dino_reg_predict(apply_fn: ApplyFn, variables, x_cond, y, rel_t):
     """DINO-Reg prediction of the future tokens ``[N, L, D]`` in one network evaluation."""
-    n, _, l, d = x_cond.shape
-    x_t, t = dino_reg_inputs(n, l, d, x_cond.dtype)
+    x_t, t = dino_reg_inputs(x_cond)
     return apply_fn(variables, x_t, t, y, x_cond, rel_t)
 
 
