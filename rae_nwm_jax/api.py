@@ -56,6 +56,7 @@ class WorldModel:
     variables: dict
     normalized_tokens: bool | None = None  # trained on RAE-normalized tokens (None: not recorded)
     source: str = ""  # what was loaded: the folder, or the training step and which weights
+    sampler: SamplerConfig | None = None  # the sampler the model was made for (a distilled student's), if recorded
 
     @property
     def apply_fn(self):
@@ -121,11 +122,13 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
     if store.is_world_model_dir(p):
         return WorldModel(*store.load_world_model(p), normalized_tokens=store.token_normalization(p),
                           source=f"world-model folder {p}")
-    from rae_nwm_jax.train.checkpoint import load_trained_world_model, trained_token_normalization
+    from rae_nwm_jax.train.checkpoint import load_trained_world_model, trained_sampler, trained_token_normalization
 
     kind = "ema" if weights == "ema" else "params"
     cfg, variables, step = load_trained_world_model(p, weights=kind)
+    recorded = trained_sampler(p)
     return WorldModel(cfg, variables, normalized_tokens=trained_token_normalization(p),
+                      sampler=SamplerConfig(recorded["method"], int(recorded["num_steps"])) if recorded else None,
                       source=f"training checkpoint {step} (step {step.name}, {'EMA' if kind == 'ema' else 'raw'} weights)")
 
 

@@ -42,6 +42,8 @@ COMMANDS = {
     "export planner": ("serve", "ExportPlannerJob", "run_export_planner",
                        "encoder + CEM planner -> a jax.export program runnable with only jax and numpy"),
     "train": ("train", "TrainJob", "run_train", "train or resume a world model from a config (sharded, multi-host)"),
+    "distill": ("train", "DistillJob", "run_distill",
+                "a few-step student of a world model (reflow) through the training loop; resumable"),
     "eval": ("evaluate", "EvalJob", "run_eval",
              "open-loop prediction: DINO distance per horizon (direct and rollout) vs copy-last-frame"),
     "navigate": ("navigate", "NavigateJob", "run_navigate",

@@ -51,3 +51,55 @@ def run_train(job: TrainJob) -> RunResult:
                                 "(lower train.lr, or look for NaN/inf in the data)")
     results = {"status": out["status"], "step": out["step"], "losses": out["losses"]}
     return RunResult(results, [Path(workdir)], f"{workdir}: {out['status']} at step {out['step']}")
+
+
+@dataclasses.dataclass(frozen=True)
+class DistillJob:
+    """``rae-nwm distill``: a few-step student of a world model by reflow (``flow.path.reflow_loss``),
+    trained through the same loop as ``train`` (sharded, resumable, orbax checkpoints); the student
+    starts as the teacher and records its sampler in its config, so every command loads it as any
+    world model (pass ``--steps`` / ``--sampler-steps`` equal to its ``--steps``)."""
+
+    teacher: str = option(help="teacher: a training workdir (its config is reused) or a world-model folder (--config)")
+    workdir: str = option(help="the student's workdir (resumes if present)", path="dir")
+    steps: int = option(4, "Euler steps the student is distilled for (its evaluations per prediction)")
+    teacher_sampler: str = option("euler", "the teacher's ODE sampler", choices=("euler", "heun", "ab2", "dpm2m"))
+    teacher_steps: int = option(49, "the teacher's sampler steps (49 = reference)")
+    num_steps: int = option(1000, "distillation steps")
+    config: str | None = option(None, "training config for the data, batch and optimizer (default: the teacher "
+                                      "workdir's own)")  # fmt: skip
+    overrides: tuple[str, ...] = option((), "override a config entry, e.g. --set train.lr=1e-4 (repeatable)",
+                                        flag="--set", nargs="append")
+
+
+def distill_config(job: DistillJob) -> dict:
+    """The student's training config: the teacher's (or ``job.config``) with the reflow objective, a
+    constant-then-decaying learning rate from the teacher's final one, and the student's sampler."""
+    import copy
+
+    from rae_nwm_jax.configs import apply_overrides, load_config
+    from rae_nwm_jax.train.checkpoint import trained_config
+
+    saved = trained_config(job.teacher) if Path(job.teacher).is_dir() else None
+    if job.config is None and saved is None:
+        raise InputError(f"{job.teacher} holds no training config (a world-model folder or a .pth.tar): pass --config "
+                         "for the data and the optimizer")  # fmt: skip
+    config = copy.deepcopy(load_config(job.config) if job.config is not None else saved)
+    tcfg = config["train"]
+    end = float(tcfg.get("end_lr") or tcfg["lr"])
+    tcfg.update(objective="reflow", num_steps=job.num_steps, epochs=None, lr=end, end_lr=end / 10, warmup_steps=0,
+                decay_steps=None, distill={"teacher": str(Path(job.teacher).absolute()),
+                                           "teacher_sampler": job.teacher_sampler,
+                                           "teacher_steps": job.teacher_steps, "student_steps": job.steps})
+    config["sampler"] = {"method": "euler", "num_steps": job.steps}
+    return apply_overrides(config, job.overrides)
+
+
+def run_distill(job: DistillJob) -> RunResult:
+    if job.steps < 1 or job.teacher_steps < 1:
+        raise InputError("--steps and --teacher-steps must be >= 1")
+    if not Path(job.teacher).exists():
+        raise InputError(f"no teacher at {job.teacher}")
+    res = run_train(TrainJob(config=distill_config(job), workdir=job.workdir))
+    res.text += f"; a {job.steps}-step student of {job.teacher} (sample it with {job.steps} Euler steps)"
+    return res

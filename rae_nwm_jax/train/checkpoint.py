@@ -247,6 +247,25 @@ def trained_token_normalization(workdir) -> bool | None:
     return None
 
 
+def trained_config(workdir) -> dict | None:
+    """The full training config saved with the run's newest readable checkpoint; None without one."""
+    for step in _step_dirs(Path(workdir).absolute()):
+        saved = _saved_config(step)
+        if saved is not None:
+            return saved
+    return None
+
+
+def trained_sampler(workdir) -> dict | None:
+    """The sampler a run recorded for its model (``config["sampler"]``, e.g. a distilled student's
+    ``{"method": "euler", "num_steps": 4}``); None when not recorded."""
+    for step in _step_dirs(Path(workdir).absolute()):
+        saved = _saved_config(step)
+        if saved is not None:
+            return saved.get("sampler")
+    return None
+
+
 def load_trained_world_model(workdir, weights: str = "ema"):
     """The world model of a training run: ``<workdir>``, ``<workdir>/checkpoints`` or one ``<step>``
     (the newest step) -> ``(WorldModelConfig, {"params", "constants"}, step folder)``; ``weights`` is
@@ -270,7 +289,9 @@ def load_trained_world_model(workdir, weights: str = "ema"):
             cfg = config_from_dict(saved, str(step / "config"))
             with ocp.StandardCheckpointer() as ckptr:
                 state = ckptr.restore(step / "state")
-            leaves = {"params": state["ema_params" if weights == "ema" else "params"], "constants": state["constants"]}
+            # A distillation run also keeps its frozen teacher among the constants: not part of the model.
+            constants = {k: v for k, v in state["constants"].items() if k != "teacher"}
+            leaves = {"params": state["ema_params" if weights == "ema" else "params"], "constants": constants}
         except Exception as e:  # noqa: BLE001 - any read failure means this step is unusable; try the previous
             _after_failed_read()
             failures.append(f"{step} is unreadable ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})")

@@ -151,7 +151,24 @@ def build_world_model(config: dict) -> tuple[Callable, Callable, Callable]:
     def condition_fn(variables, t, y, rel_t):
         return module.apply(variables, t, y, rel_t, method=CDiTDH.condition)
 
-    return (lambda key: init_world_model(cfg, key)), module.apply, condition_fn
+    def init_fn(key):
+        return init_world_model(cfg, key)
+
+    if config["train"].get("objective") == "reflow":  # distillation: the student starts as the teacher
+        from rae_nwm_jax.api import load_world_model
+        from rae_nwm_jax.errors import ConfigError
+
+        distill = config["train"]["distill"]
+        teacher = load_world_model(distill["teacher"], weights=distill.get("weights", "ema"))
+        if teacher.cfg != cfg:
+            raise ConfigError(f"train.distill.teacher {distill['teacher']} is a {teacher.cfg}, not this config's "
+                              f"model {cfg}: the student has the teacher's architecture")  # fmt: skip
+        params, constants = teacher.variables["params"], teacher.variables["constants"]
+
+        def init_fn(key):  # noqa: F811 -- the teacher's weights, and a frozen copy among the constants
+            return {"params": params, "constants": {**constants, "teacher": params}}
+
+    return init_fn, module.apply, condition_fn
 
 
 # ------------------------------------------------------------------------------------------- loop

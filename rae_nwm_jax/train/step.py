@@ -90,15 +90,23 @@ def gate_metrics(cond) -> dict:
 def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossFn:
     """The world-model objective on a pipeline batch (``flatten_goals``).
 
-    ``train.objective``: ``"flow"`` (Eq. 5, times per ``train.time_sampling``/``train.time_shift``)
-    or ``"dino_reg"`` (supplement C). With ``condition_fn(variables, t, y, rel_t) -> GlobalCondition``
+    ``train.objective``: ``"flow"`` (Eq. 5, times per ``train.time_sampling``/``train.time_shift``),
+    ``"dino_reg"`` (supplement C) or ``"reflow"`` (distillation from the teacher kept in
+    ``constants["teacher"]``, settings in ``train.distill``: ``flow.path.reflow_loss``). With ``condition_fn(variables, t, y, rel_t) -> GlobalCondition``
     (CDiT-DH's ``condition`` method) ``aux`` carries ``gate_metrics`` at training-distributed times.
     """
     from rae_nwm_jax.flow.path import dino_reg_loss, flow_matching_loss, sample_time, shift_factor
 
     objective = train_cfg["objective"]
-    if objective not in ("flow", "dino_reg"):
-        raise ValueError(f"train.objective must be 'flow' or 'dino_reg', got {objective!r}")
+    if objective not in ("flow", "dino_reg", "reflow"):
+        raise ValueError(f"train.objective must be 'flow', 'dino_reg' or 'reflow', got {objective!r}")
+    if objective == "reflow":
+        from rae_nwm_jax.flow.path import reflow_loss
+        from rae_nwm_jax.flow.samplers import SamplerConfig
+
+        distill = train_cfg["distill"]
+        teacher_sampler = SamplerConfig(distill["teacher_sampler"], int(distill["teacher_steps"]))
+        student_steps = int(distill["student_steps"])
     shift = train_cfg["time_shift"]
     time_sampling = train_cfg["time_sampling"]
 
@@ -107,10 +115,18 @@ def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossF
         return apply_fn(*args).astype(jnp.float32)
 
     def loss_fn(params, constants, batch, key):
+        # A distillation run keeps the frozen teacher's params among the constants (train.distill).
+        teacher = constants.get("teacher") if isinstance(constants, dict) else None
+        if teacher is not None:
+            constants = {k: v for k, v in constants.items() if k != "teacher"}
         variables = {"params": params, "constants": constants}
         b = flatten_goals(batch)
         x, x_cond = b["x"].astype(jnp.float32), b["x_cond"].astype(jnp.float32)
-        if objective == "flow":
+        if objective == "reflow":
+            loss = reflow_loss(apply_f32, variables, {"params": teacher, "constants": constants}, key, x_cond,
+                               b["y"], b["rel_t"], teacher_sampler=teacher_sampler, student_steps=student_steps,
+                               shift=shift)  # fmt: skip
+        elif objective == "flow":
             loss = flow_matching_loss(apply_f32, variables, key, x, x_cond, b["y"], b["rel_t"],
                                       shift=shift, time_sampling=time_sampling)
         else:
