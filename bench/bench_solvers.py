@@ -4,6 +4,8 @@ Command (from the repository root), on a finished demo::
 
     .venv/bin/python bench/bench_solvers.py --demo demo_out
     .venv/bin/python bench/bench_solvers.py --demo demo_out --configs euler:49 euler:8 ab2:8 --seeds 0 1 2
+    .venv/bin/python bench/bench_solvers.py --demo demo_out --checkpoint student --label "student " \
+        --configs euler:1 euler:2 euler:4
 
 For each sampler configuration (``method:steps[:shift]``; evaluations per prediction = steps, Heun
 2x; ``shift`` overrides the time-grid shift, default ``sqrt(L * D / 4096)``, for a grid search) and
@@ -44,6 +46,9 @@ def main():
                                                       "dpm2m:4", "dpm2m:8"])  # fmt: skip
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--no-planning", action="store_true")
+    ap.add_argument("--checkpoint", default=None, help="evaluate this world model (e.g. a distilled student) "
+                                                       "instead of the demo's; name it with --label")
+    ap.add_argument("--label", default="", help="prefix of the table's sampler names")
     args = ap.parse_args()
 
     import jax
@@ -62,7 +67,7 @@ def main():
     common.print_machine(m)
     jobs = json.loads(open(f"{args.demo}/eval/jobs.json").read())
     ev, pj = job_from_dict(EvalJob, jobs["eval"]), job_from_dict(PlanJob, jobs["plan"])
-    wm = load_world_model(ev.checkpoint)
+    wm = load_world_model(args.checkpoint or ev.checkpoint)
     trajs = load_trajectories(ev.data, ev.dataset, ev.split, cache=ev.cache)
     prior = get_prior(pj.prior)
     rows = {}
@@ -84,6 +89,7 @@ def main():
                 per_seed["plan_s"].append((time.perf_counter() - t) / math.ceil(len(run.starts) / pj.batch))
                 per_seed["ate"].append(summarize(run.metrics)["ate"])
         horizons = list(per_seed["dino"][0])
+        spec = args.label + spec
         rows[spec] = {"evaluations": sampler.num_evaluations,
                       "dino": {h: interval([d[h] for d in per_seed["dino"]]) for h in horizons},
                       **({"ate": interval(per_seed["ate"]), "plan_call_s": float(np.median(per_seed["plan_s"]))}
