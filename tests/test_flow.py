@@ -140,6 +140,18 @@ def test_dino_reg_feeds_the_last_context_frame_at_t_one_and_regresses_the_target
     assert float(loss) == pytest.approx(float(jnp.mean((2 * b["x_cond"][:, -1] - b["x"]) ** 2)), rel=1e-6)
 
 
+def _tiny_toy(n: int, overrides=()):
+    """The tiny CDiT-DH (reference init) and ``n`` random contexts, actions and 1-frame horizons."""
+    from rae_nwm_jax.configs import apply_overrides, load_config
+    from rae_nwm_jax.model.world_model import CDiTDH, config_from_dict, init_world_model
+
+    cfg = config_from_dict(apply_overrides(load_config("tiny_cpu"), list(overrides)), "tiny_cpu")
+    ks = jax.random.split(jax.random.key(1), 2)
+    x_cond = jax.random.normal(ks[0], (n, cfg.context, cfg.tokens, cfg.in_dim))
+    y = jax.random.uniform(ks[1], (n, 3), minval=-1, maxval=1)
+    return CDiTDH(cfg), init_world_model(cfg, jax.random.key(0)), x_cond, y, jnp.full((n,), 1 / 128)
+
+
 @pytest.mark.slow  # compiles the tiny model's training step
 def test_dino_reg_trains_the_real_network_below_the_constant_mean_predictor():
     """DINO-Reg on the tiny CDiT-DH (one block): the target depends on the context and the action,
@@ -148,16 +160,7 @@ def test_dino_reg_trains_the_real_network_below_the_constant_mean_predictor():
     150 Adam steps must go well below it and train most parameter leaves."""
     import optax
 
-    from rae_nwm_jax.configs import apply_overrides, load_config
-    from rae_nwm_jax.model.world_model import CDiTDH, config_from_dict, init_world_model
-
-    cfg = config_from_dict(apply_overrides(load_config("tiny_cpu"), ["model.depth=1"]), "tiny_cpu")
-    model = CDiTDH(cfg)
-    variables = init_world_model(cfg, jax.random.key(0))
-    ks = jax.random.split(jax.random.key(1), 2)
-    x_cond = jax.random.normal(ks[0], (16, cfg.context, cfg.tokens, cfg.in_dim))
-    y = jax.random.uniform(ks[1], (16, 3), minval=-1, maxval=1)
-    rel_t = jnp.full((16,), 1 / 128)
+    model, variables, x_cond, y, rel_t = _tiny_toy(16, ["model.depth=1"])
     x = 0.7 * x_cond[:, -1] + y[:, :1, None]  # the current frame, shifted by the action
     constant_mean = float(jnp.mean((x - x.mean(axis=0)) ** 2))
     opt = optax.adam(3e-3)
@@ -191,16 +194,7 @@ def test_flow_loss_of_the_tiny_world_model_falls_on_a_toy_dataset():
     # program); the loss is measured on 16 fixed noise/time draws before and after.
     import optax
 
-    from rae_nwm_jax.configs import load_config
-    from rae_nwm_jax.model.world_model import CDiTDH, config_from_dict, init_world_model
-
-    cfg = config_from_dict(load_config("tiny_cpu"), "tiny_cpu")
-    model = CDiTDH(cfg)
-    variables = init_world_model(cfg, jax.random.key(0))
-    ks = jax.random.split(jax.random.key(1), 2)
-    x_cond = jax.random.normal(ks[0], (8, cfg.context, cfg.tokens, cfg.in_dim))
-    y = jax.random.uniform(ks[1], (8, 3), minval=-1, maxval=1)
-    rel_t = jnp.full((8,), 1 / 128)
+    model, variables, x_cond, y, rel_t = _tiny_toy(8)
     x = x_cond[:, -1]
     opt = optax.adam(3e-3)
 
