@@ -29,6 +29,7 @@ from rae_nwm_jax.flow.path import T_MAX, shift_factor, shift_time
 VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]
 
 METHODS = ("euler", "heun", "ab2", "dpm2m", "dino_reg")
+ODE_METHODS = METHODS[:-1]  # the ones that integrate the flow ODE
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,9 +8,7 @@ import dataclasses
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.eval.open_loop import PredictionConfig
 from rae_nwm_jax.eval.probe import CONTROLS, ProbeConfig
-from rae_nwm_jax.flow.samplers import METHODS, SamplerConfig
-
-ODE_METHODS = tuple(m for m in METHODS if m != "dino_reg")
+from rae_nwm_jax.flow.samplers import METHODS, ODE_METHODS, SamplerConfig
 from rae_nwm_jax.options import count, option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
@@ -79,12 +77,11 @@ def run_plan(job: PlanJob) -> RunResult:
         batch_size=job.batch, max_problems=job.max_problems)
     meta = {"problems": len(run.starts), "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
             "prior": dataclasses.asdict(prior), "sampler": job.sampler, "sampler_steps": job.sampler_steps,
-            "seed": job.seed,
-            "per_problem": per_problem(run)}
+            "seed": job.seed, "per_problem": per_problem(run)}
     paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
                                   f"{len(run.starts)} problems", run=run, meta=meta)
-    return RunResult({"metrics": rows, **meta}, list(paths.values()), _text(paths), {"run": run, "trajectories": trajs,
-                                                                                "world_model": wm})
+    objects = {"run": run, "trajectories": trajs, "world_model": wm}
+    return RunResult({"metrics": rows, **meta}, list(paths.values()), _text(paths), objects)
 
 
 def _text(paths) -> str:

@@ -10,7 +10,8 @@ from rae_nwm_jax.options import option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.errors import UnknownKeyError
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, ODE_METHODS, TRUST_HELP, _text
+from rae_nwm_jax.flow.samplers import ODE_METHODS
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, TRUST_HELP, _text
 
 POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}

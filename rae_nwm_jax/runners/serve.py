@@ -8,7 +8,8 @@ import dataclasses
 from rae_nwm_jax.options import option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, ODE_METHODS, TRUST_HELP
+from rae_nwm_jax.flow.samplers import ODE_METHODS
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, TRUST_HELP
 from rae_nwm_jax.serve.planner import Limits
 
 @dataclasses.dataclass(frozen=True)

@@ -9,6 +9,7 @@ import os
 from pathlib import Path
 
 from rae_nwm_jax.errors import InputError
+from rae_nwm_jax.flow.samplers import ODE_METHODS
 from rae_nwm_jax.options import option
 from rae_nwm_jax.runners import RunResult
 
@@ -63,7 +64,7 @@ class DistillJob:
     teacher: str = option(help="teacher: a training workdir (its config is reused) or a world-model folder (--config)")
     workdir: str = option(help="the student's workdir (resumes if present)", path="dir")
     steps: int = option(4, "Euler steps the student is distilled for (its evaluations per prediction)")
-    teacher_sampler: str = option("euler", "the teacher's ODE sampler", choices=("euler", "heun", "ab2", "dpm2m"))
+    teacher_sampler: str = option("euler", "the teacher's ODE sampler", choices=ODE_METHODS)
     teacher_steps: int = option(49, "the teacher's sampler steps (49 = reference)")
     num_steps: int = option(1000, "distillation steps")
     config: str | None = option(None, "training config for the data, batch and optimizer (default: the teacher "

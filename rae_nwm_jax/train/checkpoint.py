@@ -236,17 +236,6 @@ def _step_dirs(d: Path) -> list[Path]:
     return []
 
 
-def trained_token_normalization(workdir) -> bool | None:
-    """Whether the run trained on RAE-normalized tokens (its config's ``data.normalized_tokens``,
-    recorded from the token cache at the start of training); None when not recorded."""
-    for step in _step_dirs(Path(workdir).absolute()):
-        saved = _saved_config(step)
-        if saved is not None:
-            value = saved.get("data", {}).get("normalized_tokens")
-            return None if value is None else bool(value)
-    return None
-
-
 def trained_config(workdir) -> dict | None:
     """The full training config saved with the run's newest readable checkpoint; None without one."""
     for step in _step_dirs(Path(workdir).absolute()):
@@ -256,14 +245,17 @@ def trained_config(workdir) -> dict | None:
     return None
 
 
+def trained_token_normalization(workdir) -> bool | None:
+    """Whether the run trained on RAE-normalized tokens (its config's ``data.normalized_tokens``,
+    recorded from the token cache at the start of training); None when not recorded."""
+    value = (trained_config(workdir) or {}).get("data", {}).get("normalized_tokens")
+    return None if value is None else bool(value)
+
+
 def trained_sampler(workdir) -> dict | None:
     """The sampler a run recorded for its model (``config["sampler"]``, e.g. a distilled student's
     ``{"method": "euler", "num_steps": 4}``); None when not recorded."""
-    for step in _step_dirs(Path(workdir).absolute()):
-        saved = _saved_config(step)
-        if saved is not None:
-            return saved.get("sampler")
-    return None
+    return (trained_config(workdir) or {}).get("sampler")
 
 
 def load_trained_world_model(workdir, weights: str = "ema"):
