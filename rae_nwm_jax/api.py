@@ -63,6 +63,12 @@ class WorldModel:
         """``apply_fn(variables, x_t, t, y, x_cond, rel_t)``, the same object for equal configs."""
         return apply_fn_for(self.cfg)
 
+    def sampler_for(self, method: str | None = None, steps: int | None = None) -> SamplerConfig:
+        """The sampler to use: what is given, else what the model recorded (a distilled student's
+        steps), else the reference (Euler, 49 steps)."""
+        rec = self.sampler or SamplerConfig()
+        return SamplerConfig(method or rec.method, steps or rec.num_steps)
+
     def with_variables(self, variables: dict) -> "WorldModel":
         return dataclasses.replace(self, variables=variables)
 

@@ -25,7 +25,8 @@ def test_settings_from_variables_default_to_the_protocol_and_the_data(tmp_path):
     s = notebook_settings(env)
     assert s.eval_job.dataset == "recon"  # the only dataset under the data root
     assert s.eval_job.prediction.horizons == (4, 8) and s.eval_job.prediction.rollout_lengths == (8,)
-    assert s.eval_job.prediction.stride == PredictionConfig().stride and s.eval_job.steps == 49
+    assert s.eval_job.prediction.stride == PredictionConfig().stride
+    assert s.eval_job.steps is None and s.plan_job.sampler_steps is None  # the model's own, else 49 (api)
     assert s.plan_job.cem.num_samples == 2 and s.plan_job.cem.num_elites == 2  # elites clipped to the samples
     assert s.eval_job.seed == s.plan_job.seed == 3 and s.eval_job.out == str(tmp_path / "nb" / "open_loop")
     assert "| CEM | 2 samples" in s.table()

@@ -13,6 +13,7 @@ from rae_nwm_jax.options import count, option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 
+STEPS_HELP = "sampler steps per prediction (default: the model's recorded sampler, else 49 = reference)"
 CHECKPOINT_HELP = "converted world-model folder, training workdir, or the authors' .pth.tar"
 NORM_HELP = ("go on when the tokens' RAE normalization differs from the one the world model was trained on "
              "(by default an error)")
@@ -49,7 +50,7 @@ class PlanJob:
                                                 "(default: the dataset's, else 'default')")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
     sampler: str = option(SamplerConfig().method, "ODE sampler of each prediction", choices=ODE_METHODS)
-    sampler_steps: int = option(49, "sampler steps per prediction (49 = reference)")
+    sampler_steps: int | None = option(None, STEPS_HELP, type=count)
     every: int = option(8, "frames between planning starts")
     batch: int = option(8, "planning problems per compiled call")
     max_problems: int | None = option(None, "stop after this many problems", type=count)
@@ -71,12 +72,13 @@ def run_plan(job: PlanJob) -> RunResult:
     prior = get_prior(job.prior or (job.dataset if job.dataset in PRIORS else "default"))
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=job.split_root,
                               spacing=job.spacing, dtype=None)
+    sampler = wm.sampler_for(job.sampler, job.sampler_steps)
     rows, run = compare_planners(
-        wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, SamplerConfig(job.sampler, job.sampler_steps)),
+        wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, sampler),
         cfg=job.cem, prior=prior, key=jax.random.key(job.seed), context=wm.cfg.context, every=job.every,
         batch_size=job.batch, max_problems=job.max_problems)
     meta = {"problems": len(run.starts), "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
-            "prior": dataclasses.asdict(prior), "sampler": job.sampler, "sampler_steps": job.sampler_steps,
+            "prior": dataclasses.asdict(prior), "sampler": sampler.method, "sampler_steps": sampler.num_steps,
             "seed": job.seed, "per_problem": per_problem(run)}
     paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
                                   f"{len(run.starts)} problems", run=run, meta=meta)
@@ -120,7 +122,7 @@ class EvalJob:
     }, max_windows={"type": count})
     sampler: str = option(SamplerConfig().method, "velocity sampler (ab2, dpm2m: 2nd-order multistep, one evaluation "
                           "per step)", choices=METHODS)
-    steps: int = option(SamplerConfig().num_steps, "sampler steps per prediction (49 = reference)")
+    steps: int | None = option(None, STEPS_HELP, type=count)
     split: str = option("test", "split to evaluate")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
     seed: int = option(0, "random seed", any_int=True)
@@ -166,7 +168,7 @@ def run_eval(job: EvalJob) -> RunResult:
     encode_fn = encoder.encode if encoder else None
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
                               split_root=job.split_root)
-    cfg = dataclasses.replace(job.prediction, context=wm.cfg.context, sampler=SamplerConfig(job.sampler, job.steps))
+    cfg = dataclasses.replace(job.prediction, context=wm.cfg.context, sampler=wm.sampler_for(job.sampler, job.steps))
     res = ol.evaluate_prediction(wm.apply_fn, wm.variables, trajs, jax.random.key(job.seed), cfg,
                                  decode_fn=decode_fn, encode_fn=encode_fn,
                                  image_metrics=image_metrics, feature_fns=feature_fns)

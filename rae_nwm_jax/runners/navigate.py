@@ -6,12 +6,12 @@ from __future__ import annotations
 import dataclasses
 
 from rae_nwm_jax.eval.navigation import NavConfig
-from rae_nwm_jax.options import option
+from rae_nwm_jax.options import count, option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.errors import UnknownKeyError
 from rae_nwm_jax.flow.samplers import ODE_METHODS
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, TRUST_HELP, _text
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, STEPS_HELP, TRUST_HELP, _text
 
 POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
@@ -42,7 +42,7 @@ class NavigateJob:
     cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
                                                                           "horizon")})
     sampler: str = option("euler", "ODE sampler of each prediction", choices=ODE_METHODS)
-    steps: int = option(49, "sampler steps per prediction (49 = reference)")
+    steps: int | None = option(None, STEPS_HELP, type=count)
 
 
 def run_navigate(job: NavigateJob) -> RunResult:
@@ -50,7 +50,6 @@ def run_navigate(job: NavigateJob) -> RunResult:
 
     from rae_nwm_jax.api import check_token_normalization, load_encoder, load_world_model
     from rae_nwm_jax.eval import navigation as nav
-    from rae_nwm_jax.flow.samplers import SamplerConfig
     from rae_nwm_jax.planning.cem import WorldModelRollout
     from rae_nwm_jax.planning.trajectory_samplers import get_prior
 
@@ -67,7 +66,7 @@ def run_navigate(job: NavigateJob) -> RunResult:
         if not job.ignore_normalization:
             check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
         cfg = dataclasses.replace(cfg, context=wm.cfg.context)
-        rollout_fn = WorldModelRollout(wm.apply_fn, SamplerConfig(job.sampler, job.steps))
+        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(job.sampler, job.steps))
         make["cem"] = lambda: nav.cem_policy(rollout_fn, wm.variables, cem, prior, cfg.spacing)
     policies = {POLICY_LABELS[name]: make[name]() for name in POLICIES if name in job.policies}
     report = nav.navigate(encoder.encode, cfg, jax.random.key(cfg.seed), policies=policies)

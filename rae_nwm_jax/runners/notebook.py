@@ -30,7 +30,7 @@ VARIABLES = {
     "RAE_NWM_DECODER": "RAE decoder folder: decoded frames in the rollout strip [none: retrieval]",
     "RAE_NWM_SPLIT": "evaluated split [test]",
     "RAE_NWM_SAMPLER": "ODE sampler: euler, heun, ab2 or dpm2m [euler]",
-    "RAE_NWM_SAMPLER_STEPS": "sampler steps per prediction [49]",
+    "RAE_NWM_SAMPLER_STEPS": "sampler steps per prediction [the model's recorded sampler, else 49]",
     "RAE_NWM_HORIZONS": "direct-prediction horizons, frames at 4 fps [4 8 16 32 64]",
     "RAE_NWM_ROLLOUT": "rollout length, frames [64]",
     "RAE_NWM_MAX_WINDOWS": "at most this many evaluation windows [all]",
@@ -42,6 +42,9 @@ VARIABLES = {
     "RAE_NWM_PLAN_PROBLEMS": "at most this many planning problems [all]",
     "RAE_NWM_SEED": "random seed of the sampler and the planner [0]",
 }
+
+
+MODEL_STEPS = "the model's recorded (else 49)"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,13 +61,13 @@ class NotebookSettings:
         e, p = self.eval_job, self.plan_job
         rows = [("checkpoint", e.checkpoint), ("data / dataset / split", f"{e.data} / {e.dataset} / {e.split}"),
                 ("token cache", e.cache), ("encoder", self.encoder), ("decoder", self.decoder),
-                ("sampler", f"{e.sampler}, {e.steps} steps"), ("horizons (frames)", e.prediction.horizons),
+                ("sampler", f"{e.sampler}, {e.steps or MODEL_STEPS} steps"), ("horizons (frames)", e.prediction.horizons),
                 ("rollout (frames)", e.prediction.rollout_lengths), ("window stride / max windows",
                                                                      f"{e.prediction.stride} / {e.prediction.max_windows}"),
                 ("seed", e.seed), ("output", self.out)]  # fmt: skip
         if p is not None:
             rows += [("CEM", f"{p.cem.num_samples} samples, {p.cem.opt_steps} iterations, horizon {p.cem.horizon}, "
-                             f"stride {p.cem.rollout_stride}, {p.sampler} x {p.sampler_steps} steps"),
+                             f"stride {p.cem.rollout_stride}, {p.sampler} x {p.sampler_steps or MODEL_STEPS} steps"),
                      ("planning problems", f"every {p.every} frames, at most {p.max_problems}"), ("prior", p.prior)]
         return "| setting | value |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows) + "\n"
 
