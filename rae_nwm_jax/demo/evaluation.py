@@ -8,53 +8,25 @@ import shutil
 import time
 from pathlib import Path
 
-import numpy as np
-
 from rae_nwm_jax.demo.report import open_loop_rows, plot_losses, plot_open_loop
 from rae_nwm_jax.eval import plots
 from rae_nwm_jax.demo.stages import CEM, FLOW, Stage, _log
 
 
-def _retrieve_frames(pred, traj_tokens):
-    """Index of the nearest logged frame (DINO distance) for each predicted token set ``[T, L, D]``."""
-    from rae_nwm_jax.planning.scores import dino_distance
-
-    d = np.asarray(dino_distance(pred[:, None], traj_tokens[None]))  # [T, frames]
-    return d.argmin(axis=1)
-
-
 def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dict, key) -> Path:
-    """Predicted (nearest-frame retrieval) vs true frames for one held-out rollout."""
-    import jax.numpy as jnp
-    from PIL import Image
-
+    """Predicted vs true frames for one held-out rollout (``eval.strips.rollout_strip``), the logged
+    frame nearest to each prediction retrieved from the same trajectory."""
     from rae_nwm_jax.api import load_world_model
-    from rae_nwm_jax.data import actions as actions_lib
     from rae_nwm_jax.data.miniworld import DATASET
+    from rae_nwm_jax.eval import strips
     from rae_nwm_jax.eval.trajectories import load_trajectories
     from rae_nwm_jax.flow.samplers import SamplerConfig
 
     flow = load_world_model(flow_dir)
     tr = load_trajectories(data.dir, DATASET, "test", cache=tokens.dir / "cache", max_trajectories=1)[0]
-    c, steps = flow.cfg.context, d["rollout_steps"]
-    t = c - 1
-    acts = actions_lib.step_deltas(tr.positions[t:t + steps + 1], tr.yaws[t:t + steps + 1], tr.spacing)
-    ctx = jnp.asarray(tr.tokens[None, t - c + 1:t + 1], jnp.float32)
-    pred = np.asarray(flow.rollout(ctx, jnp.asarray(acts[None], jnp.float32), key,
-                                   sampler=SamplerConfig("euler", d["sampler_steps"])))[0]
-    nearest = _retrieve_frames(pred, tr.tokens)
-    fig, axes = plots.figure(2, steps, figsize=(1.6 * steps, 3.6), squeeze=False)
-    for i in range(steps):
-        for row, idx, label in ((0, t + 1 + i, "true"), (1, int(nearest[i]), "predicted (nearest frame)")):
-            ax = axes[row, i]
-            ax.imshow(Image.open(tr.frames_dir / f"{idx}.jpg"))
-            ax.set_xticks([]), ax.set_yticks([])
-            ax.set_title(f"t+{i + 1}" if row == 0 else f"#{idx}", fontsize=8)
-            if i == 0:
-                ax.set_ylabel(label, fontsize=8)
-    fig.suptitle(f"Rollout on held-out {tr.name}: true frames (top) vs the logged frame nearest to each "
-                 "predicted token map (bottom)", fontsize=9)
-    fig.tight_layout()
+    steps = d["rollout_steps"]
+    fig, _ = strips.rollout_strip(flow, tr, steps, key, SamplerConfig("euler", d["sampler_steps"]), pool=[tr],
+                                  panels=steps)
     return plots.save(fig, path, dpi=90)
 
 

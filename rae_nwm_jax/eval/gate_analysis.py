@@ -18,6 +18,7 @@ import numpy as np
 from rae_nwm_jax.model.conditioning import GlobalCondition, dynamics_share
 
 QUANTILES = (25.0, 50.0, 75.0)
+TITLES = {"P_dyn": "dynamics proportion $P_{dyn}$", "R_dyn": "dynamics-to-time ratio $R_{dyn}$"}
 
 
 def world_model_conditioning(model, variables, y, rel_t) -> Callable[[float], GlobalCondition]:
@@ -61,10 +62,38 @@ def write_gate_report(stats: dict, out_dir, *, label: str = "learned gate") -> d
     paths = {"json": os.path.join(out_dir, "gate_stats.json")}
     with open(paths["json"], "w") as f:
         json.dump(stats, f, indent=1)
-    titles = {"P_dyn": "dynamics proportion $P_{dyn}$", "R_dyn": "dynamics-to-time ratio $R_{dyn}$"}
-    for name, title in titles.items():
+    for name, title in TITLES.items():
         s = stats[name]
         paths[name] = os.path.join(out_dir, f"gate_{name}.png")
         plot_curves(paths[name], stats["t"], {label: {"y": s["median"], "lo": s["q25"], "hi": s["q75"]}},
                     xlabel="flow time t (1 = noise)", ylabel=name, title=title)
     return paths
+
+
+def gate_stats_of(world_model, trajectories, ts=None, horizon: int = 1) -> dict:
+    """:func:`gate_statistics` of an ``api.WorldModel`` on the logged actions of ``trajectories``
+    (``horizon`` frames ahead), at flow times ``ts`` (default 11 points from 1 to 0)."""
+    from rae_nwm_jax.data.actions import step_deltas
+    from rae_nwm_jax.model.world_model import CDiTDH
+
+    acts = np.concatenate([step_deltas(tr.positions, tr.yaws, tr.spacing) for tr in trajectories])
+    cond = world_model_conditioning(CDiTDH(world_model.cfg, "xla"), world_model.variables, acts,
+                                    np.full((len(acts),), horizon / 128, np.float32))
+    return gate_statistics(cond, np.linspace(1.0, 0.0, 11) if ts is None else ts)
+
+
+def gate_figure(stats: dict, label: str = "learned gate"):
+    """``P_dyn`` and ``R_dyn`` over flow time in one figure: median line, inter-quartile band."""
+    from rae_nwm_jax.eval import plots
+
+    fig, axes = plots.figure(1, 2, figsize=(9, 3.2), squeeze=False)
+    for ax, name in zip(axes[0], ("P_dyn", "R_dyn")):
+        s = stats[name]
+        (line,) = ax.plot(stats["t"], s["median"], "o-", ms=3, label=f"{label} (median)")
+        ax.fill_between(stats["t"], s["q25"], s["q75"], alpha=0.25, color=line.get_color(), linewidth=0,
+                        label="inter-quartile range")
+        ax.set_xlabel("flow time t (1 = noise)"), ax.set_ylabel(name), ax.set_title(TITLES[name], fontsize=9)
+        ax.grid(alpha=0.3), ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+

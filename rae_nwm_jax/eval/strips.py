@@ -1,15 +1,15 @@
-"""Figures a person looks at rather than reads: a rollout strip, and the gate over flow time.
+"""A rollout strip: a figure a person looks at rather than reads.
 
 The rollout strip shows a held-out rollout as frames: the logged frames on top and, below, either
 the decoded predictions (with an RAE decoder) or, without one, the frame of a **retrieval pool**
-whose tokens are nearest to each prediction (DINO distance). The pool is other trajectories (the
-training split), never the query trajectory, so a retrieved frame is not the answer itself. Each
+whose tokens are nearest to each prediction (DINO distance). The notebook's pool is other
+trajectories (the training split), never the query, so a retrieved frame is not the answer itself;
+the demo's strip retrieves from the query trajectory and its title says so. Each
 panel is labelled with its time ahead and its DINO distance to the logged frame.
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -66,33 +66,8 @@ def rollout_strip(world_model, traj, steps: int, key, sampler, *, pool=(), decod
         axes[1, i].set_title(labels[i], fontsize=6)
     for ax in axes.ravel():
         ax.set_xticks([]), ax.set_yticks([])
-    how = "decoded predictions" if decode_fn is not None else "nearest frame of other trajectories (retrieval)"
+    own = any(p.name == traj.name for p in pool)
+    how = ("decoded predictions" if decode_fn is not None else
+           f"nearest frame of {'the logged trajectories' if own else 'other trajectories'} (retrieval)")
     fig.suptitle(f"Rollout on {traj.name}: logged frames (top) vs {how} (bottom)", fontsize=8)
     return fig, info
-
-
-def gate_figure(stats: dict, label: str = "learned gate"):
-    """``P_dyn`` and ``R_dyn`` over flow time (``gate_analysis.gate_statistics``): median, IQR band."""
-    fig, axes = plots.figure(1, 2, figsize=(9, 3.2), squeeze=False)
-    for ax, name, title in zip(axes[0], ("P_dyn", "R_dyn"), ("dynamics proportion $P_{dyn}$",
-                                                           "dynamics-to-time ratio $R_{dyn}$")):
-        s = stats[name]
-        (line,) = ax.plot(stats["t"], s["median"], "o-", ms=3, label=f"{label} (median)")
-        ax.fill_between(stats["t"], s["q25"], s["q75"], alpha=0.25, color=line.get_color(), linewidth=0,
-                        label="inter-quartile range")
-        ax.set_xlabel("flow time t (1 = noise)"), ax.set_ylabel(name), ax.set_title(title, fontsize=9)
-        ax.grid(alpha=0.3), ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
-
-
-def gate_stats_of(world_model, trajectories, ts=None, horizon: int = 1) -> dict:
-    """Gate statistics of ``world_model`` on the logged actions of ``trajectories`` (``horizon``
-    frames ahead), at flow times ``ts`` (default 11 points from 1 to 0)."""
-    from rae_nwm_jax.eval.gate_analysis import gate_statistics
-
-    acts = np.concatenate([actions_lib.step_deltas(tr.positions, tr.yaws, tr.spacing) for tr in trajectories])
-    y = jnp.asarray(acts, jnp.float32)
-    rel_t = jnp.full((len(acts),), horizon / 128, jnp.float32)
-    cond = jax.jit(lambda t: world_model.condition(jnp.full((len(acts),), t, jnp.float32), y, rel_t))
-    return gate_statistics(cond, np.linspace(1.0, 0.0, 11) if ts is None else ts)
