@@ -130,6 +130,11 @@ def planning_baselines(trajectories, cfg, prior: ts.Prior, key, *, context: int 
     return out
 
 
+def baseline_metrics(baseline: dict) -> dict[str, np.ndarray]:
+    """A :func:`planning_baselines` entry without its paths: the per-problem metrics only."""
+    return {k: a for k, a in baseline.items() if k != "trajectory"}
+
+
 def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, label: str = "CEM + world model",
                      context: int = 4, every: int = 8, batch_size: int = 8, max_problems: int | None = None,
                      mesh=None) -> tuple[dict[str, dict[str, float]], PlanningRun]:
@@ -142,8 +147,7 @@ def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prio
     rows = {label: summarize(run.metrics)}
     base = planning_baselines(trajectories, cfg, prior, jax.random.fold_in(key, 1), context=context, every=every,
                               max_problems=max_problems)
-    rows |= {name: {**summarize({k: a for k, a in v.items() if k != "trajectory"}), "score": float("nan")}
-             for name, v in base.items()}
+    rows |= {name: {**summarize(baseline_metrics(v)), "score": float("nan")} for name, v in base.items()}
     return rows, run._replace(baselines=base)
 
 
@@ -183,7 +187,7 @@ def per_problem(run: PlanningRun, label: str = "CEM + world model") -> dict:
     """JSON-able per-problem results: ``{"problems": [[trajectory, t], ...], planner: {metric: [M]}}``."""
     out = {"problems": np.asarray(run.starts).tolist(), label: {k: np.asarray(v).tolist() for k, v in run.metrics.items()}}
     for name, v in (run.baselines or {}).items():
-        out[name] = {k: np.asarray(a).tolist() for k, a in v.items() if k != "trajectory"}
+        out[name] = {k: np.asarray(a).tolist() for k, a in baseline_metrics(v).items()}
     return out
 
 

@@ -125,7 +125,10 @@ def notebook_settings(env=None) -> NotebookSettings:
         ev = EvalJob(**common, cache=_get(env, "RAE_NWM_CACHE"), encoder=encoder)
         plan = PlanJob(**common, cache=ev.cache) if ev.cache else None
     # Any variable that is set overrides the setting it names.
-    pick = lambda name, convert, current: current if _get(env, name, convert) is None else _get(env, name, convert)  # noqa: E731
+    def pick(name, convert, current):
+        value = _get(env, name, convert)
+        return current if value is None else value
+
     pred = ev.prediction
     horizons = pick("RAE_NWM_HORIZONS", _ints, pred.horizons)
     rollout = pick("RAE_NWM_ROLLOUT", int, pred.rollout_lengths[0] if pred.rollout_lengths else 64)
@@ -136,9 +139,9 @@ def notebook_settings(env=None) -> NotebookSettings:
     split = pick("RAE_NWM_SPLIT", str, ev.split)
     for name, field in (("RAE_NWM_CHECKPOINT", "checkpoint"), ("RAE_NWM_DATA", "data"), ("RAE_NWM_DATASET", "dataset"),
                         ("RAE_NWM_CACHE", "cache")):
-        if demo is not None and _get(env, name) is not None:
-            ev = dataclasses.replace(ev, **{field: _get(env, name)})
-            plan = dataclasses.replace(plan, **{field: _get(env, name)})
+        value = _get(env, name) if demo is not None else None
+        if value is not None:
+            ev, plan = (dataclasses.replace(job, **{field: value}) for job in (ev, plan))
     decoder = _get(env, "RAE_NWM_DECODER")
     stats = _get(env, "RAE_NWM_STATS")
     ev = dataclasses.replace(ev, out=str(out / "open_loop"), prediction=pred, seed=seed, split=split,
