@@ -56,7 +56,7 @@ COMMANDS = {
              "open-loop prediction: DINO distance per horizon (direct and rollout) vs copy-last-frame"),
     "navigate": ("navigate", "NavigateJob", "run_navigate",
                  "closed-loop image-goal navigation in MiniWorld: SR / SPL of CEM vs baselines"),
-    "probe": ("evaluate", "ProbeJob", "run_probe",
+    "probe": ("probe", "ProbeJob", "run_probe",
               "linear dynamics probe on cached tokens: R^2 vs horizon k, with controls"),
 }
 GROUPS = {
