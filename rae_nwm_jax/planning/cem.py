@@ -5,6 +5,8 @@ over control points, expands them to per-step actions (``trajectory_samplers``),
 candidate out with the world model, scores the **final** predicted latent against the goal with
 the DINO distance, and refits the Gaussian to the elites. Problems are ``vmap``ped, the
 optimisation steps run in ``lax.scan``, and :func:`plan_sharded` spreads problems over devices.
+The score is pluggable (``score_fn``, static, e.g. an image score of the decoded final frame; see
+``planning.scores.dino_score`` for the signature).
 
 The world model enters as a static ``rollout_fn(variables, context [N, C, L, D], actions [N, T, 3],
 frames_per_step: int, key) -> tokens [N, T, L, D]`` (normalized actions; each step predicts
@@ -28,7 +30,8 @@ from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.flow.rollout import rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.planning import trajectory_samplers as ts
-from rae_nwm_jax.planning.scores import dino_distance
+from rae_nwm_jax.planning.motion_prior import MotionPrior
+from rae_nwm_jax.planning.scores import dino_score
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,9 +60,14 @@ class CEMConfig:
     sampler: str = "curve"  # "curve" (3 control points) or "line" (1)
     rollout_stride: int = 1  # frames per world-model step; actions are summed per stride
     num_repeat_eval: int = 1  # rollouts averaged per candidate (the world model is stochastic)
+    # The authors' optional motion prior (planning.motion_prior); prior_mix 0 turns it off.
+    prior_mix: float = 0.0
+    backtrack_allow: float = 0.0
+    prior_beta: float = 0.8
 
     def __post_init__(self):
         ts.num_control_points(self.sampler)  # validates the name
+        self.motion_prior  # validates the prior's values
         if not 2 <= self.num_elites <= self.num_samples:
             raise InvalidInputError(f"CEMConfig: num_elites={self.num_elites} must be in [2, num_samples="
                              f"{self.num_samples}] (the unbiased std needs two elites)")
@@ -72,6 +80,10 @@ class CEMConfig:
     @property
     def num_control_points(self) -> int:
         return ts.num_control_points(self.sampler)
+
+    @property
+    def motion_prior(self) -> MotionPrior:
+        return MotionPrior(self.prior_mix, self.backtrack_allow, self.prior_beta)
 
     @property
     def rollout_steps(self) -> int:
@@ -112,14 +124,16 @@ def cem_update(samples, scores, num_elites: int):
     return elites.mean(axis=0), elites.std(axis=0, ddof=1), -neg_top
 
 
-def _score_candidates(variables, context, goal, ctrl, key, rollout_fn, cfg: CEMConfig):
-    """DINO distance ``[M]`` of each candidate ``ctrl [M, P, 3]`` for one problem.
+def _score_candidates(variables, context, goal, ctrl, key, rollout_fn, cfg: CEMConfig, score):
+    """Score ``[M]`` (lower is better) of each candidate ``ctrl [M, P, 3]`` for one problem.
 
-    ``context [C, L, D]``, ``goal [L, D]``; each candidate is rolled out ``num_repeat_eval``
-    times with independent noise and the scores averaged.
+    ``context [C, L, D]``, ``goal [L, D]``; ``score = (score_fn, score_variables, score_input)``.
+    Each candidate is rolled out ``num_repeat_eval`` times with independent noise and the scores
+    of its final predicted frame averaged.
     """
     m = ctrl.shape[0]
-    actions = jax.vmap(ts.candidate_actions, in_axes=(0, None))(ctrl, cfg.horizon)
+    expand = functools.partial(ts.candidate_actions, horizon=cfg.horizon, motion=cfg.motion_prior)
+    actions = jax.vmap(expand)(ctrl)
     actions = stride_actions(actions, cfg.rollout_stride)
     reps = cfg.num_repeat_eval
     actions = jnp.tile(actions, (reps, 1, 1))
@@ -129,31 +143,38 @@ def _score_candidates(variables, context, goal, ctrl, key, rollout_fn, cfg: CEMC
     if pred.shape != expected:
         raise InvalidInputError(f"rollout_fn returned shape {pred.shape}, expected {expected} "
                          "([N, T, L, D] predicted tokens for every step)")
-    return dino_distance(pred[:, -1], goal).reshape(reps, m).mean(axis=0)
+    score_fn, score_variables, score_input = score
+    scores = score_fn(score_variables, pred[:, -1], goal, score_input)
+    if scores.shape != (reps * m,):
+        raise InvalidInputError(f"score_fn returned shape {scores.shape}, expected ({reps * m},): one score "
+                                "per final predicted frame")
+    return scores.reshape(reps, m).mean(axis=0)
 
 
-def _plan_one(variables, context, goal, mu0, sigma0, key, rollout_fn, cfg: CEMConfig):
+def _plan_one(variables, context, goal, mu0, sigma0, key, score_variables, score_input, rollout_fn,
+              cfg: CEMConfig, score_fn):
     """CEM for one problem: ``context [C, L, D]``, ``goal [L, D]``, prior ``mu0, sigma0 [P, 3]``."""
 
     k_eps, k_roll = jax.random.split(key)
     # All steps' noise in one draw: fewer PRNG instances keeps the CPU compile short.
     eps = jax.random.normal(k_eps, (cfg.opt_steps, cfg.num_samples, *mu0.shape), mu0.dtype)
     roll_keys = jax.random.split(k_roll, cfg.opt_steps + 1)
+    score = (score_fn, score_variables, score_input)
 
     def step(carry, xs):
         mu, sigma = carry
         step_eps, step_key = xs
         samples = mu + sigma * step_eps
-        scores = _score_candidates(variables, context, goal, samples, step_key, rollout_fn, cfg)
+        scores = _score_candidates(variables, context, goal, samples, step_key, rollout_fn, cfg, score)
         mu, sigma, elite_scores = cem_update(samples, scores, cfg.num_elites)
         return (mu, sigma), elite_scores
 
     (mu, sigma), elite_scores = jax.lax.scan(step, (mu0, sigma0), (eps, roll_keys[:-1]))
-    score = _score_candidates(variables, context, goal, mu[None], roll_keys[-1], rollout_fn, cfg)[0]
-    actions = ts.candidate_actions(mu, cfg.horizon)
+    final = _score_candidates(variables, context, goal, mu[None], roll_keys[-1], rollout_fn, cfg, score)[0]
+    actions = ts.candidate_actions(mu, cfg.horizon, cfg.motion_prior)
     return CEMResult(mu=mu, sigma=sigma, actions=actions,
                      trajectory=ts.predicted_trajectory(actions),
-                     final_yaw=actions[:, 2].sum(), score=score, elite_scores=elite_scores)
+                     final_yaw=actions[:, 2].sum(), score=final, elite_scores=elite_scores)
 
 
 def _check_inputs(context, goal, mu0, sigma0, cfg: CEMConfig):
@@ -179,8 +200,9 @@ def problem_keys(key, n: int):
     return key
 
 
-@functools.partial(jax.jit, static_argnames=("rollout_fn", "cfg"))
-def cem_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEMConfig) -> CEMResult:
+@functools.partial(jax.jit, static_argnames=("rollout_fn", "cfg", "score_fn"))
+def cem_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEMConfig, score_fn=dino_score,
+             score_variables=None, score_inputs=None) -> CEMResult:
     """Plan ``N`` problems at once.
 
     Args:
@@ -190,6 +212,11 @@ def cem_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEM
       key: one PRNG key (problem ``i`` uses ``fold_in(key, i)``, so results do not depend on ``N``),
         or ``N`` keys, one per problem (a typed key array ``[N]`` or raw ``uint32 [N, 2]``): then a
         problem's answer depends only on its own inputs and key, whatever its neighbours.
+      score_fn: static ``(score_variables, final [M, L, D], goal [L, D], score_input) -> [M]``, lower
+        is better (default: the DINO distance, ``planning.scores.dino_score``).
+      score_variables: a pytree handed to every ``score_fn`` call (e.g. decoder and LPIPS weights).
+      score_inputs: a pytree with a leading problem axis ``N`` (e.g. goal images ``[N, H, W, 3]``);
+        problem ``i``'s slice is ``score_fn``'s ``score_input``.
     Returns:
       :class:`CEMResult` with a leading problem axis.
     """
@@ -198,9 +225,9 @@ def cem_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEM
     mu0 = jnp.broadcast_to(mu0, (n, *mu0.shape[-2:])).astype(jnp.float32)
     sigma0 = jnp.broadcast_to(sigma0, (n, *sigma0.shape[-2:])).astype(jnp.float32)
     keys = problem_keys(key, n)
-    plan_one = functools.partial(_plan_one, rollout_fn=rollout_fn, cfg=cfg)
-    return jax.vmap(plan_one, in_axes=(None, 0, 0, 0, 0, 0))(
-        variables, context, goal, mu0, sigma0, keys)
+    plan_one = functools.partial(_plan_one, rollout_fn=rollout_fn, cfg=cfg, score_fn=score_fn)
+    return jax.vmap(plan_one, in_axes=(None, 0, 0, 0, 0, 0, None, 0))(
+        variables, context, goal, mu0, sigma0, keys, score_variables, score_inputs)
 
 
 def problem_mesh(devices=None) -> Mesh:
@@ -210,8 +237,10 @@ def problem_mesh(devices=None) -> Mesh:
 
 
 def plan_sharded(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg: CEMConfig,
-                 mesh: Mesh | None = None) -> CEMResult:
-    """:func:`cem_plan` with problems sharded over a 1-D mesh and variables replicated.
+                 mesh: Mesh | None = None, score_fn=dino_score, score_variables=None,
+                 score_inputs=None) -> CEMResult:
+    """:func:`cem_plan` with problems (and ``score_inputs``) sharded over a 1-D mesh, variables and
+    ``score_variables`` replicated.
 
     ``N`` is padded (repeating the last problem) to a multiple of the mesh size; the padding is
     dropped from the result, which equals the unsharded result for the same ``key`` (one key, or
@@ -231,7 +260,8 @@ def plan_sharded(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg:
     typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
     if key.ndim > (0 if typed else 1):  # one key per problem: padded and sharded like the problems
         key = padded(jax.random.key_data(key) if typed else key)
-    variables = jax.device_put(variables, NamedSharding(mesh, PartitionSpec()))
-    result = cem_plan(variables, padded(context), padded(goal), *per_problem, key,
-                      rollout_fn=rollout_fn, cfg=cfg)
+    variables, score_variables = jax.device_put((variables, score_variables), NamedSharding(mesh, PartitionSpec()))
+    result = cem_plan(variables, padded(context), padded(goal), *per_problem, key, rollout_fn=rollout_fn, cfg=cfg,
+                      score_fn=score_fn, score_variables=score_variables,
+                      score_inputs=jax.tree.map(padded, score_inputs))
     return jax.tree.map(lambda a: a[:n], result) if pad else result

@@ -25,3 +25,15 @@ def dino_distance(pred, goal):
     pred = pred / jnp.maximum(jnp.linalg.norm(pred, axis=-1, keepdims=True), _NORM_EPS)
     goal = goal / jnp.maximum(jnp.linalg.norm(goal, axis=-1, keepdims=True), _NORM_EPS)
     return jnp.mean(1.0 - jnp.sum(pred * goal, axis=-1), axis=-1)
+
+
+def dino_score(score_variables, final, goal, score_input):
+    """The CEM score (the default ``score_fn`` of ``planning.cem.cem_plan``): :func:`dino_distance`
+    of the final predicted tokens ``final [M, L, D]`` to the goal tokens ``goal [L, D]`` -> ``[M]``.
+
+    Every CEM score has this signature: ``score_variables`` (a pytree passed into the jitted planner
+    as an argument, e.g. a decoder's and LPIPS's weights; None here) and ``score_input`` (this
+    problem's slice of ``cem_plan(score_inputs=...)``, e.g. the goal image; None here) are unused.
+    """
+    del score_variables, score_input
+    return dino_distance(final, goal)

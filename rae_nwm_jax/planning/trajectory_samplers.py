@@ -17,6 +17,7 @@ import numpy as np
 
 from rae_nwm_jax.data.actions import unnormalize_xy
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError, UnknownKeyError
+from rae_nwm_jax.planning.motion_prior import MotionPrior, apply_motion_prior
 
 SAMPLER_CONTROL_POINTS = {"curve": 3, "line": 1}
 
@@ -120,13 +121,14 @@ def heading_deltas(dxy):
     return jnp.diff(heading, prepend=jnp.zeros((1,), heading.dtype))
 
 
-def candidate_actions(ctrl, horizon: int):
+def candidate_actions(ctrl, horizon: int, motion: MotionPrior | None = None):
     """Expand one candidate ``ctrl [P, 3]`` of ``(dx, dy, b)`` to actions ``[horizon, 3]``.
 
-    ``(dx, dy)`` are interpolated (normalized units); yaw is :func:`heading_deltas` of the
-    un-normalized steps, plus ``b * pi`` on the last step, applied once (NWM applies it twice).
+    ``(dx, dy)`` are interpolated (normalized units) and, with ``motion`` on, blended by the motion
+    prior (``planning.motion_prior``); yaw is :func:`heading_deltas` of the un-normalized steps,
+    plus ``b * pi`` on the last step, applied once (NWM applies it twice).
     """
-    ndxy = interpolate_align_corners(ctrl[:, :2], horizon)
+    ndxy = apply_motion_prior(interpolate_align_corners(ctrl[:, :2], horizon), motion)
     yaw = heading_deltas(unnormalize_xy(ndxy))
     yaw = yaw.at[-1].add(ctrl[-1, 2] * jnp.pi)
     return jnp.concatenate([ndxy, yaw[:, None]], axis=-1)

@@ -26,6 +26,10 @@ CEM_FLAGS = {
     "sampler": ("--traj-sampler", "trajectory parameterisation: curve (3 control points) or line"),
     "rollout_stride": ("--stride", "frames per world-model step"),
     "num_repeat_eval": ("--repeats", "rollouts averaged per candidate"),
+    "prior_mix": ("--prior-mix", "motion prior weight in [0, 1]; 0 = off (the authors' default)"),
+    "backtrack_allow": ("--backtrack-allow", "motion prior: how far a step may go back along the travel "
+                        "direction, normalized units"),
+    "prior_beta": ("--prior-beta", "motion prior: memory of the travel direction in [0, 1]"),
 }
 
 

@@ -1,0 +1,154 @@
+"""The authors' CEM extras (REFERENCE.md section 12, github.com/20robo/raenwm): the optional motion
+prior, the pluggable score, predefined problem lists, Matterport3D-format poses.
+
+Planner runs use the pose-encoding stub world model of tests/test_cem.py (no world-model compile).
+"""
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+
+from rae_nwm_jax.options import add_arguments, from_args
+from rae_nwm_jax.planning import trajectory_samplers as ts
+from rae_nwm_jax.planning.cem import CEMConfig, cem_plan, plan_sharded
+from rae_nwm_jax.planning.motion_prior import MotionPrior, apply_motion_prior, no_backtrack
+from rae_nwm_jax.planning.scores import dino_distance
+
+from test_cem import _problems, stub_rollout, stub_variables
+
+# --- motion prior -----------------------------------------------------------------------------
+
+
+def torch_motion_prior(dxy, beta, backtrack_allow, eps=1e-6):
+    """The behaviour of the authors' ``WM_Planning_Evaluator.apply_motion_prior`` (planning_eval.py),
+    written out in torch for ``dxy [N, T, 2]``."""
+    out = dxy.clone().float()
+    n, t, _ = out.shape
+    if t <= 1:
+        return out
+
+    def unit(v):
+        return torch.nan_to_num(v / (v.norm(dim=-1, keepdim=True) + eps))
+
+    first_norm = out[:, 0].norm(dim=-1, keepdim=True)
+    heading = torch.nan_to_num(torch.where(first_norm > eps, out[:, 0] / (first_norm + eps), unit(out[:, 1])))
+    for i in range(1, t):
+        blend = beta * heading + (1 - beta) * unit(out[:, i - 1])
+        blend_norm = blend.norm(dim=-1, keepdim=True)
+        heading = torch.nan_to_num(torch.where(blend_norm > eps, blend / (blend_norm + eps), heading))
+        along = (out[:, i] * heading).sum(-1, keepdim=True)
+        out[:, i] = (out[:, i] - along * heading) + along.clamp(min=-backtrack_allow) * heading
+    return out
+
+
+@pytest.mark.parametrize("beta, backtrack", [(0.8, 0.0), (0.3, 0.004), (1.0, -0.002)])
+def test_motion_prior_matches_the_authors_apply_motion_prior(beta, backtrack):
+    # Parity vs planning_eval.py's apply_motion_prior (float32, tolerance 1e-6) on steps that zig-zag
+    # and back up, one candidate with a zero first step (the direction then starts from the second).
+    rng = np.random.default_rng(0)
+    dxy = rng.normal(0.0, 0.01, size=(6, 8, 2)).astype(np.float32)
+    dxy[:, 3] *= -1.0
+    dxy[0, 0] = 0.0
+    ref = torch_motion_prior(torch.from_numpy(dxy), beta, backtrack).numpy()
+    got = jax.vmap(lambda d: no_backtrack(d, backtrack, beta))(jnp.asarray(dxy))
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    assert not np.allclose(ref, dxy, atol=1e-4)  # the prior changed these steps
+    np.testing.assert_array_equal(got[:, 0], dxy[:, 0])  # the first step is kept
+
+
+def test_motion_prior_by_hand_and_mix():
+    # Straight ahead, then a step straight back, then a sideways step: with backtrack_allow 0 the
+    # backward step loses its backward part (becomes 0) and the sideways step is kept.
+    dxy = jnp.array([[0.01, 0.0], [-0.01, 0.0], [0.0, 0.01]])
+    out = no_backtrack(dxy, 0.0, 0.8)
+    np.testing.assert_allclose(out, [[0.01, 0.0], [0.0, 0.0], [0.0, 0.01]], atol=1e-7)  # eps: ~2e-8
+    np.testing.assert_allclose(no_backtrack(dxy, 0.004, 0.8)[1], [-0.004, 0.0], atol=1e-7)
+    # planning_eval.py: deltas = (1 - prior_mix) * deltas + prior_mix * apply_motion_prior(deltas).
+    np.testing.assert_allclose(apply_motion_prior(dxy, MotionPrior(mix=0.25)), 0.75 * dxy + 0.25 * out, atol=1e-9)
+    assert apply_motion_prior(dxy, MotionPrior()) is dxy  # off: nothing traced
+    with pytest.raises(ValueError, match="prior_mix"):
+        MotionPrior(mix=1.5)
+
+
+def test_motion_prior_defaults_and_plan_flags():
+    # planning_eval.py argparse: --prior_mix 0.0, --backtrack_allow 0.0, --prior_beta 0.8 (off).
+    from rae_nwm_jax.runners.evaluate import PlanJob
+
+    cfg = CEMConfig()
+    assert (cfg.prior_mix, cfg.backtrack_allow, cfg.prior_beta) == (0.0, 0.0, 0.8)
+    assert not cfg.motion_prior.enabled
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, PlanJob)
+    base = ["--checkpoint", "c", "--cache", "k", "--data", "d", "--dataset", "recon", "--out", "o"]
+    job = from_args(PlanJob, parser.parse_args(base + ["--prior-mix", "0.5", "--backtrack-allow", "0.01",
+                                                       "--prior-beta", "0.6"]))
+    assert (job.cem.prior_mix, job.cem.backtrack_allow, job.cem.prior_beta) == (0.5, 0.01, 0.6)
+    assert from_args(PlanJob, parser.parse_args(base)).cem == CEMConfig()
+
+
+TINY = dict(num_samples=12, horizon=4, num_elites=3, opt_steps=1, sampler="curve")
+ON = CEMConfig(**TINY, prior_mix=1.0)
+TARGETS = [[[0.02, 0.0, 0.0], [0.015, 0.006, 0.0], [0.01, 0.01, 0.05]],
+           [[0.01, 0.0, 0.0], [-0.01, -0.004, 0.0], [0.01, -0.01, -0.1]]]
+
+
+@pytest.fixture(scope="module")
+def tiny_problems():
+    variables = stub_variables()
+    context, goal, _ = _problems(variables, TARGETS, TINY["horizon"])
+    # Started at the targets (per-problem mu0), so the plans keep the second one's backward step.
+    return variables, context, goal, jnp.asarray(TARGETS), ts.get_prior("recon").arrays(3)[1]
+
+
+@pytest.fixture(scope="module")
+def plan_on(tiny_problems):
+    return cem_plan(*tiny_problems, jax.random.key(0), rollout_fn=stub_rollout, cfg=ON)
+
+
+def test_motion_prior_off_leaves_the_program_unchanged(tiny_problems):
+    # planning_eval.py applies the prior only `if self.prior_mix != 0.0`: with mix 0 the other two
+    # knobs lower to the very same program as the default config, so the same numbers bit for bit
+    # (test_motion_prior_shapes_the_plan shows that a mix of 1 changes the plan).
+    def program(cfg):
+        return cem_plan.lower(*tiny_problems, jax.random.key(0), rollout_fn=stub_rollout, cfg=cfg).as_text()
+
+    assert program(CEMConfig(**TINY, backtrack_allow=0.01, prior_beta=0.3)) == program(CEMConfig(**TINY))
+
+
+def test_motion_prior_shapes_the_plan(plan_on):
+    # On, the plan's steps are the prior-blended expansion of mu (the authors apply the prior to the
+    # final plan too): with mix 1 and backtrack_allow 0 they never back up along the travel direction.
+    res = plan_on
+    want = jax.vmap(lambda m: ts.candidate_actions(m, 4, ON.motion_prior))(res.mu)
+    np.testing.assert_allclose(res.actions, want, atol=1e-7)
+    plain = jax.vmap(lambda m: ts.candidate_actions(m, 4))(res.mu)
+    assert not np.allclose(res.actions, plain, atol=1e-6)  # target 2 backs up: the prior matters
+    np.testing.assert_allclose(res.actions[..., :2], jax.vmap(lambda d: no_backtrack(d, 0.0, 0.8))(plain[..., :2]),
+                               atol=1e-7)
+
+
+# --- pluggable score --------------------------------------------------------------------------
+
+
+def per_problem_score(score_variables, final, goal, score_input):
+    """A score that reads its target from score_inputs and a scale from score_variables."""
+    del goal
+    return score_variables["scale"] * dino_distance(final, score_input["target"])
+
+
+def test_score_is_pluggable_with_per_problem_inputs(tiny_problems, plan_on):
+    # The DINO score routed through score_fn / score_variables / score_inputs gives the default plan
+    # (scaled scores, same elites), sharded over the 8 CPU devices with the 2 problems padded.
+    variables, context, goal, mu0, sigma0 = tiny_problems
+    res = plan_sharded(variables, context, jnp.zeros_like(goal), mu0, sigma0, jax.random.key(0),
+                       rollout_fn=stub_rollout, cfg=ON, score_fn=per_problem_score,
+                       score_variables={"scale": jnp.float32(2.0)}, score_inputs={"target": goal})
+    np.testing.assert_allclose(res.mu, plan_on.mu, atol=1e-5)
+    np.testing.assert_allclose(res.score, 2.0 * plan_on.score, atol=1e-5)
+    with pytest.raises(ValueError, match="score_fn returned shape"):
+        cem_plan(variables, context, goal, mu0, sigma0, jax.random.key(0), rollout_fn=stub_rollout,
+                 cfg=CEMConfig(**TINY), score_fn=lambda v, f, g, s: dino_distance(f, g)[:1])
