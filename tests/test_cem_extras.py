@@ -99,7 +99,7 @@ TARGETS = [[[0.02, 0.0, 0.0], [0.015, 0.006, 0.0], [0.01, 0.01, 0.05]],
 @pytest.fixture(scope="module")
 def tiny_problems():
     variables = stub_variables()
-    context, goal, _ = _problems(variables, TARGETS, TINY["horizon"])
+    context, goal, _ = jax.jit(lambda v: _problems(v, TARGETS, TINY["horizon"]))(variables)  # one compile
     # Started at the targets (per-problem mu0), so the plans keep the second one's backward step.
     return variables, context, goal, jnp.asarray(TARGETS), ts.get_prior("recon").arrays(3)[1]
 
@@ -152,3 +152,130 @@ def test_score_is_pluggable_with_per_problem_inputs(tiny_problems, plan_on):
     with pytest.raises(ValueError, match="score_fn returned shape"):
         cem_plan(variables, context, goal, mu0, sigma0, jax.random.key(0), rollout_fn=stub_rollout,
                  cfg=CEMConfig(**TINY), score_fn=lambda v, f, g, s: dino_distance(f, g)[:1])
+
+
+# --- predefined problem lists -----------------------------------------------------------------
+
+from rae_nwm_jax.data import nwm_format as nf  # noqa: E402
+from rae_nwm_jax.planning import problems as pl  # noqa: E402
+
+
+def _pickle(path, obj):
+    import pickle
+
+    with open(path, "wb") as f:
+        pickle.dump(obj, f)
+    return path
+
+
+class _CreatesFile:
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):  # unpickling would call open(path, "w")
+        return (open, (self.path, "w"))
+
+
+def test_navigation_eval_pkl_entries_are_the_problems(tmp_path):
+    # NWM's data_splits/recon/test/navigation_eval.pkl (read by the authors' datasets.py as the
+    # evaluation index) is a list of (trajectory, t, min goal offset, max goal offset) tuples, e.g.
+    # ('jackal_2019-08-06-14-12-43_19_r00', 59, 8, 8); numpy integers load too.
+    path = _pickle(tmp_path / pl.NAVIGATION_EVAL, [("b", 11, 8, 8), ("a", 3, np.int64(8), 8), ("b", 3, 8, 8)])
+    problems = pl.read_problem_list(path)
+    assert problems.names == ("b", "a") and problems.entries[1] == ("a", 3, 8, 8)
+    starts = pl.problem_starts(problems, ["a", "b"], [12, 20], horizon=8, context=4, every=8)
+    assert starts.tolist() == [[1, 11], [0, 3], [1, 3]]
+    for entries, needle in [([("c", 3, 8, 8)], r"not among the loaded.*\['c'\]"),
+                            ([("a", 4, 8, 8)], r"entry 0 \(a, t=4\) is out of range.*12 frames.*\[3, 3\]"),
+                            ([("b", 2, 8, 8)], r"entry 0 \(b, t=2\) is out of range"),
+                            ([("b", 3, 8, 16)], r"goal offsets 8\.\.16"),
+                            ([("b", 3.5, 8, 8)], r"entry 0 is \('b', 3\.5")]:
+        bad = pl.read_problem_list if "entry 0 is" in needle else None
+        path = _pickle(tmp_path / "bad.pkl", entries)
+        with pytest.raises(ValueError, match=needle):
+            if bad:
+                bad(path)
+            else:
+                pl.problem_starts(pl.read_problem_list(path), ["a", "b"], [12, 20], horizon=8, context=4, every=8)
+
+
+def test_problem_list_pickle_admits_plain_data_only(tmp_path):
+    # A crafted list that would create a file is refused, naming the file and the global; no file appears.
+    marker = tmp_path / "pwned"
+    path = _pickle(tmp_path / "nav.pkl", [("a", 3, 8, 8), _CreatesFile(marker)])
+    with pytest.raises(ValueError, match=r"nav\.pkl: refused to load io\.open") as info:
+        pl.read_problem_list(path)
+    assert isinstance(info.value, pl.InvalidInputError) and not marker.exists()
+
+
+def test_rollout_traj_names_and_the_authors_lookup_order(tmp_path):
+    # planning_eval.py get_dataset_eval: navigation_eval.pkl if present, else rollout_traj_names.txt,
+    # else traj_names.txt; a name list gives every start (t = C-1 every traj_stride 8, t + 8 < T).
+    split = tmp_path / "recon" / "test"
+    split.mkdir(parents=True)
+    assert pl.find_problem_list(split) is None
+    (split / pl.ROLLOUT_NAMES).write_text("b\n\na\nb\n")
+    assert pl.resolve_problem_list(None, split) == split / pl.ROLLOUT_NAMES
+    problems = pl.read_problem_list(split / pl.ROLLOUT_NAMES)
+    starts = pl.problem_starts(problems, ["b", "a"], [28, 12], horizon=8, context=4, every=8)
+    assert starts.tolist() == [[0, 3], [0, 11], [0, 19], [1, 3], [0, 3], [0, 11], [0, 19]]
+    _pickle(split / pl.NAVIGATION_EVAL, [("a", 3, 8, 8)])
+    assert pl.find_problem_list(split) == split / pl.NAVIGATION_EVAL
+    assert pl.resolve_problem_list("all", split) is None
+    with pytest.raises(FileNotFoundError, match="nope.txt"):
+        pl.resolve_problem_list(str(tmp_path / "nope.txt"), split)
+
+
+def test_problem_trajectories_load_by_name_and_feed_the_planner(tmp_path, monkeypatch):
+    # The authors load listed trajectories by name, whether or not the split lists them: a train
+    # trajectory plans; a missing one is one error naming it. The planner is asked exactly the
+    # problems given (goal = the token frame `horizon` ahead of each listed start).
+    from rae_nwm_jax.data import token_cache
+    from rae_nwm_jax.eval import planning as ep
+    from rae_nwm_jax.planning import cem
+
+    from helpers import tiny_encode
+
+    nf.write_synthetic_dataset(tmp_path, "recon", 3, 14, image_hw=(12, 16), num_test=1)
+    token_cache.cache_tokens(tmp_path, tmp_path / "cache", tiny_encode, encoder_id={"tiny": 1}, image_size=8,
+                             batch_size=8, progress=False)
+    names = tmp_path / "names.txt"
+    names.write_text("traj_2\ntraj_0\n")  # traj_0 is a train trajectory
+    trajs = ep.load_problem_trajectories(tmp_path, "recon", pl.read_problem_list(names), cache=tmp_path / "cache")
+    assert [tr.name for tr in trajs] == ["traj_2", "traj_0"] and trajs[1].tokens.shape == (14, 4, 32)
+    asked = []
+
+    def fake_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg, mesh):
+        asked.append(np.asarray(goal))
+        n = len(goal)
+        return cem.CEMResult(*(np.zeros(s, np.float32) for s in [(n, 1, 3)] * 2 + [(n, 4, 3), (n, 4, 2), (n,), (n,),
+                                                                                      (n, 1, 3)]))
+
+    monkeypatch.setattr(cem, "plan_sharded", fake_plan)
+    starts = np.array([[1, 5], [0, 1], [1, 9]])
+    run = ep.evaluate_planning({}, trajs, rollout_fn=None, cfg=CEMConfig(horizon=4, sampler="line"),
+                               prior=ts.get_prior("recon"), key=jax.random.key(0), context=2, batch_size=3, starts=starts)
+    np.testing.assert_array_equal(run.starts, starts)
+    np.testing.assert_array_equal(asked[0], [trajs[1].tokens[9], trajs[0].tokens[5], trajs[1].tokens[13]])
+    names.write_text("traj_2\nmissing_1\n")
+    with pytest.raises(ValueError, match=r"names\.txt: 1 listed trajectories.*\['missing_1'\]"):
+        ep.load_problem_trajectories(tmp_path, "recon", pl.read_problem_list(names), cache=tmp_path / "cache")
+
+
+# --- Matterport3D / Habitat-format poses ------------------------------------------------------
+
+
+def test_matterport_poses_are_swapped_and_wrapped_on_load(tmp_path):
+    # The authors' datasets.py (_compute_actions, `if self.dataset_name == "mp3d"`): positions[:, [1, 0]]
+    # and yaw = (yaw + pi) % (2 pi) - pi. Other datasets' poses are read as stored.
+    pos = np.array([[1.0, 2.0], [3.0, 5.0], [4.0, 9.0], [0.0, -1.0]])
+    yaw = np.array([0.0, 3.5, -7.0, np.pi])
+    frames = np.zeros((4, 6, 8, 3), np.uint8)
+    for ds in ("mp3d", "recon"):
+        nf.write_trajectory(tmp_path / ds / "t", frames, pos, yaw)
+    mp3d = nf.load_trajectory(tmp_path, "mp3d", "t")
+    np.testing.assert_array_equal(mp3d.positions, [[2.0, 1.0], [5.0, 3.0], [9.0, 4.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(mp3d.yaws, [0.0, 3.5 - 2 * np.pi, -7.0 + 2 * np.pi, -np.pi], atol=1e-12)
+    recon = nf.load_trajectory(tmp_path, "recon", "t")
+    np.testing.assert_array_equal(recon.positions, pos)
+    np.testing.assert_array_equal(recon.yaws, yaw)

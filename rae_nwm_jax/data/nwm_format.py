@@ -11,6 +11,9 @@ NWM reads each dataset's ``data_folder`` from its config and the split folders
 splits usually sit beside the data, not inside it. ``default_split_root`` therefore looks for
 ``<data_root>/data_splits`` and then ``<data_root>/../data_splits``; pass ``split_root`` to choose.
 Yaw is counter-clockwise with the robot's forward along +x of its own frame; frames are 4 Hz.
+Matterport3D / Habitat-format trajectories (the dataset folder ``mp3d``, recognised by that name as
+the authors' ``datasets.py`` does) store positions as ``(y, x)`` and yaw unwrapped: on load the two
+position columns are swapped and yaw is wrapped to ``[-pi, pi)`` (:func:`habitat_to_nwm`).
 
 Images (``load_frame``): exactly NWM's ``CenterCropAR`` (4:3, torchvision ``center_crop``
 rounding, zero padding when the crop exceeds the image) then ``transforms.Resize((224, 224))``.
@@ -140,23 +143,47 @@ class Trajectory:
         return self.path / f"{t}.jpg"
 
 
-# What a ``traj_data.pkl`` may reference: numpy arrays, dtypes and scalars (both numpy module
-# layouts), and plain containers. Anything else would let a crafted file run code when read.
+MATTERPORT_DATASETS = ("mp3d",)  # the authors' datasets.py: `if self.dataset_name == "mp3d"`
+
+
+def habitat_to_nwm(positions: np.ndarray, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Matterport3D / Habitat poses -> this format: ``positions [T, 2]`` with the columns swapped
+    (``[:, [1, 0]]``) and ``yaws [T]`` wrapped to ``[-pi, pi)`` as ``(yaw + pi) % (2 pi) - pi``
+    (the authors' ``datasets.py``, ``_compute_actions``)."""
+    return positions[:, [1, 0]], (yaws + np.pi) % (2 * np.pi) - np.pi
+
+
+# What a pickle read here may reference: numpy arrays, dtypes and scalars (both numpy module
+# layouts, pickle protocols 2-5), and plain containers. Anything else would let a crafted file run
+# code when read.
 _PICKLE_ALLOWED = {
     (mod, name)
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray")
     for name in ("_reconstruct", "scalar")
-} | {("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "OrderedDict"), ("builtins", "list"),
-     ("builtins", "dict"), ("builtins", "tuple"), ("builtins", "float"), ("builtins", "int")}
+} | {(mod, "_frombuffer") for mod in ("numpy.core.numeric", "numpy._core.numeric")} | {
+    ("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "OrderedDict"), ("builtins", "list"),
+    ("builtins", "dict"), ("builtins", "tuple"), ("builtins", "float"), ("builtins", "int"),
+    ("_codecs", "encode")}
 
 
 class _ArraysOnlyUnpickler(pickle.Unpickler):
+    what = "this file"
+
     def find_class(self, module, name):
         if (module, name) in _PICKLE_ALLOWED:
             return super().find_class(module, name)
         raise pickle.UnpicklingError(
-            f"refused to load {module}.{name}: traj_data.pkl may hold only numpy arrays and plain containers"
+            f"refused to load {module}.{name}: {self.what} may hold only numpy arrays and plain containers"
         )
+
+
+def load_plain_pickle(path, what: str):
+    """Unpickle ``path`` admitting only numpy arrays and plain containers (no other global is ever
+    imported or called). A refused global raises ``pickle.UnpicklingError`` naming it and ``what``."""
+    with open(path, "rb") as f:
+        unpickler = _ArraysOnlyUnpickler(f)
+        unpickler.what = what
+        return unpickler.load()
 
 
 def read_traj_data(traj_dir) -> tuple[np.ndarray, np.ndarray]:
@@ -169,8 +196,7 @@ def read_traj_data(traj_dir) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise DataError("missing_traj_data", path, "traj_data.pkl is missing")
     try:
-        with open(path, "rb") as f:
-            data = _ArraysOnlyUnpickler(f).load()
+        data = load_plain_pickle(path, TRAJ_DATA)
         positions = np.asarray(data["position"], np.float64)
         yaws = np.asarray(data["yaw"], np.float64)
     except Exception as e:  # unpickling arbitrary bytes can raise nearly anything
@@ -199,6 +225,7 @@ def read_traj_data(traj_dir) -> tuple[np.ndarray, np.ndarray]:
 
 def load_trajectory(data_root, dataset: str, name: str, min_length: int = 1) -> Trajectory:
     """Read one trajectory and check it is usable: poses valid, ``>= min_length`` frames, all JPEGs present.
+    A Matterport3D dataset's poses are converted (:func:`habitat_to_nwm`).
 
     Raises ``DataError``: ``missing_trajectory``, the ``read_traj_data`` kinds, ``too_short``
     (fewer than ``min_length`` = context + max horizon frames), ``missing_image``.
@@ -207,6 +234,8 @@ def load_trajectory(data_root, dataset: str, name: str, min_length: int = 1) -> 
     if not path.is_dir():
         raise DataError("missing_trajectory", path, "trajectory directory does not exist")
     positions, yaws = read_traj_data(path)
+    if dataset in MATTERPORT_DATASETS:
+        positions, yaws = habitat_to_nwm(positions, yaws)
     if len(yaws) < min_length:
         raise DataError(
             "too_short", path / TRAJ_DATA,
@@ -217,6 +246,11 @@ def load_trajectory(data_root, dataset: str, name: str, min_length: int = 1) -> 
         if f"{t}.jpg" not in present:
             raise DataError("missing_image", path / f"{t}.jpg", f"frame {t} of {len(yaws)} is missing")
     return Trajectory(dataset, name, path, positions, yaws)
+
+
+def has_split_root(data_root) -> bool:
+    """Whether :func:`default_split_root` finds a ``data_splits`` folder for ``data_root``."""
+    return any((cand / SPLITS_DIR).is_dir() for cand in (Path(data_root), Path(data_root).parent))
 
 
 def default_split_root(data_root) -> Path:

@@ -7,7 +7,9 @@ scored against the poses the robot actually took (ATE, RPE, final position and y
 world model (:func:`evaluate_planning`) and the world-model-free baselines (:func:`planning_baselines`:
 one draw from the CEM prior, the prior's mean) are scored on the same problems;
 :func:`compare_planners` runs all three and :func:`write_planning_report` writes the table and a
-figure of the plans.
+figure of the plans. The problems are every start of every trajectory (:func:`planning_starts`)
+or a predefined list (``planning.problems``; :func:`load_problem_trajectories` reads the trajectories
+it names), passed to each as ``starts``.
 """
 
 from __future__ import annotations
@@ -70,20 +72,47 @@ class PlanningRun(NamedTuple):
     baselines: dict | None = None
 
 
-def _starts(trajectories, cfg, context, every, max_problems):
-    return planning_starts([len(tr) for tr in trajectories], cfg.horizon, context, every)[:max_problems]
+def _starts(trajectories, cfg, context, every, max_problems, starts=None):
+    if starts is None:
+        starts = planning_starts([len(tr) for tr in trajectories], cfg.horizon, context, every)
+    return np.asarray(starts)[:max_problems]
+
+
+def load_problem_trajectories(data_root, dataset: str, problems, *, cache, spacing: float | None = None):
+    """The trajectories a ``planning.problems.ProblemList`` names (its ``names`` order), poses from
+    ``data_root`` and tokens from the token cache ``cache`` (memory maps, stored dtype), whether or
+    not the split's ``traj_names.txt`` lists them (the authors load them by name). Names without a
+    trajectory folder are one error listing them."""
+    from rae_nwm_jax.data import nwm_format
+    from rae_nwm_jax.data.token_cache import TokenCache
+    from rae_nwm_jax.eval.trajectories import Trajectory
+
+    missing = [n for n in problems.names if not (Path(data_root) / dataset / n / nwm_format.TRAJ_DATA).is_file()]
+    if missing:
+        raise InvalidInputError(f"{problems.source}: {len(missing)} listed trajectories have no "
+                                f"{nwm_format.TRAJ_DATA} under {Path(data_root) / dataset}: "
+                                f"{missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    store, spacing = TokenCache(cache, out_dtype=None), nwm_format.spacing_for(dataset, spacing)
+    out = []
+    for name in problems.names:
+        tr = nwm_format.load_trajectory(data_root, dataset, name)
+        store.check(tr)
+        out.append(Trajectory(name, store.tokens(dataset, name), tr.positions, tr.yaws, spacing, tr.path))
+    return out
 
 
 def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, context: int = 4,
-                      every: int = 8, batch_size: int = 8, max_problems: int | None = None, mesh=None) -> PlanningRun:
-    """CEM-plan every problem of ``trajectories`` toward the frame ``cfg.horizon`` ahead.
+                      every: int = 8, batch_size: int = 8, max_problems: int | None = None, mesh=None,
+                      starts=None) -> PlanningRun:
+    """CEM-plan every problem of ``trajectories`` (or the problems ``starts [M, 2]`` of (trajectory, t))
+    toward the frame ``cfg.horizon`` ahead.
 
     Problems go through ``planning.cem.plan_sharded`` in batches of ``batch_size`` (the last batch
     padded, so the planner compiles once); batch ``i`` uses ``fold_in(key, i)``.
     """
     from rae_nwm_jax.planning.cem import plan_sharded
 
-    starts = _starts(trajectories, cfg, context, every, max_problems)
+    starts = _starts(trajectories, cfg, context, every, max_problems, starts)
     mu0, sigma0 = prior.arrays(cfg.num_control_points)
     out: dict[str, list] = {}
     for i, b in enumerate(range(0, len(starts), batch_size)):
@@ -101,31 +130,32 @@ def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.Pri
     return PlanningRun(out, out.pop("trajectory"), out.pop("truth"), starts)
 
 
-@functools.partial(jax.jit, static_argnames=("horizon",))
-def prior_sample_plans(key, mu0, sigma0, *, horizon: int):
-    """One candidate per problem drawn from the CEM prior, expanded like a CEM candidate.
+@functools.partial(jax.jit, static_argnames=("horizon", "motion"))
+def prior_sample_plans(key, mu0, sigma0, *, horizon: int, motion=None):
+    """One candidate per problem drawn from the CEM prior, expanded like a CEM candidate (with the
+    planner's motion prior ``motion``, if any).
 
     ``mu0, sigma0 [N, P, 3]`` -> ``(trajectory [N, H, 2], final_yaw [N])`` in the planner's units.
     With ``sigma0 = 0`` this is the prior's mean candidate.
     """
     ctrl = mu0 + sigma0 * jax.random.normal(key, mu0.shape, mu0.dtype)
-    acts = jax.vmap(ts.candidate_actions, in_axes=(0, None))(ctrl, horizon)
+    acts = jax.vmap(functools.partial(ts.candidate_actions, horizon=horizon, motion=motion))(ctrl)
     return ts.predicted_trajectory(acts), acts[..., 2].sum(-1)
 
 
 def planning_baselines(trajectories, cfg, prior: ts.Prior, key, *, context: int = 4, every: int = 8,
-                       max_problems: int | None = None) -> dict[str, dict[str, np.ndarray]]:
+                       max_problems: int | None = None, starts=None) -> dict[str, dict[str, np.ndarray]]:
     """World-model-free plans on the problems of :func:`evaluate_planning`, scored the same way.
 
     "random (prior sample)": one draw from the CEM prior per problem (what CEM starts from);
     "prior mean": the prior's mean candidate. Returns ``{name: {metric: [M], "trajectory": [M, H, 2]}}``.
     """
-    starts = _starts(trajectories, cfg, context, every, max_problems)
+    starts = _starts(trajectories, cfg, context, every, max_problems, starts)
     _, _, gt, gt_yaw = planning_batch(trajectories, starts, cfg.horizon, context)
     mu, sigma = (jnp.broadcast_to(a, (len(starts), *a.shape)) for a in prior.arrays(cfg.num_control_points))
     out = {}
     for name, sig in (("random (prior sample)", sigma), ("prior mean", jnp.zeros_like(sigma))):
-        xy, yaw = prior_sample_plans(key, mu, sig, horizon=cfg.horizon)
+        xy, yaw = prior_sample_plans(key, mu, sig, horizon=cfg.horizon, motion=cfg.motion_prior)
         out[name] = {**trajectory_metrics(xy, gt, yaw, gt_yaw), "trajectory": np.asarray(xy)}
     return out
 
@@ -137,16 +167,16 @@ def baseline_metrics(baseline: dict) -> dict[str, np.ndarray]:
 
 def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, label: str = "CEM + world model",
                      context: int = 4, every: int = 8, batch_size: int = 8, max_problems: int | None = None,
-                     mesh=None) -> tuple[dict[str, dict[str, float]], PlanningRun]:
+                     mesh=None, starts=None) -> tuple[dict[str, dict[str, float]], PlanningRun]:
     """CEM with the world model (key ``fold_in(key, 0)``) and both baselines (``fold_in(key, 1)``) on
     the same problems: table rows ``{planner: mean metrics}`` (baselines have no score: NaN) and the
     world model's :class:`PlanningRun`."""
     run = evaluate_planning(variables, trajectories, rollout_fn=rollout_fn, cfg=cfg, prior=prior,
                             key=jax.random.fold_in(key, 0), context=context, every=every, batch_size=batch_size,
-                            max_problems=max_problems, mesh=mesh)
+                            max_problems=max_problems, mesh=mesh, starts=starts)
     rows = {label: summarize(run.metrics)}
     base = planning_baselines(trajectories, cfg, prior, jax.random.fold_in(key, 1), context=context, every=every,
-                              max_problems=max_problems)
+                              max_problems=max_problems, starts=starts)
     rows |= {name: {**summarize(baseline_metrics(v)), "score": float("nan")} for name, v in base.items()}
     return rows, run._replace(baselines=base)
 

@@ -4,6 +4,7 @@ The linear dynamics probe is ``runners.probe``."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.eval.open_loop import PredictionConfig
@@ -54,7 +55,11 @@ class PlanJob:
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
     sampler: str = option(SamplerConfig().method, "ODE sampler of each prediction", choices=ODE_METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
-    every: int = option(8, "frames between planning starts")
+    problems: str | None = option(None, "predefined problems: a navigation_eval.pkl ((trajectory, t, min goal, "
+                                  "max goal) tuples) or a rollout_traj_names.txt-style list of trajectories; "
+                                  "'all': every start of traj_names.txt (default: the split folder's "
+                                  "navigation_eval.pkl, else its rollout_traj_names.txt, else all, as the authors)")
+    every: int = option(8, "frames between planning starts (without a navigation_eval.pkl)")
     batch: int = option(8, "planning problems per compiled call")
     max_problems: int | None = option(None, "stop after this many problems", type=count)
     seed: int = option(0, "random seed", any_int=True)
@@ -64,23 +69,42 @@ def run_plan(job: PlanJob) -> RunResult:
     import jax
 
     from rae_nwm_jax.api import check_token_normalization, load_world_model
+    from rae_nwm_jax.data import nwm_format
     from rae_nwm_jax.data.token_cache import TokenCache
-    from rae_nwm_jax.eval.planning import compare_planners, per_problem, write_planning_report
+    from rae_nwm_jax.eval.planning import compare_planners, load_problem_trajectories, per_problem, write_planning_report
     from rae_nwm_jax.eval.trajectories import load_trajectories
     from rae_nwm_jax.planning import PRIORS, WorldModelRollout, get_prior
+    from rae_nwm_jax.planning import problems as pl
 
     wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
     if not job.ignore_normalization:
         check_token_normalization(wm, TokenCache(job.cache).normalized, f"token cache {job.cache}")
     prior = get_prior(job.prior or (job.dataset if job.dataset in PRIORS else "default"))
-    trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=job.split_root,
-                              spacing=job.spacing, dtype=None)
+    split_root = job.split_root
+    if split_root is None and (job.problems in (None, pl.EVERY_START) or nwm_format.has_split_root(job.data)):
+        split_root = nwm_format.default_split_root(job.data)  # an explicit list needs no split folder
+    split_dir = Path(split_root or ".") / job.dataset / job.split
+    source, starts, outside = pl.resolve_problem_list(job.problems, split_dir), None, 0
+    if source is None:
+        trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=split_root,
+                                  spacing=job.spacing, dtype=None)
+    else:
+        problems = pl.read_problem_list(source)
+        trajs = load_problem_trajectories(job.data, job.dataset, problems, cache=job.cache, spacing=job.spacing)
+        starts = pl.problem_starts(problems, [tr.name for tr in trajs], [len(tr) for tr in trajs],
+                                   horizon=job.cem.horizon, context=wm.cfg.context, every=job.every)
+        if split_root is not None and (split_dir / "traj_names.txt").is_file():
+            outside = len(set(problems.names) - set(nwm_format.read_split(split_root, job.dataset, job.split)))
     sampler = wm.sampler_for(job.sampler, job.sampler_steps)
     rows, run = compare_planners(
         wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, sampler),
         cfg=job.cem, prior=prior, key=jax.random.key(job.seed), context=wm.cfg.context, every=job.every,
-        batch_size=job.batch, max_problems=job.max_problems)
-    meta = {"problems": len(run.starts), "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
+        batch_size=job.batch, max_problems=job.max_problems, starts=starts)
+    meta = {"problems": len(run.starts), "problem_list": str(source) if source else None,
+            # Trajectories of the problem list that the split's traj_names.txt does not list (e.g. NWM's
+            # sacson navigation_eval.pkl names RAE-NWM training trajectories).
+            "problem_trajectories_outside_split": outside,
+            "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
             "prior": dataclasses.asdict(prior), "sampler": sampler.method, "sampler_steps": sampler.num_steps,
             "seed": job.seed, "per_problem": per_problem(run)}
     paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
