@@ -5,6 +5,7 @@ Planner runs use the pose-encoding stub world model of tests/test_cem.py (no wor
 """
 
 import argparse
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -45,6 +46,10 @@ def torch_motion_prior(dxy, beta, backtrack_allow, eps=1e-6):
     return out
 
 
+# One compile for every case: the prior's knobs enter as traced scalars, candidates are [6, 8, 2].
+batched_no_backtrack = jax.jit(jax.vmap(no_backtrack, in_axes=(0, None, None)))
+
+
 @pytest.mark.parametrize("beta, backtrack", [(0.8, 0.0), (0.3, 0.004), (1.0, -0.002)])
 def test_motion_prior_matches_the_authors_apply_motion_prior(beta, backtrack):
     # Parity vs planning_eval.py's apply_motion_prior (float32, tolerance 1e-6) on steps that zig-zag
@@ -54,7 +59,7 @@ def test_motion_prior_matches_the_authors_apply_motion_prior(beta, backtrack):
     dxy[:, 3] *= -1.0
     dxy[0, 0] = 0.0
     ref = torch_motion_prior(torch.from_numpy(dxy), beta, backtrack).numpy()
-    got = jax.vmap(lambda d: no_backtrack(d, backtrack, beta))(jnp.asarray(dxy))
+    got = batched_no_backtrack(jnp.asarray(dxy), backtrack, beta)
     np.testing.assert_allclose(got, ref, atol=1e-6)
     assert not np.allclose(ref, dxy, atol=1e-4)  # the prior changed these steps
     np.testing.assert_array_equal(got[:, 0], dxy[:, 0])  # the first step is kept
@@ -62,13 +67,15 @@ def test_motion_prior_matches_the_authors_apply_motion_prior(beta, backtrack):
 
 def test_motion_prior_by_hand_and_mix():
     # Straight ahead, then a step straight back, then a sideways step: with backtrack_allow 0 the
-    # backward step loses its backward part (becomes 0) and the sideways step is kept.
-    dxy = jnp.array([[0.01, 0.0], [-0.01, 0.0], [0.0, 0.01]])
-    out = no_backtrack(dxy, 0.0, 0.8)
-    np.testing.assert_allclose(out, [[0.01, 0.0], [0.0, 0.0], [0.0, 0.01]], atol=1e-7)  # eps: ~2e-8
-    np.testing.assert_allclose(no_backtrack(dxy, 0.004, 0.8)[1], [-0.004, 0.0], atol=1e-7)
+    # backward step loses its backward part (becomes 0; eps leaves ~2e-8) and the sideways step is kept.
+    dxy = np.zeros((6, 8, 2), np.float32)
+    dxy[0, :3] = [[0.01, 0.0], [-0.01, 0.0], [0.0, 0.01]]
+    out = batched_no_backtrack(dxy, 0.0, 0.8)
+    np.testing.assert_allclose(out[0, :3], [[0.01, 0.0], [0.0, 0.0], [0.0, 0.01]], atol=1e-7)
+    np.testing.assert_allclose(batched_no_backtrack(dxy, 0.004, 0.8)[0, 1], [-0.004, 0.0], atol=1e-7)
     # planning_eval.py: deltas = (1 - prior_mix) * deltas + prior_mix * apply_motion_prior(deltas).
-    np.testing.assert_allclose(apply_motion_prior(dxy, MotionPrior(mix=0.25)), 0.75 * dxy + 0.25 * out, atol=1e-9)
+    mixed = jax.jit(jax.vmap(lambda d: apply_motion_prior(d, MotionPrior(mix=0.25))))(dxy)
+    np.testing.assert_allclose(mixed, 0.75 * dxy + 0.25 * np.asarray(out), atol=1e-7)
     assert apply_motion_prior(dxy, MotionPrior()) is dxy  # off: nothing traced
     with pytest.raises(ValueError, match="prior_mix"):
         MotionPrior(mix=1.5)
@@ -252,6 +259,7 @@ def test_problem_trajectories_load_by_name_and_feed_the_planner(tmp_path, monkey
                                                                                       (n, 1, 3)]))
 
     monkeypatch.setattr(cem, "plan_sharded", fake_plan)
+    monkeypatch.setattr(ep, "trajectory_metrics", lambda pred, gt, *a: {"ate": np.zeros(len(gt))})
     starts = np.array([[1, 5], [0, 1], [1, 9]])
     run = ep.evaluate_planning({}, trajs, rollout_fn=None, cfg=CEMConfig(horizon=4, sampler="line"),
                                prior=ts.get_prior("recon"), key=jax.random.key(0), context=2, batch_size=3, starts=starts)
@@ -260,6 +268,50 @@ def test_problem_trajectories_load_by_name_and_feed_the_planner(tmp_path, monkey
     names.write_text("traj_2\nmissing_1\n")
     with pytest.raises(ValueError, match=r"names\.txt: 1 listed trajectories.*\['missing_1'\]"):
         ep.load_problem_trajectories(tmp_path, "recon", pl.read_problem_list(names), cache=tmp_path / "cache")
+
+
+def test_plan_runner_takes_the_split_folders_list_like_the_authors(tmp_path, monkeypatch):
+    # planning_eval.py: a navigation_eval.pkl in the test split folder is the problem list (its
+    # trajectories loaded by name, here one from the train split); `--problems all` plans every start
+    # of traj_names.txt. The world model and the planners are stand-ins: only the wiring is under test.
+    import types
+
+    from rae_nwm_jax import api
+    from rae_nwm_jax.data import token_cache
+    from rae_nwm_jax.eval import planning as ep
+    from rae_nwm_jax.runners.evaluate import PlanJob, run_plan
+
+    from helpers import tiny_encode
+
+    nf.write_synthetic_dataset(tmp_path, "recon", 3, 14, image_hw=(12, 16), num_test=1)
+    token_cache.cache_tokens(tmp_path, tmp_path / "cache", tiny_encode, encoder_id={"tiny": 1}, image_size=8,
+                             batch_size=8, progress=False)
+    nav = _pickle(tmp_path / "data_splits" / "recon" / "test" / pl.NAVIGATION_EVAL, [("traj_0", 3, 4, 4), ("traj_2", 5, 4, 4)])
+    wm = types.SimpleNamespace(variables={}, apply_fn=None, cfg=types.SimpleNamespace(context=4),
+                               sampler_for=lambda method, steps: types.SimpleNamespace(method=method, num_steps=1))
+    seen = {}
+
+    def fake_compare(variables, trajectories, *, starts, **kw):
+        seen.update(names=[tr.name for tr in trajectories], starts=starts)
+        if starts is None:
+            starts = ep.planning_starts([len(tr) for tr in trajectories], kw["cfg"].horizon, kw["context"], kw["every"])
+        return {}, ep.PlanningRun({}, None, None, np.asarray(starts))
+
+    def fake_report(rows, out_dir, **kw):
+        (tmp_path / "plan.md").write_text("report")
+        return {"md": tmp_path / "plan.md"}
+
+    monkeypatch.setattr(api, "load_world_model", lambda *a, **k: wm)
+    monkeypatch.setattr(ep, "compare_planners", fake_compare)
+    monkeypatch.setattr(ep, "write_planning_report", fake_report)
+    job = PlanJob(checkpoint="c", cache=str(tmp_path / "cache"), data=str(tmp_path), dataset="recon",
+                  out=str(tmp_path / "o"), ignore_normalization=True, cem=CEMConfig(horizon=4))
+    res = run_plan(job).results
+    assert seen["names"] == ["traj_0", "traj_2"] and seen["starts"].tolist() == [[0, 3], [1, 5]]
+    assert res["problem_list"] == str(nav) and res["problem_trajectories_outside_split"] == 1
+    res = run_plan(dataclasses.replace(job, problems="all")).results
+    assert seen["names"] == ["traj_2"] and seen["starts"] is None
+    assert res["problem_list"] is None and res["problems"] == 1  # t = 3 only: every 8, t + 4 < 14
 
 
 # --- Matterport3D / Habitat-format poses ------------------------------------------------------

@@ -1,4 +1,5 @@
-"""CEM planning in token space (REFERENCE.md section 6): samplers, the jitted planner, DINO distance."""
+"""CEM planning in token space (REFERENCE.md sections 6 and 12): samplers, the motion prior, the jitted
+planner, its scores (DINO distance by default), predefined problem lists (``planning.problems``)."""
 
 from rae_nwm_jax.planning.cem import (
     CEMConfig,
@@ -9,7 +10,8 @@ from rae_nwm_jax.planning.cem import (
     plan_sharded,
     problem_mesh,
 )
-from rae_nwm_jax.planning.scores import dino_distance
+from rae_nwm_jax.planning.motion_prior import MotionPrior
+from rae_nwm_jax.planning.scores import dino_distance, dino_score
 from rae_nwm_jax.planning.trajectory_samplers import (
     PRIORS,
     Prior,
@@ -22,6 +24,7 @@ from rae_nwm_jax.planning.trajectory_samplers import (
 __all__ = [
     "CEMConfig",
     "CEMResult",
+    "MotionPrior",
     "PRIORS",
     "Prior",
     "WorldModelRollout",
@@ -29,6 +32,7 @@ __all__ = [
     "cem_plan",
     "cem_update",
     "dino_distance",
+    "dino_score",
     "fit_prior",
     "get_prior",
     "plan_sharded",
