@@ -10,7 +10,6 @@ import jax
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 from rae_nwm_jax.eval.nets import midas
@@ -41,7 +40,7 @@ def tiny(tmp_path_factory):
 
 
 def test_depth_and_metric_match_torch_midas(tiny):
-    """Loaded from the file, the JAX DPT gives the torch reference's depth maps (rtol 1e-4 of the map's
+    """Loaded from the file, the JAX DPT gives the torch reference's depth maps (to 1e-4 of the map's
     range) after the authors' preprocessing (bicubic antialias resize to 80, (x - 0.5) / 0.5), and
     the authors' metric (per-image min-max normalization, L1 mean) to 1e-5 absolute, per image and
     as evaluate.py's batch scalar; the image-metric factory returns the same values."""
@@ -49,10 +48,8 @@ def test_depth_and_metric_match_torch_midas(tiny):
     params = midas.load_midas(home, TINY)
     g = torch.Generator().manual_seed(1)
     pred, truth = torch.rand(2, 3, 56, 48, generator=g), torch.rand(2, 3, 56, 48, generator=g)
-    ref_scalar, ref_per_image = depth_l1(model, pred, truth, TINY.input_size)
-    with torch.no_grad():
-        prep = F.interpolate(pred, size=(80, 80), mode="bicubic", align_corners=False, antialias=True)
-        ref_depth = model((prep - 0.5) / 0.5).numpy()
+    ref_scalar, ref_per_image, ref_depth = depth_l1(model, pred, truth, TINY.input_size)
+    ref_depth = ref_depth.numpy()
     assert ref_depth.max() - ref_depth.min() > 1.0  # a depth map with structure, not a constant
 
     nhwc = lambda x: x.permute(0, 2, 3, 1).numpy()  # noqa: E731
@@ -104,3 +101,4 @@ def test_dpt_large_shapes_match_the_checkpoint_key_set():
     assert midas.torch_key_shapes(midas.DPT_LARGE) == reference
     flax_shapes = jax.tree.map(lambda leaf: tuple(leaf.shape), midas.param_shapes(midas.DPT_LARGE))
     assert midas.converted_shapes(midas.DPT_LARGE) == flax_shapes
+    assert midas.DPT_LARGE.input_size == 384  # the authors' evaluate.py: input_size = (384, 384)

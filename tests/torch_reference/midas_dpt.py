@@ -8,7 +8,8 @@ final ``norm`` and classifier ``head``; ``pretrained.act_postprocess{1..4}.{0,3,
 ``scratch.layer{1..4}_rn``, ``scratch.refinenet{1..4}``, ``scratch.output_conv.{0,2,4}``).
 
 Channels-first call ``model(x [B, 3, H, W]) -> depth [B, H, W]``; ``depth_l1`` is the authors'
-``evaluate.py`` ``DepthConsistencyMetric.forward`` with the per-image values kept.
+``evaluate.py`` ``DepthConsistencyMetric.forward`` with the per-image values and the first raw
+depth map kept.
 """
 
 from __future__ import annotations
@@ -210,7 +211,8 @@ def randomize_(model: DPTDepth, seed: int = 0) -> DPTDepth:
 
 
 def depth_l1(model: DPTDepth, img0, img1, input_size: int = 384):
-    """The authors' DepthConsistencyMetric on ``[B, 3, H, W]`` images in [0, 1]: ``(scalar, [B])``."""
+    """The authors' DepthConsistencyMetric on ``[B, 3, H, W]`` images in [0, 1]:
+    ``(scalar, per image [B], img0's depth [B, S, S])``."""
     def prep(x):
         x = F.interpolate(x, size=(input_size, input_size), mode="bicubic", align_corners=False, antialias=True)
         return (x - 0.5) / 0.5
@@ -221,5 +223,6 @@ def depth_l1(model: DPTDepth, img0, img1, input_size: int = 384):
         return (d - lo) / (hi - lo + 1e-6)
 
     with torch.no_grad():
-        diff = torch.abs(norm(model(prep(img0))) - norm(model(prep(img1))))
-    return diff.mean(), diff.flatten(1).mean(1)
+        depth0, depth1 = model(prep(img0)), model(prep(img1))
+    diff = torch.abs(norm(depth0) - norm(depth1))
+    return diff.mean(), diff.flatten(1).mean(1), depth0

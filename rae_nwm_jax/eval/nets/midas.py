@@ -123,8 +123,7 @@ class _ViT(nn.Module):
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> list[jnp.ndarray]:  # x [B, H, W, 3] -> 4 x [B, 1+L, D]
-        cfg = self.cfg
-        p = cfg.patch_size
+        cfg, p = self.cfg, self.cfg.patch_size
         tokens = nn.Conv(cfg.width, (p, p), strides=(p, p), padding="VALID", name="patch_embed")(x)
         b, gh, gw, _ = tokens.shape
         init = nn.initializers.normal(0.02)
@@ -278,9 +277,10 @@ def midas_depth_metric(weights_path, cfg: MidasConfig = DPT_LARGE):
 
 
 def find_checkpoint(path) -> Path:
-    """``path`` if a ``.pt`` file, else ``path/dpt_large_384.pt`` or ``path/hub/checkpoints/...`` (a TORCH_HOME)."""
-    p = Path(path if path is not None else CHECKPOINT_FILE)
-    looked = [p] if p.suffix == ".pt" else [p / CHECKPOINT_FILE, p / "hub" / "checkpoints" / CHECKPOINT_FILE]
+    """``path`` if a file, else ``path/dpt_large_384.pt`` or ``path/hub/checkpoints/...`` (a TORCH_HOME)."""
+    p = Path(path if path is not None else ".")
+    file_like = p.is_file() or p.suffix in (".pt", ".pth")
+    looked = [p] if file_like else [p / CHECKPOINT_FILE, p / "hub" / "checkpoints" / CHECKPOINT_FILE]
     for candidate in looked:
         if candidate.is_file():
             return candidate
