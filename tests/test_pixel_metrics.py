@@ -1,5 +1,6 @@
-"""Pixel metrics: the packages and weights are user-supplied, so what is tested here is that each
-missing piece gives an error naming the file or package to supply, and the FID reduction."""
+"""Pixel metrics: every weight file and package is user-supplied, so each missing piece must give
+an error naming the file or package to supply; the authors' DreamSim preprocessing; the FID
+reduction. The JAX networks' parity tests are in test_metric_nets.py."""
 
 import importlib.util
 
@@ -16,8 +17,9 @@ def _hub(tmp_path, filename):
     return tmp_path
 
 
-@pytest.mark.parametrize("loader, filename", [(pm.lpips_metric, pm.ALEXNET_FILE),
-                                              (pm.fid_features, pm.FID_INCEPTION_FILE)])
+@pytest.mark.parametrize("loader, filename", [(lambda home: pm.lpips_metric(home, None), pm.ALEXNET_FILE),
+                                              (pm.fid_features, pm.INCEPTION_FILE),
+                                              (pm.pytorch_fid_features, pm.PYTORCH_FID_FILE)])
 def test_missing_weight_file_is_named(tmp_path, loader, filename):
     with pytest.raises(pm.MissingWeightsError, match=filename) as e:
         loader(tmp_path)
@@ -26,26 +28,44 @@ def test_missing_weight_file_is_named(tmp_path, loader, filename):
         loader(None)
 
 
+def test_fid_defaults_to_torchvision_weights_not_pytorch_fid():
+    # REFERENCE.md section 12: the authors' FID is torcheval's, on torchvision's Inception weights.
+    assert pm.INCEPTION_FILE == "inception_v3_google-0cc3c7bd.pth"
+    assert pm.PYTORCH_FID_FILE.startswith("pt_inception-2015-12-05")
+    assert "fid" in pm.METRICS and "fid_pytorch_fid" in pm.METRICS
+
+
+def test_missing_lpips_heads_are_named(tmp_path):
+    home = _hub(tmp_path / "torch", pm.ALEXNET_FILE)
+    with pytest.raises(pm.MissingWeightsError, match="lpips/weights/v0.1/alex.pth") as e:
+        pm.load_metrics(tmp_path, names=("lpips",))
+    assert str(tmp_path / pm.LPIPS_LIN_PATH) in str(e.value)
+    assert home.is_dir()
+
+
 def test_missing_dreamsim_cache_is_named(tmp_path):
     with pytest.raises(pm.MissingWeightsError, match="ensemble_lora"):
         pm.dreamsim_metric(tmp_path)
+    (tmp_path / pm.DREAMSIM_DIR).mkdir()
+    # dreamsim would download when a backbone checkpoint is missing next to ensemble_lora/
+    with pytest.raises(pm.MissingWeightsError, match="dino_vitb16_pretrain.pth, open_clip") as e:
+        pm.dreamsim_metric(tmp_path)
+    assert "ensemble_lora," not in str(e.value)
 
 
-@pytest.mark.parametrize("loader, filename, module, pip_name", [
-    (pm.lpips_metric, pm.ALEXNET_FILE, "lpips", "lpips"),
-    (pm.fid_features, pm.FID_INCEPTION_FILE, "pytorch_fid", "pytorch-fid"),
-])
-def test_missing_package_is_named(tmp_path, loader, filename, module, pip_name):
-    if importlib.util.find_spec(module) is not None:
-        pytest.skip(f"{module} is installed here")
-    with pytest.raises(ImportError, match=f"pip install {pip_name}"):
-        loader(_hub(tmp_path, filename))
+def test_missing_package_is_named(tmp_path):
+    if importlib.util.find_spec("pytorch_fid") is not None:
+        pytest.skip("pytorch_fid is installed here")
+    with pytest.raises(ImportError, match="pip install pytorch-fid"):
+        pm.pytorch_fid_features(_hub(tmp_path, pm.PYTORCH_FID_FILE))
 
 
 def test_missing_dreamsim_package_is_named(tmp_path):
     if importlib.util.find_spec("dreamsim") is not None:
         pytest.skip("dreamsim is installed here")
     (tmp_path / pm.DREAMSIM_DIR).mkdir()
+    for f in pm.DREAMSIM_FILES[1:]:
+        (tmp_path / f).write_bytes(b"")
     with pytest.raises(ImportError, match="pip install dreamsim"):
         pm.dreamsim_metric(tmp_path)
 
@@ -66,8 +86,31 @@ def test_channels_last_images_become_nchw():
         pm._to_torch(img[..., :2], False, "cpu")
 
 
+def test_dreamsim_preprocess_is_the_authors_pil_path():
+    # The authors' evaluate.py: preprocess(to_pil(x)) per image, written out with the real ops:
+    # ToPILImage = x.mul(255).byte() (torch), dreamsim's preprocess = PIL convert("RGB") ->
+    # resize((224, 224), BICUBIC) -> ToTensor (uint8 / 255). Exact equality.
+    import torch
+    from PIL import Image
+
+    rng = np.random.default_rng(4)
+    for shape in ((2, 256, 256, 3), (1, 48, 64, 3)):
+        x = ((rng.integers(0, 255, size=shape) + 0.7) / 255).astype(np.float32)  # truncation != rounding
+        want = []
+        for im in torch.from_numpy(x.transpose(0, 3, 1, 2).copy()):
+            u8 = im.mul(255).byte().numpy().transpose(1, 2, 0)
+            pil = Image.fromarray(u8).convert("RGB").resize((224, 224), Image.BICUBIC)
+            want.append(torch.from_numpy(np.array(pil)).permute(2, 0, 1).float().div(255).numpy())
+        got = pm.dreamsim_preprocess(x)
+        assert got.shape == (shape[0], 3, 224, 224) and got.dtype == np.float32
+        np.testing.assert_array_equal(got, np.stack(want))
+    rounded = pm.dreamsim_preprocess(np.round(x * 255) / 255)
+    assert np.abs(rounded - got).max() > 0.5 / 255  # the test images do tell truncation from rounding
+
+
 def test_fid_of_shifted_features_is_the_squared_shift():
-    # Same covariance, means differ by c: the Frechet distance is |c|^2 exactly (rtol 1e-9, float64).
+    # Same covariance, means differ by c: the Frechet distance is |c|^2 (rtol 1e-9, float64; the
+    # trace terms cancel up to round-off in torcheval's eigenvalue form too).
     x = np.random.default_rng(0).normal(size=(500, 4))
     c = np.array([1.0, -2.0, 0.5, 0.0])
     assert pm.fid(x, x + c) == pytest.approx(np.sum(c ** 2), rel=1e-9)

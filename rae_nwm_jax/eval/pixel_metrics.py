@@ -1,15 +1,22 @@
-"""Pixel-space metrics through their usual PyTorch packages, with user-supplied weights (section 10).
+"""Pixel-space metrics with user-supplied weights, as the authors' ``evaluate.py`` computes them
+(REFERENCE.md sections 10 and 12).
 
-LPIPS (AlexNet, package ``lpips``), DreamSim (package ``dreamsim``, the ensemble model) and FID
-(Inception-v3 pool features, 2048-d, package ``pytorch-fid``) all fetch pretrained weights from the
-internet on first use. Here nothing is downloaded: each loader takes the folder where the user put
-the weight files, checks that the expected file is there (naming it when it is not), then checks the
-package, then builds the model so that the package finds the files in its cache and never
-downloads. The Frechet distance itself is ``eval.frechet`` (tested on Gaussians).
+* ``lpips``: LPIPS v0.1 with AlexNet, in JAX (``eval.nets.lpips``), from torchvision's
+  ``alexnet-owt-7be5be79.pth`` and the lpips package's ``weights/v0.1/alex.pth``.
+* ``fid``: torcheval's ``FrechetInceptionDistance`` (the authors'): torchvision's Inception-v3
+  (``inception_v3_google-0cc3c7bd.pth``) in JAX with torcheval's preprocessing
+  (``eval.nets.inception``), and torcheval's formula for the value (``fid``).
+* ``fid_pytorch_fid``: pytorch-fid's TF-ported Inception (``pt_inception-2015-12-05-6726825d.pth``)
+  through the ``pytorch-fid`` package; its values differ from the authors'.
+* ``dreamsim``: the ``dreamsim`` package's ensemble model (PyTorch; it needs torchvision, so it is
+  not tested here), fed the authors' PIL preprocessing (``dreamsim_preprocess``).
+* ``dino_image``: the authors' image-space DINO distance, in JAX.
 
-Images are ``[B, H, W, 3]`` float in [0, 1] (channels-last, like the rest of the project); they are
-converted to PyTorch's ``[B, 3, H, W]`` here. Paired metrics return ``[B]`` float numpy arrays,
-``fid_features`` returns ``[B, 2048]``; both plug into ``open_loop.evaluate_prediction``.
+Nothing is downloaded: each loader takes the folder where the user put the files and names the
+file and the place it was looked for when one is missing. Images are ``[B, H, W, 3]`` float in
+[0, 1] (channels-last); paired metrics return ``[B]`` float numpy arrays, feature functions
+``[B, 2048]``; both plug into ``open_loop.evaluate_prediction``. A feature function carries its
+FID formula as ``fn.distance(pred_features, gt_features)``.
 """
 
 from __future__ import annotations
@@ -20,23 +27,27 @@ from pathlib import Path
 
 import numpy as np
 
-from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval.frechet import frechet_distance_from_features
+from rae_nwm_jax.eval.nets.inception import torcheval_fid
+from rae_nwm_jax.eval.nets.torch_weights import ALEXNET_FILE, INCEPTION_FILE, MissingWeightsError
 
-# torchvision's AlexNet checkpoint, which lpips.LPIPS(net="alex") loads through torch.hub.
-ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
+__all__ = ["MissingWeightsError", "METRICS", "load_metrics"]  # MissingWeightsError: re-exported
+
 # pytorch-fid's FID Inception weights (the TF-Inception port), loaded through torch.hub.
-FID_INCEPTION_FILE = "pt_inception-2015-12-05-6726825d.pth"
-# dreamsim unpacks dreamsim_checkpoint.zip into <cache_dir>/ensemble_lora (plus backbone .pth files).
-DREAMSIM_DIR = "ensemble_lora"
+PYTORCH_FID_FILE = "pt_inception-2015-12-05-6726825d.pth"
+# The lpips package's linear heads, kept under <weights_dir> at the package's own relative path.
+LPIPS_LIN_PATH = Path("lpips") / "weights" / "v0.1" / "alex.pth"
+# What dreamsim(pretrained=True, dreamsim_type="ensemble") needs in its cache_dir; with any of
+# them absent it downloads, so each is checked first.
+DREAMSIM_FILES = ("ensemble_lora", "dino_vitb16_pretrain.pth", "open_clip_vitb16_pretrain.pth.tar",
+                  "clip_vitb16_pretrain.pth.tar")
+DREAMSIM_DIR = DREAMSIM_FILES[0]
+DREAMSIM_SIZE = 224  # dreamsim_args["img_size"]
 # The image-space DINO metric's network: a Hugging Face DINOv2 ViT-B/14 folder without registers
 # (facebook/dinov2-base: the same weights as torch.hub's dinov2_vitb14, which the authors load).
 DINO_METRIC_DIR = "dinov2_vitb14"
-METRICS = ("lpips", "dreamsim", "fid", "dino_image")
-
-
-class MissingWeightsError(InputFileNotFoundError):
-    """A pretrained-weight file the user has to supply is not where it was looked for."""
+METRICS = ("lpips", "dreamsim", "fid", "fid_pytorch_fid", "dino_image")
 
 
 def _hub_checkpoint(torch_home, filename: str, what: str) -> Path:
@@ -75,61 +86,102 @@ def _to_torch(images, scale_to_signed: bool, device):
     return x * 2 - 1 if scale_to_signed else x
 
 
-def lpips_metric(torch_home, device: str = "cpu"):
-    """LPIPS with the AlexNet backbone: ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]`` (lower = closer).
+def lpips_metric(torch_home, lin_file):
+    """LPIPS v0.1 (AlexNet) in JAX: ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]`` (lower = closer).
 
     ``torch_home`` must hold ``hub/checkpoints/alexnet-owt-7be5be79.pth`` (torchvision's AlexNet);
-    the LPIPS linear heads ship inside the ``lpips`` package.
+    ``lin_file`` is the lpips package's ``weights/v0.1/alex.pth`` (or a folder holding it).
     """
-    _hub_checkpoint(torch_home, ALEXNET_FILE, "LPIPS (AlexNet)")
-    lpips = _require("lpips", "lpips", "LPIPS")
-    import torch
+    import jax
 
-    os.environ["TORCH_HOME"] = str(torch_home)
-    model = lpips.LPIPS(net="alex", verbose=False).to(device).eval()
+    from rae_nwm_jax.eval.nets.lpips import lpips_distance
+    from rae_nwm_jax.eval.nets.torch_weights import load_lpips
+
+    params = load_lpips(_hub_checkpoint(torch_home, ALEXNET_FILE, "LPIPS (AlexNet)"), lin_file)
+    distance = jax.jit(lpips_distance)
 
     def fn(pred, gt):
-        with torch.no_grad():
-            d = model(_to_torch(pred, True, device), _to_torch(gt, True, device))
-        return d.reshape(-1).cpu().numpy()
+        return np.asarray(distance(params, _images(pred), _images(gt)))
 
     return fn
 
 
-def dreamsim_metric(cache_dir, device: str = "cpu"):
-    """DreamSim (ensemble): ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]`` (lower = closer).
+def dreamsim_preprocess(images, size: int = DREAMSIM_SIZE) -> np.ndarray:
+    """The authors' DreamSim input: ``images [B, H, W, 3]`` in [0, 1] -> ``[B, 3, size, size]``.
 
-    ``cache_dir`` is dreamsim's own ``cache_dir`` after a download elsewhere: it must hold the
-    unpacked ``ensemble_lora/`` folder and the backbone checkpoints next to it.
+    Per image, as ``evaluate.py`` feeds ``preprocess(to_pil(x))``: torchvision's ``ToPILImage``
+    (``x.mul(255).byte()``: float32 product, truncated, not rounded), dreamsim's ``preprocess``
+    (``convert("RGB")``, ``Resize((224, 224), BICUBIC)`` on the PIL image, i.e. PIL's own bicubic
+    resize, then ``ToTensor``: uint8 / 255 in float32). Values are clipped to [0, 1] first (a
+    no-op on the PNG-read images the authors pass; torch's byte cast of out-of-range floats is
+    undefined).
     """
-    if cache_dir is None or not (Path(cache_dir) / DREAMSIM_DIR).is_dir():
-        raise MissingWeightsError(f"DreamSim: {Path(cache_dir or '<cache_dir>') / DREAMSIM_DIR} is missing; run "
+    from PIL import Image
+
+    x = _images(images)
+    u8 = (np.clip(x, 0, 1) * np.float32(255)).astype(np.uint8)
+    out = np.empty((x.shape[0], 3, size, size), np.float32)
+    for i, im in enumerate(u8):
+        pil = Image.fromarray(im).convert("RGB").resize((size, size), Image.Resampling.BICUBIC)
+        out[i] = np.asarray(pil).transpose(2, 0, 1).astype(np.float32) / np.float32(255)
+    return out
+
+
+def dreamsim_metric(cache_dir, device: str = "cpu"):
+    """DreamSim (ensemble, the ``dreamsim`` package): ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]``.
+
+    ``cache_dir`` is dreamsim's own ``cache_dir`` after ``dreamsim(pretrained=True)`` ran once with
+    internet: it must hold ``ensemble_lora/`` and the three backbone checkpoints beside it.
+    Inputs go through ``dreamsim_preprocess``.
+    """
+    root = Path(cache_dir) if cache_dir is not None else None
+    missing = [f for f in DREAMSIM_FILES if root is None or not (root / f).exists()]
+    if missing:
+        raise MissingWeightsError(f"DreamSim: {', '.join(missing)} missing from {root or '<cache_dir>'}; run "
                                   "dreamsim(pretrained=True, cache_dir=...) once with internet and copy that "
                                   "cache_dir here (nothing is downloaded here)")
     ds = _require("dreamsim", "dreamsim", "DreamSim")
     import torch
-    import torch.nn.functional as F
 
-    model, _ = ds.dreamsim(pretrained=True, device=device, cache_dir=str(cache_dir))
+    model, _ = ds.dreamsim(pretrained=True, device=device, cache_dir=str(root))
 
     def fn(pred, gt):
-        size = (224, 224)  # dreamsim's preprocessing: resize to 224, inputs in [0, 1]
-        a = F.interpolate(_to_torch(pred, False, device), size=size, mode="bicubic", align_corners=False)
-        b = F.interpolate(_to_torch(gt, False, device), size=size, mode="bicubic", align_corners=False)
+        a = torch.from_numpy(dreamsim_preprocess(pred)).to(device)
+        b = torch.from_numpy(dreamsim_preprocess(gt)).to(device)
         with torch.no_grad():
-            return model(a.clamp(0, 1), b.clamp(0, 1)).reshape(-1).cpu().numpy()
+            return model(a, b).reshape(-1).cpu().numpy()
 
     return fn
 
 
-def fid_features(torch_home, device: str = "cpu"):
-    """Inception-v3 pool features for FID: ``fn(images [B, H, W, 3] in [0, 1]) -> [B, 2048]``.
+def fid_features(torch_home):
+    """torcheval's FID features in JAX: ``fn(images [B, H, W, 3] in [0, 1]) -> [B, 2048]``.
 
-    ``torch_home`` must hold ``hub/checkpoints/pt_inception-2015-12-05-6726825d.pth`` (pytorch-fid's
-    weights). Inputs are resized to 299 and normalized inside the model, as pytorch-fid does.
+    ``torch_home`` must hold ``hub/checkpoints/inception_v3_google-0cc3c7bd.pth`` (torchvision's
+    Inception-v3, what torcheval loads). Images are clamped to [0, 1] as the authors do before
+    ``update``. ``fn.distance`` is torcheval's FID formula (``fid``).
     """
-    _hub_checkpoint(torch_home, FID_INCEPTION_FILE, "FID (Inception-v3)")
-    inception = _require("pytorch_fid.inception", "pytorch-fid", "FID")
+    from rae_nwm_jax.eval.nets.inception import inception_features
+    from rae_nwm_jax.eval.nets.torch_weights import load_inception
+
+    variables = load_inception(_hub_checkpoint(torch_home, INCEPTION_FILE, "FID Inception-v3 (torchvision)"))
+
+    def fn(images):
+        return np.asarray(inception_features(variables, np.clip(_images(images), 0, 1)))
+
+    fn.distance = fid
+    return fn
+
+
+def pytorch_fid_features(torch_home, device: str = "cpu"):
+    """pytorch-fid's Inception pool features: ``fn(images [B, H, W, 3] in [0, 1]) -> [B, 2048]``.
+
+    ``torch_home`` must hold ``hub/checkpoints/pt_inception-2015-12-05-6726825d.pth``; needs the
+    ``pytorch-fid`` package. Not the authors' FID (see ``eval.nets.inception``). ``fn.distance`` is
+    pytorch-fid's usual closed form (``eval.frechet``).
+    """
+    _hub_checkpoint(torch_home, PYTORCH_FID_FILE, "FID (pytorch-fid Inception)")
+    inception = _require("pytorch_fid.inception", "pytorch-fid", "FID (pytorch-fid)")
     import torch
 
     os.environ["TORCH_HOME"] = str(torch_home)
@@ -141,6 +193,7 @@ def fid_features(torch_home, device: str = "cpu"):
             feats = model(_to_torch(images, False, device))[0]
         return feats.reshape(feats.shape[0], -1).cpu().numpy()
 
+    fn.distance = frechet_distance_from_features
     return fn
 
 
@@ -180,16 +233,19 @@ def dino_image_metric(model_dir):
 
 
 def fid(pred_features, gt_features) -> float:
-    """FID between two sets of Inception features ``[N1, 2048]``, ``[N2, 2048]`` (``eval.frechet``)."""
-    return frechet_distance_from_features(pred_features, gt_features)
+    """The authors' FID between predicted and real Inception features ``[N1, 2048]``, ``[N2, 2048]``:
+    torcheval's formula (``inception.torcheval_fid``, real = ground truth), statistics in float64."""
+    return torcheval_fid(gt_features, pred_features)
 
 
 def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
     """``(image_metrics, feature_fns)`` for ``open_loop.evaluate_prediction`` from one folder.
 
-    Layout of ``weights_dir``: ``torch/hub/checkpoints/{alexnet..., pt_inception...}.pth`` (a
-    TORCH_HOME), ``dreamsim/ensemble_lora/...`` (a dreamsim cache_dir) and ``dinov2_vitb14/`` (a
-    Hugging Face facebook/dinov2-base folder, for ``dino_image``).
+    Layout of ``weights_dir``: ``torch/hub/checkpoints/{alexnet-owt-7be5be79,
+    inception_v3_google-0cc3c7bd, pt_inception-2015-12-05-6726825d}.pth`` (a TORCH_HOME),
+    ``lpips/weights/v0.1/alex.pth`` (from the lpips package), ``dreamsim/`` (a dreamsim
+    cache_dir) and ``dinov2_vitb14/`` (a Hugging Face facebook/dinov2-base folder). ``device``
+    is the torch device of the PyTorch metrics (dreamsim, fid_pytorch_fid).
     """
     root = Path(weights_dir)
     unknown = set(names) - set(METRICS)
@@ -197,11 +253,13 @@ def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
         raise InvalidInputError(f"unknown pixel metrics {sorted(unknown)}; choose from {', '.join(METRICS)}")
     image_metrics, feature_fns = {}, {}
     if "lpips" in names:
-        image_metrics["lpips"] = lpips_metric(root / "torch", device)
+        image_metrics["lpips"] = lpips_metric(root / "torch", root / LPIPS_LIN_PATH)
     if "dreamsim" in names:
         image_metrics["dreamsim"] = dreamsim_metric(root / "dreamsim", device)
     if "fid" in names:
-        feature_fns["fid"] = fid_features(root / "torch", device)
+        feature_fns["fid"] = fid_features(root / "torch")
+    if "fid_pytorch_fid" in names:
+        feature_fns["fid_pytorch_fid"] = pytorch_fid_features(root / "torch", device)
     if "dino_image" in names:
         image_metrics["dino_image"] = dino_image_metric(root / DINO_METRIC_DIR)
     return image_metrics, feature_fns
