@@ -1,15 +1,19 @@
-"""Linear dynamics probe: analytic R^2 on synthetic linear systems, controls, pairs, report."""
+"""Linear dynamics probe: analytic R^2 on synthetic linear systems, controls, pairs, the authors'
+recipe (REFERENCE.md section 12) end to end through ``rae-nwm probe``, report."""
 
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
+from rae_nwm_jax.eval import probe as probe_mod
 from rae_nwm_jax.eval.trajectories import Trajectory
 from rae_nwm_jax.eval.probe import (LinearDynamicsProbe, ProbeConfig, ProbePairs,
-                                    evaluate_probe, fit_probe, global_r2, probe_pairs, probe_r2_curve,
-                                    write_probe_report)
+                                    evaluate_probe, fit_probe, global_r2, probe_pairs, probe_r2_curve)
+from rae_nwm_jax.eval.probe_report import write_probe_report
 
 L, D = 4, 8
 
@@ -34,7 +38,7 @@ def system():
 
 
 # Weight decay 0 so the fitted optimum is the true map; lr large enough to converge in 320 steps.
-FAST = ProbeConfig(epochs=20, batch_size=256, lr=2e-2, weight_decay=0.0, warmup_frac=0.05)
+FAST = ProbeConfig(epochs=20, batch_size=256, lr=2e-2, schedule="warmup_cosine", weight_decay=0.0, grad_clip=0.0)
 
 
 def test_global_r2_by_hand():
@@ -64,13 +68,13 @@ def test_fitted_r2_equals_analytic_value(system):
     train = linear_system(4096, a_true, b_true, s, seed=1)
     test = linear_system(2048, a_true, b_true, s, seed=2)
 
-    params = fit_probe(train, FAST, jax.random.key(0))
+    params = fit_probe(train, FAST, jax.random.key(0), progress=False).params
     assert evaluate_probe(params, test, jax.random.key(1)) == pytest.approx(r2_true, abs=0.01)
     np.testing.assert_allclose(params["A"]["kernel"], a_true, atol=0.05)
     np.testing.assert_allclose(params["B"]["kernel"], b_true, atol=0.05)
 
     rng = np.random.default_rng(3)
-    params = fit_probe(train.with_shuffled_actions(rng), FAST, jax.random.key(0))
+    params = fit_probe(train.with_shuffled_actions(rng), FAST, jax.random.key(0), progress=False).params
     r2 = evaluate_probe(params, test.with_shuffled_actions(rng), jax.random.key(1))
     assert r2 == pytest.approx(r2_shuffled, abs=0.01)
 
@@ -87,8 +91,8 @@ def test_spatial_shuffle_destroys_spatially_structured_dynamics():
     pairs = ProbePairs([np.concatenate([z, y]).astype(np.float32)], np.zeros(n, int), idx, idx + n,
                        np.zeros((n, 3), np.float32))
     cfg = ProbeConfig(epochs=5, batch_size=128, lr=1e-2, weight_decay=0.0)
-    plain = evaluate_probe(fit_probe(pairs, cfg, jax.random.key(0)), pairs, jax.random.key(1))
-    shuf_params = fit_probe(pairs, cfg, jax.random.key(0), spatial_shuffle=True)
+    plain = evaluate_probe(fit_probe(pairs, cfg, jax.random.key(0), progress=False).params, pairs, jax.random.key(1))
+    shuf_params = fit_probe(pairs, cfg, jax.random.key(0), spatial_shuffle=True, progress=False).params
     shuffled = evaluate_probe(shuf_params, pairs, jax.random.key(1), spatial_shuffle=True)
     assert plain > 0.99 and shuffled < 0.6 * plain
 
@@ -98,7 +102,8 @@ def test_probe_pairs_action_by_hand():
     pos = np.array([[0.0, 0.0], [0.0, 0.5], [0.0, 1.0], [-0.5, 1.0]])
     yaw = np.array([np.pi / 2, np.pi / 2, np.pi / 2, np.pi])
     tokens = np.arange(4 * L * D, dtype=np.float32).reshape(4, L, D)
-    pairs = probe_pairs([Trajectory("hand", tokens, pos, yaw, spacing=0.25)], k=2)
+    traj = [Trajectory("hand", tokens, pos, yaw, spacing=0.25)]
+    pairs = probe_pairs(traj, k=2, len_traj_pred=0)
     assert len(pairs) == 2
     # Pair 0: 1 m forward = 4 spacings -> 4/64; no turn. Pair 1: (0, 0.5) -> (-0.5, 1.0) is
     # 0.5 m forward and 0.5 m to the left (+y) -> (2, 2)/64, turn +pi/2.
@@ -106,8 +111,86 @@ def test_probe_pairs_action_by_hand():
     z, a, zn = pairs.batch(np.array([1]))
     np.testing.assert_array_equal(z[0], tokens[1])
     np.testing.assert_array_equal(zn[0], tokens[3])
-    with pytest.raises(ValueError, match="longer than k"):
-        probe_pairs([Trajectory("hand", tokens, pos, yaw, spacing=0.25)], k=4)
+    with pytest.raises(ValueError, match="longer than 4"):
+        probe_pairs(traj, k=4, len_traj_pred=0)
+
+
+def test_pair_starts_are_the_authors_context_1_len_traj_pred_10():
+    # The authors' EvalDataset (datasets.py, BaseDataset._build_index) with context_size 1 and
+    # len_traj_pred 10 (config/probe.yaml): starts range(0, T - 10), i.e. i <= T - 11, the same
+    # starts for every k <= 10; the target is frame i + k (pred_times[k - 1]).
+    t = 14
+    walk = _walk(0, t)
+    for k in (2, 10):
+        pairs = probe_pairs([walk], k)
+        np.testing.assert_array_equal(pairs.src, np.arange(t - 10))
+        np.testing.assert_array_equal(pairs.dst, pairs.src + k)
+    assert len(probe_pairs([walk], 2, len_traj_pred=0)) == t - 2  # this project's every-pair option
+    with pytest.raises(ValueError, match="exceeds len_traj_pred 10"):
+        probe_pairs([walk], 11)
+
+
+@pytest.mark.parametrize("field,value,source", [
+    ("lr", 1e-4, "config/probe.yaml pose_probe.lr 1e-4 = min_lr 1e-4"),
+    ("schedule", "constant", "config/probe.yaml warmup_steps 0, min_lr = lr: the cosine is flat"),
+    ("weight_decay", 0.01, "config/probe.yaml pose_probe.weight_decay 0.01"),
+    ("grad_clip", 1.0, "config/probe.yaml pose_probe.grad_clip_val 1.0"),
+    ("batch_size", 256, "config/probe.yaml batch_size 256"),
+    ("epochs", 5, "README's train_probe.py --epochs 5 (max_steps = epochs x len(loader))"),
+    ("len_traj_pred", 10, "config/probe.yaml len_traj_pred 10, context_size 1"),
+    ("eval_every", 1000, "README's train_probe.py --eval-every 1000"),
+    ("eval_batches", 30, "config/probe.yaml eval_num_batches 30"),
+    ("selection", "best", "train_probe.py reloads best_forward_dynamics.pth (best eval/r2_z) for the test"),
+    ("controls_training", "test_time", "train_probe.py --only-spatial-random-test / --test-action-modes shuffle"),
+    ("huber_delta", 1.0, "config/probe.yaml forward_loss huber: F.smooth_l1_loss, beta 1"),
+    ("a_bias", True, "probe.py: A = nn.Conv2d(C, C, 1, bias=True)"),
+])
+def test_default_recipe_is_the_authors(field, value, source):
+    assert getattr(ProbeConfig(), field) == value, source
+
+
+def test_job_defaults_are_the_authors():
+    from rae_nwm_jax.runners.probe import ProbeJob
+
+    job = ProbeJob(data="d", out="o")
+    assert job.datasets == ("recon", "sacson", "scand")  # config/probe.yaml datasets (tartan_drive, go_stanford not)
+    assert job.ks == (2,)  # config/probe.yaml pose_probe.forward_step 2
+    assert job.encoder == "tokens"  # config/probe.yaml encoder.type rae
+
+
+def test_grad_clip_bounds_the_gradient_adam_sees():
+    # torch.nn.utils.clip_grad_norm_(params, 1.0) before AdamW: after one step from zero moments
+    # Adam's first moment is (1 - b1) * clipped grad, so its global norm is 0.1 * 1.0 exactly.
+    # Shapes and statics as the CLI test's (batch 8, L 4, D 8): one compiled step serves both.
+    rng = np.random.default_rng(0)
+    z = 100 * rng.normal(size=(8, L, D)).astype(np.float32)
+    a = rng.normal(size=(8, 3)).astype(np.float32)
+    model = probe_mod._probe_model(D, True)
+    params, opt_state = probe_mod._zero_state(model, ProbeConfig(), z, a)  # wd 0.01, clip 1.0
+    # The raw gradient at zero init with a 100-unit error: Huber's slope is -1 for every element, so
+    # dL/dA = -sum_{b,l} z / n, dL/dbias = -B L / n, dL/dB = -L sum_b a / n (n = B L D).
+    n = z.size
+    raw = np.sqrt(np.sum((z.sum((0, 1)) / n) ** 2) * D + D * (8 * L / n) ** 2 + D * np.sum((L * a.sum(0) / n) ** 2))
+    assert raw > 10
+    _, opt_state, _ = probe_mod._train_step(params, opt_state, z, a, z + 100.0, np.float32(1e-4), None, model=model,
+                                            weight_decay=0.01, grad_clip=1.0, delta=1.0)
+    adam = next(s for s in jax.tree.leaves(opt_state, is_leaf=lambda x: hasattr(x, "mu")) if hasattr(s, "mu"))
+    assert float(optax.tree.norm(adam.mu)) == pytest.approx(0.1, rel=1e-5)
+
+
+def test_action_shuffle_control_permutes_within_each_test_batch(system):
+    # The authors' test-time control (eval_forward_dynamics_probe, action_override "shuffle"):
+    # torch.randperm over each test batch. With batches of one pair nothing can move, so the score
+    # equals the plain one; with whole-set batches it drops to the shuffled-action value.
+    a_true, b_true, s = system
+    pairs = linear_system(512, a_true, b_true, s, seed=5)  # batches of 256: programs shared with the fit test
+    params = {"A": {"kernel": jnp.asarray(a_true, jnp.float32), "bias": jnp.zeros(D)},
+              "B": {"kernel": jnp.asarray(b_true, jnp.float32)}}
+    plain = evaluate_probe(params, pairs, jax.random.key(0))
+    singles = evaluate_probe(params, pairs, jax.random.key(0), batch_size=1, action_shuffle=True)
+    whole = evaluate_probe(params, pairs, jax.random.key(0), action_shuffle=True)
+    assert singles == pytest.approx(plain, abs=1e-9)
+    assert whole < plain - 0.2
 
 
 def _walk(seed, t=40):
@@ -121,19 +204,26 @@ def _walk(seed, t=40):
     return Trajectory(f"walk{seed}", tokens.astype(np.float32), pos, yaw, spacing=0.25)
 
 
-def test_r2_curve_and_report(tmp_path):
+def test_per_control_curve_and_report(tmp_path):
+    # This project's earlier recipe as options: every pair, warmup + cosine, a probe per control.
     train = [_walk(i) for i in range(4)]
     test = [_walk(10 + i) for i in range(2)]
-    cfg = ProbeConfig(epochs=2, batch_size=32, lr=1e-2)
-    res = probe_r2_curve(train, test, ks=[1, 2], cfg=cfg, key=jax.random.key(0))
-    assert set(res) == {1, 2}
-    assert set(res[1]) == {"tokens", "spatial_shuffle", "action_shuffle"}
+    cfg = ProbeConfig(epochs=2, batch_size=32, lr=1e-2, schedule="warmup_cosine", len_traj_pred=0,
+                      controls_training="per_control", selection="final")
+    res, fits = probe_r2_curve(train, test, ks=[1, 2], cfg=cfg, key=jax.random.key(0), progress=False)
+    assert set(res) == {1, 2} and set(res[1]) == {"plain", "spatial_shuffle", "action_shuffle"}
+    assert set(fits[1]) == {"plain", "spatial_shuffle", "action_shuffle"}  # one probe trained per control
     assert all(np.isfinite(v) and v <= 1 for r in res.values() for v in r.values())
-    paths = write_probe_report(res, tmp_path / "probe", title="synthetic")
+    lrs = fits[2]["plain"].lrs
+    assert lrs[0] < lrs.max() == pytest.approx(1e-2, rel=0.05) and lrs[-1] < 0.1 * lrs.max()  # warmup, decay
+    paths = write_probe_report(res, tmp_path / "probe", title="synthetic", fits=fits,
+                               recipe={**__import__("dataclasses").asdict(cfg), "encoder": "tokens",
+                                       "datasets": ["walks"]})
     saved = json.loads(open(paths["json"]).read())
-    assert saved["r2"]["2"]["tokens"] == pytest.approx(res[2]["tokens"])
+    assert saved["r2"]["2"]["plain"] == pytest.approx(res[2]["plain"])
     md = open(paths["md"]).read()
-    assert "| k (frames) | tokens | spatial_shuffle | action_shuffle |" in md and "| 2 (0.5 s) |" in md
+    assert "| k (frames) | plain | spatial_shuffle | action_shuffle |" in md and "| 2 (0.5 s) |" in md
+    assert "a probe per control" in md and "warmup" in md
     assert open(paths["png"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="controls"):
         probe_r2_curve(train, test, ks=[1], controls=["pixels"])
@@ -146,21 +236,106 @@ def _patch_tokens(images):
     return patches[..., :D]
 
 
-def test_cli_probe_on_a_token_cache(tmp_path, capsys):
+def _three_datasets(root, t=16):
+    """recon, sacson and scand, 2 train + 1 test trajectories each of uniform grey frames: train frames
+    brighten by 6 levels a frame, test frames darken, so what a probe learns on train hurts it on test
+    (later evaluations score worse: the best is an early step, not the last)."""
+    from rae_nwm_jax.data import nwm_format
+
+    rng = np.random.default_rng(0)
+    for ds in ("recon", "sacson", "scand"):
+        names = []
+        for j, (base, slope) in enumerate(((30, 6), (40, 6), (220, -6))):
+            yaw = np.cumsum(rng.normal(0, 0.3, t))
+            pos = np.cumsum(0.3 * np.stack([np.cos(yaw), np.sin(yaw)], 1), axis=0)
+            frames = np.stack([np.full((12, 16, 3), base + slope * i, np.uint8) for i in range(t)])
+            nwm_format.write_trajectory(root / ds / f"t{j}", frames, pos, np.angle(np.exp(1j * yaw)))
+            names.append(f"t{j}")
+        nwm_format.write_splits(root / "data_splits", ds, {"train": names[:2], "test": names[2:]})
+
+
+def _random_cls_encoder(folder):
+    """A random 1-layer DINOv2 (no registers, as the paper's ViT-B/14) with 14-pixel patches."""
+    from rae_nwm_jax.encoders import dinov2
+    from rae_nwm_jax.encoders.encoder import save_converted
+
+    hf = {"model_type": "dinov2", "hidden_size": 16, "num_hidden_layers": 1, "num_attention_heads": 2,
+          "mlp_ratio": 2, "patch_size": 14, "image_size": 28, "layer_norm_eps": 1e-6, "hidden_act": "gelu",
+          "layerscale_value": 1.0}
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda s: (0.3 * rng.normal(size=s.shape)).astype(np.float32),
+                          dinov2.param_shapes(dinov2.DinoV2Config.from_hf(hf)))
+    save_converted(folder, json.dumps(hf), params)
+
+
+def test_cli_probe_defaults_follow_the_authors_recipe(tmp_path, capsys, monkeypatch):
+    # `rae-nwm probe` with defaults except sizes (batch 8, an evaluation every 4 steps) against the
+    # authors' train_probe.py (REFERENCE.md section 12): the lr passed to every optimizer step is the
+    # constant 1e-4; 5 epochs of full batches over the pooled recon + sacson + scand pairs
+    # (3 x 2 train trajectories x 6 starts = 36 pairs, 4 steps an epoch); r2_z every 4 steps, the
+    # best step's parameters tested (the test set is < 30 batches, so the final plain R^2 is that
+    # evaluation's exactly); the controls score that probe and run no training step.
     from rae_nwm_jax.cli import main
     from rae_nwm_jax.data import nwm_format, token_cache
+    from rae_nwm_jax.eval.probe_features import FramePixels
 
     data = tmp_path / "data"
-    nwm_format.write_synthetic_dataset(data, "recon", 3, 12, image_hw=(12, 16), num_test=1)
+    _three_datasets(data)
     token_cache.cache_tokens(data, tmp_path / "cache", _patch_tokens, encoder_id={"name": "patches"},
-                             image_size=8, dtype="float32", batch_size=4, progress=False)
+                             image_size=8, dtype="float32", batch_size=16, progress=False)
+    steps = []
+    real_step = probe_mod._train_step
+
+    def counting_step(*args, **kw):
+        steps.append(float(args[5]))  # the lr argument
+        return real_step(*args, **kw)
+
+    monkeypatch.setattr(probe_mod, "_train_step", counting_step)
     out = tmp_path / "probe"
-    argv = ["probe", "--cache", str(tmp_path / "cache"), "--data", str(data), "--dataset", "recon",
-            "--out", str(out), "--ks", "1", "2", "--epochs", "1", "--batch", "8"]
-    assert main(argv) == 0
-    assert "| 1 (0.25 s) |" in capsys.readouterr().out
-    r2 = json.loads((out / "probe_r2.json").read_text())["r2"]
-    assert set(r2) == {"1", "2"} and (out / "probe_r2.png").is_file()
-    # A cache without this dataset: a clear error naming what to run, exit code 2.
-    assert main([*argv[:2], str(tmp_path / "nocache"), *argv[3:]]) == 2
+    base = ["probe", "--data", str(data), "--out", str(out), "--batch", "8"]
+    assert main([*base, "--cache", str(tmp_path / "cache"), "--eval-every", "4"]) == 0
+    assert "| 2 (0.5 s) |" in capsys.readouterr().out
+    saved = json.loads((out / "probe_r2.json").read_text())
+    assert len(steps) == 20 and steps == pytest.approx([1e-4] * 20, rel=1e-6)
+    recipe = saved["recipe"]
+    assert (recipe["schedule"], recipe["encoder"], recipe["datasets"]) == ("constant", "tokens",
+                                                                            ["recon", "sacson", "scand"])
+    assert list(saved["training"]["2"]) == ["plain"]  # one probe; the controls trained nothing
+    fit = saved["training"]["2"]["plain"]
+    assert fit["steps"] == 20 and fit["lr"] == {"min": pytest.approx(1e-4), "max": pytest.approx(1e-4)}
+    evals = {e["step"]: e["r2_z"] for e in fit["evaluations"]}
+    assert list(evals) == [4, 8, 12, 16, 20]
+    assert fit["best_step"] == max(evals, key=evals.get) < 20  # an early step wins on this data
+    r2 = saved["r2"]["2"]
+    assert r2["plain"] == evals[fit["best_step"]] != evals[20]  # the best parameters were reloaded
+    assert set(r2) == {"plain", "spatial_shuffle", "action_shuffle"} and all(np.isfinite(list(r2.values())))
+    md = (out / "probe_r2.md").read_text()
+    assert "Controls are test-time" in md and f"step {fit['best_step']} of 20" in md
+
+    # --encoder pixels: the authors' pixel features, the 224x224 frame in [-1, 1] as [224 * 224, 3].
+    frame = FramePixels(nwm_format.load_split(data, "recon", "test")[0])[1]
+    assert frame.shape == (224 * 224, 3) and np.allclose(frame, (220 - 6) / 255 * 2 - 1, atol=2 / 255)
+    steps.clear()
+    assert main([*base, "--encoder", "pixels", "--epochs", "1", "--controls", "plain"]) == 0
+    assert json.loads((out / "probe_r2.json").read_text())["recipe"]["encoder"] == "pixels" and len(steps) == 4
+    # --encoder cls with a random encoder folder: one [1, D] CLS token a frame.
+    _random_cls_encoder(tmp_path / "enc")
+    assert main([*base, "--encoder", "cls", "--encoder-dir", str(tmp_path / "enc"), "--epochs", "1",
+                 "--controls", "plain"]) == 0
+    saved = json.loads((out / "probe_r2.json").read_text())
+    assert saved["recipe"]["encoder"] == "cls" and np.isfinite(saved["r2"]["2"]["plain"])
+    capsys.readouterr()
+
+    # Clear errors, exit code 2: a data root without the authors' three datasets names what is
+    # missing and the flag to use; a missing frame is named before any training; so is a cache
+    # that lacks a trajectory.
+    (data / "scand").rename(tmp_path / "scand_away")
+    assert main([*base, "--cache", str(tmp_path / "cache")]) == 2
+    err = capsys.readouterr().err
+    assert "'scand'" in err and "--datasets" in err
+    (data / "recon" / "t0" / "3.jpg").unlink()
+    steps.clear()
+    assert main([*base, "--encoder", "pixels", "--datasets", "recon", "sacson"]) == 2
+    assert str(data / "recon" / "t0" / "3.jpg") in capsys.readouterr().err and not steps
+    assert main([*base, "--cache", str(tmp_path / "nocache"), "--datasets", "recon"]) == 2
     assert "cache-tokens" in capsys.readouterr().err
