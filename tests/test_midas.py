@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval.nets import midas
+from rae_nwm_jax.eval.nets.torch_weights import MissingWeightsError
 from torch_reference.midas_dpt import DPTDepth, depth_l1, randomize_
 
 # DPT_Large's structure (patch 16, 4 hooked blocks, project readout, x4/x2/x1/x1/2 reassembly, 4 fusion
@@ -81,11 +82,11 @@ def test_converter_names_unknown_missing_and_misshaped_keys(tiny):
 
 
 def test_missing_weights_name_the_file_and_where_looked(tmp_path):
-    with pytest.raises(InputFileNotFoundError) as e:
+    with pytest.raises(MissingWeightsError) as e:
         midas.midas_depth_metric(tmp_path)
     assert str(tmp_path / "dpt_large_384.pt") in str(e.value)
     assert str(tmp_path / "hub" / "checkpoints" / "dpt_large_384.pt") in str(e.value)
-    with pytest.raises(InputFileNotFoundError, match="elsewhere.pt"):
+    with pytest.raises(MissingWeightsError, match="elsewhere.pt"):
         midas.load_midas(tmp_path / "elsewhere.pt")
 
 

@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from rae_nwm_jax.encoders.resize import resize_bicubic
-from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax.errors import InvalidInputError
+from rae_nwm_jax.eval.nets.torch_weights import MissingWeightsError
 
 CHECKPOINT_FILE = "dpt_large_384.pt"
 MIDAS_MEAN = MIDAS_STD = 0.5  # the authors' DepthConsistencyMetric buffers (DPT_Large's own transform)
@@ -284,7 +285,7 @@ def find_checkpoint(path) -> Path:
     for candidate in looked:
         if candidate.is_file():
             return candidate
-    raise InputFileNotFoundError(
+    raise MissingWeightsError(
         f"MiDaS DPT_Large weights not found: looked for {' and '.join(map(str, looked))}. Download "
         f"https://github.com/isl-org/MiDaS/releases/download/v3/{CHECKPOINT_FILE} on a machine with internet "
         "and put it there (nothing is downloaded here)")
@@ -304,8 +305,7 @@ def load_midas(path, cfg: MidasConfig = DPT_LARGE) -> dict:
 
 # --- conversion (names and layouts only) ---------------------------------------------------------
 
-# torch weight -> flax leaf: the axis permutation and the leaf's name (biases are copied).
-_LAYOUTS = {
+_LAYOUTS = {  # torch weight -> (axis permutation, flax leaf name); biases are copied
     "linear": ((1, 0), "kernel"),  # [out, in] -> [in, out]
     "conv": ((2, 3, 1, 0), "kernel"),  # [out, in, kh, kw] -> [kh, kw, in, out]
     "norm": (None, "scale"),
