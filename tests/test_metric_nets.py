@@ -102,8 +102,8 @@ def test_inception_converter_names_bad_keys(inception_home):
     assert "wrong shapes: Conv2d_1a_3x3.conv.weight (32, 3, 5, 5)" in msg
     assert "AuxLogits" not in msg and "fc.weight" not in msg and "num_batches" not in msg
     with pytest.raises(pm.MissingWeightsError, match=tw.INCEPTION_FILE) as e:
-        tw.load_inception(home / "nowhere")
-    assert str(home / "nowhere" / tw.INCEPTION_FILE) in str(e.value) or "nowhere" in str(e.value)
+        tw.load_inception(home)  # a folder without the file
+    assert str(home / tw.INCEPTION_FILE) in str(e.value)
 
 
 def test_lpips_matches_the_lpips_package_forward(lpips_files):
