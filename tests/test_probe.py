@@ -12,8 +12,8 @@ import pytest
 from rae_nwm_jax.eval import probe as probe_mod
 from rae_nwm_jax.eval.trajectories import Trajectory
 from rae_nwm_jax.eval.probe import (LinearDynamicsProbe, ProbeConfig, ProbePairs,
-                                    evaluate_probe, fit_probe, global_r2, probe_pairs, probe_r2_curve)
-from rae_nwm_jax.eval.probe_report import write_probe_report
+                                    evaluate_probe, fit_probe, global_r2, probe_pairs)
+from rae_nwm_jax.eval.probe_run import probe_r2_curve, write_probe_report
 
 L, D = 4, 8
 

@@ -1,5 +1,6 @@
-"""The probe job end to end: features of the pooled datasets, the fits, and the report that names
-its recipe (``probe_r2.{json,md,png}``; the probe itself is ``eval.probe``)."""
+"""The probe job end to end: features of the pooled datasets, one fit per horizon (or per control),
+the controls, and the report that names its recipe (``probe_r2.{json,md,png}``). The probe, its
+training and its R^2 are ``eval.probe``; the features ``eval.probe_features``."""
 
 from __future__ import annotations
 
@@ -8,11 +9,56 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval import plots
-from rae_nwm_jax.eval.probe import CONTROLS, ProbeConfig, ProbeFit, probe_r2_curve
+from rae_nwm_jax.eval.probe import CONTROLS, ProbeConfig, ProbeFit, evaluate_probe, fit_probe, probe_pairs
 from rae_nwm_jax.eval.probe_features import AUTHORS_DATASETS, load_probe_split
+from rae_nwm_jax.eval.trajectories import Trajectory
+
+ENCODER_NAMES = {"tokens": "RAE tokens (token cache)", "cls": "DINOv2 CLS tokens", "pixels": "224x224 pixels"}
+
+
+def probe_r2_curve(train: Sequence[Trajectory], test: Sequence[Trajectory], ks: Sequence[int],
+                   cfg: ProbeConfig = ProbeConfig(), key=None, controls: Sequence[str] = CONTROLS,
+                   progress: bool = True) -> tuple[dict[int, dict[str, float]], dict[int, dict[str, ProbeFit]]]:
+    """Held-out global R^2 for each horizon ``k`` and control, and the fits behind them:
+    ``({k: {control: r2}}, {k: {trained_control: ProbeFit}})``.
+
+    ``test_time`` (default): one probe per k, trained plainly and selected on ``test``; each control
+    scores that probe. ``per_control``: a probe trained (and selected) per control, with the actions
+    shuffled across all train and test pairs for ``action_shuffle``. ``train`` and ``test`` are
+    different trajectories (the paper's trajectory-level split).
+    """
+    bad = set(controls) - set(CONTROLS)
+    if bad:
+        raise InvalidInputError(f"unknown probe controls {sorted(bad)}; choose from {CONTROLS}")
+    key = jax.random.key(0) if key is None else key
+    results: dict[int, dict[str, float]] = {}
+    fits: dict[int, dict[str, ProbeFit]] = {}
+    for k in ks:
+        tr_pairs, te_pairs = probe_pairs(train, k, cfg.len_traj_pred), probe_pairs(test, k, cfg.len_traj_pred)
+        kk = jax.random.fold_in(key, k)
+        results[int(k)], fits[int(k)] = {}, {}
+        if cfg.controls_training == "test_time":
+            fit = fit_probe(tr_pairs, cfg, kk, eval_pairs=te_pairs, progress=progress)
+            fits[int(k)]["plain"] = fit
+        for c, control in enumerate(controls):
+            ck = jax.random.fold_in(kk, c + 1)
+            shuffle = control == "spatial_shuffle"
+            te = te_pairs
+            if cfg.controls_training == "per_control":
+                tr = tr_pairs
+                if control == "action_shuffle":
+                    rng = np.random.default_rng(np.asarray(jax.random.key_data(ck)).ravel())
+                    tr, te = tr.with_shuffled_actions(rng), te.with_shuffled_actions(rng)
+                fit = fit_probe(tr, cfg, ck, spatial_shuffle=shuffle, eval_pairs=te, progress=progress)
+                fits[int(k)][control] = fit
+            results[int(k)][control] = evaluate_probe(
+                fit.params, te, jax.random.fold_in(ck, 1), batch_size=cfg.batch_size, spatial_shuffle=shuffle,
+                action_shuffle=control == "action_shuffle" and cfg.controls_training == "test_time")
+    return results, fits
 
 
 def _recipe_text(recipe: dict, fits: dict[int, dict[str, ProbeFit]]) -> str:
@@ -20,22 +66,22 @@ def _recipe_text(recipe: dict, fits: dict[int, dict[str, ProbeFit]]) -> str:
     ltp = f"i <= T - 1 - {r['len_traj_pred']}" if r["len_traj_pred"] else "every i with a frame k ahead"
     sched = "constant" if r["schedule"] == "constant" else f"warmup ({r['warmup_frac']:g} of the steps) + cosine"
     clip = f"grad clip {r['grad_clip']:g}" if r["grad_clip"] else "no grad clipping"
-    lines = [f"Recipe: {r['encoder']} features of {', '.join(r['datasets'])} (pooled); pairs start at {ltp}; "
+    lines = [f"- Recipe: {ENCODER_NAMES.get(r['encoder'], r['encoder'])} of {', '.join(r['datasets'])} (pooled); pairs start at {ltp}; "
              f"AdamW lr {r['lr']:g} {sched}, weight decay {r['weight_decay']:g}, {clip}, Huber loss, batch "
              f"{r['batch_size']}, {r['epochs']} epochs."]
     if r["eval_every"] and r["selection"] == "best":
         picked = "; ".join(f"k={k} {c}: step {f.best_step} of {f.steps}" for k, fk in fits.items()
                            for c, f in fk.items())
-        lines.append(f"Model selection: r2_z every {r['eval_every']} steps on the first {r['eval_batches']} test "
+        lines.append(f"- Model selection: r2_z every {r['eval_every']} steps on the first {r['eval_batches']} test "
                      f"batches; the best step's parameters are tested ({picked}).")
     else:
-        lines.append("Model selection: none; the final parameters are tested.")
+        lines.append("- Model selection: none; the final parameters are tested.")
     if r["controls_training"] == "test_time":
-        lines.append("Controls are test-time: the one trained probe, no further training, scored on spatially "
+        lines.append("- Controls are test-time: the one trained probe, no further training, scored on spatially "
                      "shuffled input positions (spatial_shuffle) and on actions shuffled within each test batch "
                      "(action_shuffle).")
     else:
-        lines.append("Controls are trained: a probe per control (spatial_shuffle trained and tested on shuffled "
+        lines.append("- Controls are trained: a probe per control (spatial_shuffle trained and tested on shuffled "
                      "positions, action_shuffle on actions shuffled across all pairs).")
     return "\n".join(lines)
 

@@ -52,7 +52,7 @@ class ProbeJob:
 
 
 def run_probe(job: ProbeJob) -> RunResult:
-    from rae_nwm_jax.eval.probe_report import run_probe as probe
+    from rae_nwm_jax.eval.probe_run import run_probe as probe
 
     results, fits, paths = probe(job.data, job.out, datasets=job.datasets, ks=job.ks, encoder=job.encoder,
                                  cache=job.cache, encoder_dir=job.encoder_dir, cfg=job.probe, controls=job.controls,
