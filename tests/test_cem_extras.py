@@ -130,12 +130,17 @@ def test_motion_prior_shapes_the_plan(plan_on):
     # On, the plan's steps are the prior-blended expansion of mu (the authors apply the prior to the
     # final plan too): with mix 1 and backtrack_allow 0 they never back up along the travel direction.
     res = plan_on
-    want = jax.vmap(lambda m: ts.candidate_actions(m, 4, ON.motion_prior))(res.mu)
-    np.testing.assert_allclose(res.actions, want, atol=1e-7)
-    plain = jax.vmap(lambda m: ts.candidate_actions(m, 4))(res.mu)
+
+    @jax.jit
+    def expansions(mu):
+        with_prior = jax.vmap(lambda m: ts.candidate_actions(m, 4, ON.motion_prior))(mu)
+        plain = jax.vmap(lambda m: ts.candidate_actions(m, 4))(mu)
+        return with_prior, plain, batched_no_backtrack(plain[..., :2], 0.0, 0.8)
+
+    with_prior, plain, clamped = expansions(res.mu)
+    np.testing.assert_allclose(res.actions, with_prior, atol=1e-7)
     assert not np.allclose(res.actions, plain, atol=1e-6)  # target 2 backs up: the prior matters
-    np.testing.assert_allclose(res.actions[..., :2], jax.vmap(lambda d: no_backtrack(d, 0.0, 0.8))(plain[..., :2]),
-                               atol=1e-7)
+    np.testing.assert_allclose(res.actions[..., :2], clamped, atol=1e-7)
 
 
 # --- pluggable score --------------------------------------------------------------------------
@@ -233,23 +238,31 @@ def test_rollout_traj_names_and_the_authors_lookup_order(tmp_path):
         pl.resolve_problem_list(str(tmp_path / "nope.txt"), split)
 
 
+def _synthetic_cache(root):
+    """3 synthetic recon trajectories of 14 frames (traj_2 is the test split) and their token cache
+    (tokens [14, 4, 3]: each frame's mean colour, repeated)."""
+    from rae_nwm_jax.data import token_cache
+
+    def encode(images):
+        return np.repeat(np.asarray(images, np.float32).mean(axis=(1, 2))[:, None], 4, axis=1)
+
+    nf.write_synthetic_dataset(root, "recon", 3, 14, image_hw=(12, 16), num_test=1)
+    token_cache.cache_tokens(root, root / "cache", encode, encoder_id={"tiny": 1}, image_size=8, batch_size=8,
+                             progress=False)
+
+
 def test_problem_trajectories_load_by_name_and_feed_the_planner(tmp_path, monkeypatch):
     # The authors load listed trajectories by name, whether or not the split lists them: a train
     # trajectory plans; a missing one is one error naming it. The planner is asked exactly the
     # problems given (goal = the token frame `horizon` ahead of each listed start).
-    from rae_nwm_jax.data import token_cache
     from rae_nwm_jax.eval import planning as ep
     from rae_nwm_jax.planning import cem
 
-    from helpers import tiny_encode
-
-    nf.write_synthetic_dataset(tmp_path, "recon", 3, 14, image_hw=(12, 16), num_test=1)
-    token_cache.cache_tokens(tmp_path, tmp_path / "cache", tiny_encode, encoder_id={"tiny": 1}, image_size=8,
-                             batch_size=8, progress=False)
+    _synthetic_cache(tmp_path)
     names = tmp_path / "names.txt"
     names.write_text("traj_2\ntraj_0\n")  # traj_0 is a train trajectory
     trajs = ep.load_problem_trajectories(tmp_path, "recon", pl.read_problem_list(names), cache=tmp_path / "cache")
-    assert [tr.name for tr in trajs] == ["traj_2", "traj_0"] and trajs[1].tokens.shape == (14, 4, 32)
+    assert [tr.name for tr in trajs] == ["traj_2", "traj_0"] and trajs[1].tokens.shape == (14, 4, 3)
     asked = []
 
     def fake_plan(variables, context, goal, mu0, sigma0, key, *, rollout_fn, cfg, mesh):
@@ -277,15 +290,10 @@ def test_plan_runner_takes_the_split_folders_list_like_the_authors(tmp_path, mon
     import types
 
     from rae_nwm_jax import api
-    from rae_nwm_jax.data import token_cache
     from rae_nwm_jax.eval import planning as ep
     from rae_nwm_jax.runners.evaluate import PlanJob, run_plan
 
-    from helpers import tiny_encode
-
-    nf.write_synthetic_dataset(tmp_path, "recon", 3, 14, image_hw=(12, 16), num_test=1)
-    token_cache.cache_tokens(tmp_path, tmp_path / "cache", tiny_encode, encoder_id={"tiny": 1}, image_size=8,
-                             batch_size=8, progress=False)
+    _synthetic_cache(tmp_path)
     nav = _pickle(tmp_path / "data_splits" / "recon" / "test" / pl.NAVIGATION_EVAL, [("traj_0", 3, 4, 4), ("traj_2", 5, 4, 4)])
     wm = types.SimpleNamespace(variables={}, apply_fn=None, cfg=types.SimpleNamespace(context=4),
                                sampler_for=lambda method, steps: types.SimpleNamespace(method=method, num_steps=1))

@@ -31,13 +31,14 @@ EVERY_START = "all"  # `--problems all`: ignore any list in the split folder
 
 @dataclasses.dataclass(frozen=True)
 class ProblemList:
-    """A problem list read from ``source``: the trajectories it names (first-listed order, each once)
-    and, for ``navigation_eval.pkl``, its ``entries`` ``(name, t, min_goal, max_goal)``, one per
-    problem (None for a name list: every start of each listed trajectory, in list order)."""
+    """A problem list read from ``source``: ``names``, the trajectories it names (first-listed order,
+    each once); ``listed``, the names as listed (a name list may repeat one); for a
+    ``navigation_eval.pkl``, its ``entries`` ``(name, t, min_goal, max_goal)``, one per problem (None
+    for a name list: every start of each listed trajectory, in list order)."""
 
     source: Path
     names: tuple[str, ...]
-    listed: tuple[str, ...]  # the names as listed (a name list may repeat one)
+    listed: tuple[str, ...]
     entries: tuple[tuple[str, int, int, int], ...] | None = None
 
 
