@@ -320,6 +320,11 @@ def test_plan_runner_takes_the_split_folders_list_like_the_authors(tmp_path, mon
     res = run_plan(dataclasses.replace(job, problems="all")).results
     assert seen["names"] == ["traj_2"] and seen["starts"] is None
     assert res["problem_list"] is None and res["problems"] == 1  # t = 3 only: every 8, t + 4 < 14
+    # A crafted list is refused, naming it, before the world model is loaded.
+    monkeypatch.setattr(api, "load_world_model", lambda *a, **k: pytest.fail("loaded the world model"))
+    crafted = _pickle(tmp_path / "crafted.pkl", [_CreatesFile(tmp_path / "pwned")])
+    with pytest.raises(ValueError, match=r"crafted\.pkl: refused to load io\.open"):
+        run_plan(dataclasses.replace(job, problems=str(crafted)))
 
 
 # --- Matterport3D / Habitat-format poses ------------------------------------------------------

@@ -98,7 +98,7 @@ class CEMResult(NamedTuple):
     actions: jax.Array  # [N, H, 3] the plan's per-step actions (normalized dxy, yaw rad)
     trajectory: jax.Array  # [N, H, 2] cumsum of unnormalized dxy, waypoint-spacing units
     final_yaw: jax.Array  # [N] sum of per-step yaws, radians
-    score: jax.Array  # [N] DINO distance of the plan's final predicted latent to the goal
+    score: jax.Array  # [N] score (score_fn; DINO distance by default) of the plan's final predicted latent
     elite_scores: jax.Array  # [N, S, K] elite scores of each optimisation step, ascending
 
 

@@ -76,25 +76,28 @@ def run_plan(job: PlanJob) -> RunResult:
     from rae_nwm_jax.planning import PRIORS, WorldModelRollout, get_prior
     from rae_nwm_jax.planning import problems as pl
 
-    wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
-    if not job.ignore_normalization:
-        check_token_normalization(wm, TokenCache(job.cache).normalized, f"token cache {job.cache}")
-    prior = get_prior(job.prior or (job.dataset if job.dataset in PRIORS else "default"))
+    # The problem list is read (and refused if bad) before the world model is loaded.
     split_root = job.split_root
     if split_root is None and (job.problems in (None, pl.EVERY_START) or nwm_format.has_split_root(job.data)):
         split_root = nwm_format.default_split_root(job.data)  # an explicit list needs no split folder
     split_dir = Path(split_root or ".") / job.dataset / job.split
-    source, starts, outside = pl.resolve_problem_list(job.problems, split_dir), None, 0
-    if source is None:
+    source, problems, outside = pl.resolve_problem_list(job.problems, split_dir), None, 0
+    if source is not None:
+        problems = pl.read_problem_list(source)
+        if split_root is not None and (split_dir / "traj_names.txt").is_file():
+            outside = len(set(problems.names) - set(nwm_format.read_split(split_root, job.dataset, job.split)))
+    wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
+    if not job.ignore_normalization:
+        check_token_normalization(wm, TokenCache(job.cache).normalized, f"token cache {job.cache}")
+    prior = get_prior(job.prior or (job.dataset if job.dataset in PRIORS else "default"))
+    if problems is None:
+        starts = None
         trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=split_root,
                                   spacing=job.spacing, dtype=None)
     else:
-        problems = pl.read_problem_list(source)
         trajs = load_problem_trajectories(job.data, job.dataset, problems, cache=job.cache, spacing=job.spacing)
         starts = pl.problem_starts(problems, [tr.name for tr in trajs], [len(tr) for tr in trajs],
                                    horizon=job.cem.horizon, context=wm.cfg.context, every=job.every)
-        if split_root is not None and (split_dir / "traj_names.txt").is_file():
-            outside = len(set(problems.names) - set(nwm_format.read_split(split_root, job.dataset, job.split)))
     sampler = wm.sampler_for(job.sampler, job.sampler_steps)
     rows, run = compare_planners(
         wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, sampler),
