@@ -1,12 +1,12 @@
 """Linear dynamics probe: analytic R^2 on synthetic linear systems, controls, pairs, the authors'
 recipe (REFERENCE.md section 12) end to end through ``rae-nwm probe``, report."""
 
+import dataclasses
 import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from rae_nwm_jax.eval import probe as probe_mod
@@ -158,24 +158,61 @@ def test_job_defaults_are_the_authors():
     assert job.encoder == "tokens"  # config/probe.yaml encoder.type rae
 
 
-def test_grad_clip_bounds_the_gradient_adam_sees():
-    # torch.nn.utils.clip_grad_norm_(params, 1.0) before AdamW: after one step from zero moments
-    # Adam's first moment is (1 - b1) * clipped grad, so its global norm is 0.1 * 1.0 exactly.
-    # Shapes and statics as the CLI test's (batch 8, L 4, D 8): one compiled step serves both.
+def _torch_probe_steps(params, batches, *, lr, weight_decay, clip):
+    """The authors' training step (train_probe.py + probe.py) in torch: a 1x1 Conv2d A with bias on
+    the [B, D, h, w] token map, a bias-free Linear B, F.smooth_l1_loss, clip_grad_norm_, AdamW."""
+    import torch
+    import torch.nn.functional as F
+
+    A = torch.nn.Conv2d(D, D, 1, bias=True)
+    B = torch.nn.Linear(3, D, bias=False)
+    with torch.no_grad():
+        A.weight.copy_(torch.tensor(np.asarray(params["A"]["kernel"]).T[:, :, None, None]))
+        A.bias.copy_(torch.tensor(np.asarray(params["A"]["bias"])))
+        B.weight.copy_(torch.tensor(np.asarray(params["B"]["kernel"]).T))
+    opt = torch.optim.AdamW([*A.parameters(), *B.parameters()], lr=lr, weight_decay=weight_decay)
+    for z, a, zn in batches:
+        zt = torch.tensor(z).transpose(1, 2).reshape(len(z), D, 2, 2)
+        pred = zt + A(zt) + B(torch.tensor(a)).view(len(z), D, 1, 1)
+        loss = F.smooth_l1_loss(pred.flatten(2).transpose(1, 2), torch.tensor(zn))
+        opt.zero_grad()
+        loss.backward()
+        if clip:
+            torch.nn.utils.clip_grad_norm_([*A.parameters(), *B.parameters()], clip)
+        opt.step()
+    return {"A": {"kernel": A.weight.detach().numpy()[:, :, 0, 0].T, "bias": A.bias.detach().numpy()},
+            "B": {"kernel": B.weight.detach().numpy().T}}
+
+
+def test_train_step_matches_the_authors_torch_step():
+    # 6 steps from a random (non-zero, so weight decay acts) probe against torch's AdamW with
+    # clip_grad_norm_ and smooth_l1 (beta 1) on the 2x2 token map. The token scale alternates between
+    # 100 and 1 (Huber's gradient grows with |z|), so the gradient norm is clipped on some steps only
+    # and Adam's moments see it.
+    # lr 0.1 (not the recipe's 1e-4) so weight decay and clipping move the parameters far beyond the
+    # tolerance; the update rule does not depend on the lr. Tolerance 1e-5 absolute (float32 sums);
+    # the torch run without clipping differs by > 1e-3. Shapes and statics as the CLI test's.
     rng = np.random.default_rng(0)
-    z = 100 * rng.normal(size=(8, L, D)).astype(np.float32)
-    a = rng.normal(size=(8, 3)).astype(np.float32)
     model = probe_mod._probe_model(D, True)
-    params, opt_state = probe_mod._zero_state(model, ProbeConfig(), z, a)  # wd 0.01, clip 1.0
-    # The raw gradient at zero init with a 100-unit error: Huber's slope is -1 for every element, so
-    # dL/dA = -sum_{b,l} z / n, dL/dbias = -B L / n, dL/dB = -L sum_b a / n (n = B L D).
-    n = z.size
-    raw = np.sqrt(np.sum((z.sum((0, 1)) / n) ** 2) * D + D * (8 * L / n) ** 2 + D * np.sum((L * a.sum(0) / n) ** 2))
-    assert raw > 10
-    _, opt_state, _ = probe_mod._train_step(params, opt_state, z, a, z + 100.0, np.float32(1e-4), None, model=model,
-                                            weight_decay=0.01, grad_clip=1.0, delta=1.0)
-    adam = next(s for s in jax.tree.leaves(opt_state, is_leaf=lambda x: hasattr(x, "mu")) if hasattr(s, "mu"))
-    assert float(optax.tree.norm(adam.mu)) == pytest.approx(0.1, rel=1e-5)
+    batches = []
+    for i in range(6):
+        z = (100.0 if i % 2 == 0 else 1.0) * rng.normal(size=(8, L, D)).astype(np.float32)
+        a = rng.normal(size=(8, 3)).astype(np.float32)
+        batches.append((z, a, z + rng.normal(size=z.shape).astype(np.float32)))
+    cfg = ProbeConfig()  # weight decay 0.01, clip 1.0, Huber delta 1
+    _, opt_state = probe_mod._zero_state(model, cfg, batches[0][0], batches[0][1])
+    params = {"A": {"kernel": rng.normal(size=(D, D)).astype(np.float32), "bias": rng.normal(size=D).astype(np.float32)},
+              "B": {"kernel": rng.normal(size=(3, D)).astype(np.float32)}}
+    want = _torch_probe_steps(params, batches, lr=0.1, weight_decay=cfg.weight_decay, clip=cfg.grad_clip)
+    unclipped = _torch_probe_steps(params, batches, lr=0.1, weight_decay=cfg.weight_decay, clip=0.0)
+    for z, a, zn in batches:
+        params, opt_state, _ = probe_mod._train_step(params, opt_state, z, a, zn, np.float32(0.1), None, model=model,
+                                                     weight_decay=cfg.weight_decay, grad_clip=cfg.grad_clip,
+                                                     delta=cfg.huber_delta)
+    got, ref, off = (jax.tree.leaves(t) for t in (params, want, unclipped))
+    for g, w, u in zip(got, ref, off):
+        np.testing.assert_allclose(np.asarray(g), w, atol=1e-5)
+    assert max(np.abs(w - u).max() for w, u in zip(ref, off)) > 1e-3
 
 
 def test_action_shuffle_control_permutes_within_each_test_batch(system):
@@ -217,7 +254,7 @@ def test_per_control_curve_and_report(tmp_path):
     lrs = fits[2]["plain"].lrs
     assert lrs[0] < lrs.max() == pytest.approx(1e-2, rel=0.05) and lrs[-1] < 0.1 * lrs.max()  # warmup, decay
     paths = write_probe_report(res, tmp_path / "probe", title="synthetic", fits=fits,
-                               recipe={**__import__("dataclasses").asdict(cfg), "encoder": "tokens",
+                               recipe={**dataclasses.asdict(cfg), "encoder": "tokens",
                                        "datasets": ["walks"]})
     saved = json.loads(open(paths["json"]).read())
     assert saved["r2"]["2"]["plain"] == pytest.approx(res[2]["plain"])
@@ -339,3 +376,5 @@ def test_cli_probe_defaults_follow_the_authors_recipe(tmp_path, capsys, monkeypa
     assert str(data / "recon" / "t0" / "3.jpg") in capsys.readouterr().err and not steps
     assert main([*base, "--cache", str(tmp_path / "nocache"), "--datasets", "recon"]) == 2
     assert "cache-tokens" in capsys.readouterr().err
+    assert main([*base, "--datasets", "recon"]) == 2  # --encoder tokens without --cache
+    assert "pass --cache" in capsys.readouterr().err
