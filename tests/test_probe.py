@@ -10,10 +10,17 @@ import numpy as np
 import pytest
 
 from rae_nwm_jax.eval import probe as probe_mod
-from rae_nwm_jax.eval.trajectories import Trajectory
-from rae_nwm_jax.eval.probe import (LinearDynamicsProbe, ProbeConfig, ProbePairs,
-                                    evaluate_probe, fit_probe, global_r2, probe_pairs)
+from rae_nwm_jax.eval.probe import (
+    LinearDynamicsProbe,
+    ProbeConfig,
+    ProbePairs,
+    evaluate_probe,
+    fit_probe,
+    global_r2,
+    probe_pairs,
+)
 from rae_nwm_jax.eval.probe_run import probe_r2_curve, write_probe_report
+from rae_nwm_jax.eval.trajectories import Trajectory
 
 L, D = 4, 8
 
@@ -201,8 +208,9 @@ def test_train_step_matches_the_authors_torch_step():
         batches.append((z, a, z + rng.normal(size=z.shape).astype(np.float32)))
     cfg = ProbeConfig()  # weight decay 0.01, clip 1.0, Huber delta 1
     _, opt_state = probe_mod._zero_state(model, cfg, batches[0][0], batches[0][1])
-    params = {"A": {"kernel": rng.normal(size=(D, D)).astype(np.float32), "bias": rng.normal(size=D).astype(np.float32)},
-              "B": {"kernel": rng.normal(size=(3, D)).astype(np.float32)}}
+    params = {"A": {"kernel": rng.normal(size=(D, D)), "bias": rng.normal(size=D)},
+              "B": {"kernel": rng.normal(size=(3, D))}}
+    params = jax.tree.map(lambda x: x.astype(np.float32), params)
     want = _torch_probe_steps(params, batches, lr=0.1, weight_decay=cfg.weight_decay, clip=cfg.grad_clip)
     unclipped = _torch_probe_steps(params, batches, lr=0.1, weight_decay=cfg.weight_decay, clip=0.0)
     for z, a, zn in batches:

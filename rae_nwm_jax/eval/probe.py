@@ -59,7 +59,7 @@ class LinearDynamicsProbe(nn.Module):
         return z + az + ba[:, None, :]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _probe_model(dim: int, a_bias: bool) -> LinearDynamicsProbe:
     # One instance per shape: Flax modules compare by identity, so reusing it keeps the jitted
     # train/predict steps compiled once across horizons and controls.
@@ -129,11 +129,11 @@ class ProbePairs:
         return (np.asarray(z, np.float32), self.actions[idx].astype(np.float32),
                 np.asarray(zn, np.float32))
 
-    def subset(self, idx) -> "ProbePairs":
+    def subset(self, idx) -> ProbePairs:
         return dataclasses.replace(self, traj=self.traj[idx], src=self.src[idx], dst=self.dst[idx],
                                    actions=self.actions[idx])
 
-    def with_shuffled_actions(self, rng: np.random.Generator) -> "ProbePairs":
+    def with_shuffled_actions(self, rng: np.random.Generator) -> ProbePairs:
         """Actions permuted across all pairs (the ``per_control`` action control)."""
         return dataclasses.replace(self, actions=self.actions[rng.permutation(len(self))])
 
@@ -290,8 +290,9 @@ def fit_probe(pairs: ProbePairs, cfg: ProbeConfig, key, *, spatial_shuffle: bool
             for b in range(steps_per_epoch):
                 z, a, zn = pairs.batch(order[b * bs:(b + 1) * bs])
                 perm = _position_perms(rng, *z.shape[:2]) if spatial_shuffle else None
-                params, opt_state, _ = _train_step(
-                    params, opt_state, z, a, zn, np.float32(lrs[step]), perm, model=model, weight_decay=cfg.weight_decay, grad_clip=cfg.grad_clip, delta=cfg.huber_delta)
+                params, opt_state, _ = _train_step(params, opt_state, z, a, zn, np.float32(lrs[step]), perm,
+                                                   model=model, weight_decay=cfg.weight_decay,
+                                                   grad_clip=cfg.grad_clip, delta=cfg.huber_delta)
                 step += 1
                 bar.update()
                 if held_out is not None and step % cfg.eval_every == 0:

@@ -13,7 +13,14 @@ import numpy as np
 
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval import plots
-from rae_nwm_jax.eval.probe import CONTROLS, ProbeConfig, ProbeFit, evaluate_probe, fit_probe, probe_pairs
+from rae_nwm_jax.eval.probe import (
+    CONTROLS,
+    ProbeConfig,
+    ProbeFit,
+    evaluate_probe,
+    fit_probe,
+    probe_pairs,
+)
 from rae_nwm_jax.eval.probe_features import AUTHORS_DATASETS, load_probe_split
 from rae_nwm_jax.eval.trajectories import Trajectory
 
@@ -66,12 +73,14 @@ def _recipe_text(recipe: dict, fits: dict[int, dict[str, ProbeFit]]) -> str:
     ltp = f"i <= T - 1 - {r['len_traj_pred']}" if r["len_traj_pred"] else "every i with a frame k ahead"
     sched = "constant" if r["schedule"] == "constant" else f"warmup ({r['warmup_frac']:g} of the steps) + cosine"
     clip = f"grad clip {r['grad_clip']:g}" if r["grad_clip"] else "no grad clipping"
-    lines = [f"- Recipe: {ENCODER_NAMES.get(r['encoder'], r['encoder'])} of {', '.join(r['datasets'])} (pooled); pairs start at {ltp}; "
-             f"AdamW lr {r['lr']:g} {sched}, weight decay {r['weight_decay']:g}, {clip}, Huber loss, batch "
-             f"{r['batch_size']}, {r['epochs']} epochs."]
+    features = ENCODER_NAMES.get(r["encoder"], r["encoder"])
+    lines = [(f"- Recipe: {features} of {', '.join(r['datasets'])} (pooled); pairs start at {ltp}; AdamW lr "
+              f"{r['lr']:g} {sched}, weight decay {r['weight_decay']:g}, {clip}, Huber loss, batch {r['batch_size']}, "
+              f"{r['epochs']} epochs.")]
     if r["eval_every"] and r["selection"] == "best":
-        picked = "; ".join(f"k={k} {c}: step {f.best_step} of {f.steps}" for k, fk in fits.items()
-                           for c, f in fk.items())
+        picked = "; ".join(f"k={k} {c}: " + (f"step {f.best_step} of {f.steps}" if f.best_step is not None else
+                                              f"no evaluation in {f.steps} steps, so the final parameters")
+                           for k, fk in fits.items() for c, f in fk.items())
         lines.append(f"- Model selection: r2_z every {r['eval_every']} steps on the first {r['eval_batches']} test "
                      f"batches; the best step's parameters are tested ({picked}).")
     else:
@@ -102,8 +111,10 @@ def write_probe_report(results: dict[int, dict[str, float]], out_dir, *, recipe:
     paths = plots.write_report(out_dir, "probe_r2", saved, rows, title=title, intro=intro, first_col="k (frames)")
     ks = sorted(results)
     paths["png"] = Path(out_dir) / "probe_r2.png"
-    sub = "" if recipe is None else (f"\n{recipe['encoder']}, lr {recipe['schedule']}, "
-                                     f"{'test-time' if recipe['controls_training'] == 'test_time' else 'trained'} controls")
+    sub = ""
+    if recipe is not None:
+        controls = "test-time" if recipe["controls_training"] == "test_time" else "trained"
+        sub = f"\n{recipe['encoder']}, lr {recipe['schedule']}, {controls} controls"
     plots.plot_curves(paths["png"], ks, {c: {"y": [results[k][c] for k in ks]} for c in results[ks[0]]},
                       xlabel="k (frames)", ylabel="global R$^2$", title=title + sub)
     return paths

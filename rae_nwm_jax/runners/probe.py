@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 
-from rae_nwm_jax.eval.probe import CONTROL_TRAINING, CONTROLS, SCHEDULES, SELECTIONS, ProbeConfig
+from rae_nwm_jax.eval.probe import (
+    CONTROL_TRAINING,
+    CONTROLS,
+    SCHEDULES,
+    SELECTIONS,
+    ProbeConfig,
+)
 from rae_nwm_jax.eval.probe_features import AUTHORS_DATASETS, ENCODERS
 from rae_nwm_jax.options import option
 from rae_nwm_jax.runners import RunResult
