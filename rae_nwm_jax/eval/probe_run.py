@@ -77,6 +77,9 @@ def _recipe_text(recipe: dict, fits: dict[int, dict[str, ProbeFit]]) -> str:
     lines = [(f"- Recipe: {features} of {', '.join(r['datasets'])} (pooled); pairs start at {ltp}; AdamW lr "
               f"{r['lr']:g} {sched}, weight decay {r['weight_decay']:g}, {clip}, Huber loss, batch {r['batch_size']}, "
               f"{r['epochs']} epochs.")]
+    if r.get("tokens_rae_normalized") is False:
+        lines.append("- Note: the token cache is not RAE-normalized; the authors' probe reads RAE-normalized tokens "
+                     "(cache them with the encoder's stats).")
     if r["eval_every"] and r["selection"] == "best":
         picked = "; ".join(f"k={k} {c}: " + (f"step {f.best_step} of {f.steps}" if f.best_step is not None else
                                               f"no evaluation in {f.steps} steps, so the final parameters")
@@ -143,6 +146,13 @@ def run_probe(data_root, out_dir, *, datasets: Sequence[str] = AUTHORS_DATASETS,
                                    progress=progress)
     recipe = {**dataclasses.asdict(cfg), "encoder": encoder, "datasets": list(datasets), "ks": list(ks),
               "controls": list(controls), "seed": seed}
+    if encoder == "tokens":
+        from rae_nwm_jax.data.token_cache import TokenCache
+
+        # The authors' probe reads RAE-normalized tokens (their RAE config's stat.pt).
+        recipe["tokens_rae_normalized"] = TokenCache(cache).normalized
+    if cls_encoder is not None:
+        recipe["cls_encoder"] = {"folder": str(encoder_dir), "model_type": cls_encoder.cfg.model_type}
     paths = write_probe_report(results, out_dir, recipe=recipe, fits=fits,
                                title=f"{'+'.join(datasets)}: linear dynamics probe ({encoder})")
     return results, fits, paths
