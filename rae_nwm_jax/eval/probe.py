@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import flax.linen as nn
 import jax
@@ -101,6 +103,11 @@ class ProbeConfig:
             raise InvalidInputError("probe len_traj_pred, eval_every and grad_clip must be >= 0")
 
 
+@functools.cache
+def _reader_pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=min(16, os.cpu_count() or 1), thread_name_prefix="probe-frames")
+
+
 @dataclasses.dataclass
 class ProbePairs:
     """Pairs ``(z_src, a, z_dst)``: pair j takes ``tokens[traj[j]][src[j]] -> [dst[j]]`` with ``actions[j]``."""
@@ -121,11 +128,15 @@ class ProbePairs:
     def batch(self, idx):
         """``(z [B, L, D], a [B, 3], z_next [B, L, D])`` float32 for pair indices ``idx [B]``."""
         tr, s, d = self.traj[idx], self.src[idx], self.dst[idx]
-        if len(self.tokens) == 1:
+        if len(self.tokens) == 1 and not getattr(self.tokens[0], "decodes_frames", False):
             z, zn = self.tokens[0][s], self.tokens[0][d]
         else:
-            z = np.stack([self.tokens[i][t] for i, t in zip(tr, s)])
-            zn = np.stack([self.tokens[i][t] for i, t in zip(tr, d)])
+            items = [(i, t) for i, t in zip(np.concatenate([tr, tr]), np.concatenate([s, d]))]
+            if getattr(self.tokens[0], "decodes_frames", False):  # JPEG decoding releases the GIL
+                rows = list(_reader_pool().map(lambda it: self.tokens[it[0]][it[1]], items))
+            else:
+                rows = [self.tokens[i][t] for i, t in items]
+            z, zn = np.stack(rows[:len(idx)]), np.stack(rows[len(idx):])
         return (np.asarray(z, np.float32), self.actions[idx].astype(np.float32),
                 np.asarray(zn, np.float32))
 

@@ -34,7 +34,9 @@ AUTHORS_DATASETS = ("recon", "sacson", "scand")  # config/probe.yaml's datasets,
 class FramePixels:
     """One trajectory's frames as probe tokens ``[T][S * S, 3]`` float32 in ``[-1, 1]``, decoded when
     indexed (``pixels[t]`` or ``pixels[times]``); a missing or corrupt frame raises ``DataError``
-    naming the file."""
+    naming the file. ``ProbePairs.batch`` reads such frames on a thread pool (``decodes_frames``)."""
+
+    decodes_frames = True
 
     def __init__(self, traj: nwm_format.Trajectory, size: int = nwm_format.IMAGE_SIZE):
         self.traj, self.size = traj, size
