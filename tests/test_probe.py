@@ -361,12 +361,12 @@ def test_cli_probe_defaults_follow_the_authors_recipe(tmp_path, capsys, monkeypa
     frame = FramePixels(nwm_format.load_split(data, "recon", "test")[0])[1]
     assert frame.shape == (224 * 224, 3) and np.allclose(frame, (220 - 6) / 255 * 2 - 1, atol=2 / 255)
     steps.clear()
-    assert main([*base, "--encoder", "pixels", "--epochs", "1", "--controls", "plain"]) == 0
-    assert json.loads((out / "probe_r2.json").read_text())["recipe"]["encoder"] == "pixels" and len(steps) == 4
+    one = ["--datasets", "recon", "--epochs", "1", "--controls", "plain"]  # pooling is checked above
+    assert main([*base, "--encoder", "pixels", *one]) == 0
+    assert json.loads((out / "probe_r2.json").read_text())["recipe"]["encoder"] == "pixels" and len(steps) == 1
     # --encoder cls with a random encoder folder: one [1, D] CLS token a frame.
     _random_cls_encoder(tmp_path / "enc")
-    assert main([*base, "--encoder", "cls", "--encoder-dir", str(tmp_path / "enc"), "--epochs", "1",
-                 "--controls", "plain"]) == 0
+    assert main([*base, "--encoder", "cls", "--encoder-dir", str(tmp_path / "enc"), *one, "--encode-batch", "16"]) == 0
     saved = json.loads((out / "probe_r2.json").read_text())
     assert saved["recipe"]["encoder"] == "cls" and np.isfinite(saved["r2"]["2"]["plain"])
     capsys.readouterr()
