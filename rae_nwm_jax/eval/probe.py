@@ -275,7 +275,8 @@ class ProbeFit:
 
 def fit_probe(pairs: ProbePairs, cfg: ProbeConfig, key, *, spatial_shuffle: bool = False,
               eval_pairs: ProbePairs | None = None, progress: bool = True) -> ProbeFit:
-    """Train a probe on ``pairs`` for ``cfg.epochs`` epochs of full batches (reshuffled each epoch).
+    """Train a probe on ``pairs`` for ``cfg.epochs`` epochs of full batches (reshuffled each epoch;
+    fewer pairs than a batch make one batch of all of them, where the authors' loader would run no step).
 
     With ``eval_pairs``, every ``cfg.eval_every`` steps ``r2_z`` is scored on their first
     ``cfg.eval_batches`` batches (in order, as the authors' unshuffled test loader) under the same
