@@ -20,6 +20,8 @@ TINY = [
     # One block in the world model and the random encoder: every stage still runs, and compiling
     # (most of this run) costs a third less.
     "model.depth=1", "demo.random_encoder.num_hidden_layers=1",
+    # Two evaluation seeds: the claims' seed averaging runs; the diagnosis scores 4 prior samples.
+    "demo.eval_seeds=(0, 1)", "demo.plan_elites=2", "demo.diagnosis_samples=4",
 ]
 
 
@@ -72,6 +74,29 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     assert TokenCache(out / "tokens" / "cache").normalized is False
     assert trained_token_normalization(out / "train_flow") is False
     assert '"num_steps": 4' in report  # the exact configs are in the report
+    # Every claim row (paired difference, interval, verdict) is metrics.json's, over both seeds.
+    from rae_nwm_jax.demo.claims import fmt
+
+    claims = saved["claims"]
+    assert claims["seeds"] == [0, 1]
+    rows = [(n, w, c, "windows") for w, r in claims["open_loop"].items() for n, c in r.items()]
+    rows += [(f"{n} ({m})", "planning", c, "problems") for m, r in claims["planning"].items() for n, c in r.items()]
+    assert len(rows) == 3 * len(table) + 8
+    for name, where, c, unit in rows:
+        name = name if unit == "problems" else f"{name} (DINO distance)"
+        assert f"| {name} | {where} | {fmt(c)} | {c['units']} {unit} | {c['verdict']} |" in report
+        assert c["seeds"] == (1 if name.startswith("DINO-Reg - ") else 2)  # DINO-Reg alone draws nothing
+        assert c["lo"] <= c["mean"] <= c["hi"]
+        assert c["verdict"] == ("holds" if c["hi"] < 0 else "fails" if c["lo"] > 0 else "inside the noise")
+    # The planning claims are over every held-out problem of both seeds' runner reports.
+    per = json.loads((ev / "planning" / "plan_metrics.json").read_text())["per_problem"]
+    assert claims["planning"]["ate"]["CEM + RAE-NWM (flow, Euler) - prior mean"]["units"] == len(per["problems"])
+    # A DINO-Reg run records its one-evaluation sampler, so every command runs it as DINO-Reg by default.
+    from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.flow.samplers import SamplerConfig
+
+    assert load_world_model(out / "train_dino_reg").sampler == SamplerConfig("dino_reg", 1)
+    assert load_world_model(out / "train_flow").sampler is None
 
 
 def test_rerun_reuses_finished_stages(demo_dir):

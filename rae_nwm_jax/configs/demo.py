@@ -36,11 +36,19 @@ def get_config():
         "rollout_steps": 8,  # one frame per step: a 2 s sequential rollout
         "eval_windows": 24,
         "sampler_steps": 12,  # Euler steps per prediction (the reference's 49 costs 4x more)
-        "plan_problems": 8,
+        # Evaluation noise (the flow sampler's and CEM's draws) over these seeds; every claim in the
+        # report is a paired difference with a 95 % interval over windows / problems, seeds averaged.
+        "eval_seeds": (0, 1, 2),
+        "plan_problems": None,  # every held-out problem: a start every `plan_every` frames (the authors' 8)
+        "plan_every": 8,
         "plan_horizon": 8,
         "plan_stride": 4,  # frames per world-model step inside CEM (2 predictions per candidate)
         "plan_samples": 48,
         "plan_iterations": 2,
+        # 12 of 48: with the demo's weakly position-informative score, 3 elites (the authors') follow
+        # the score's noise (ATE 2.33 vs the prior mean's 1.68 on 66 problems) and 12 do not (1.68).
+        "plan_elites": 12,
+        "diagnosis_samples": 64,  # prior samples per problem scored for the planning-score diagnosis
         "nav_episodes": 4,
         "nav_max_steps": 12,
         "nav_samples": 32,

@@ -10,7 +10,8 @@ from pathlib import Path
 
 from rae_nwm_jax.demo.report import open_loop_rows, plot_losses, plot_open_loop
 from rae_nwm_jax.eval import plots
-from rae_nwm_jax.demo.stages import CEM, FLOW, Stage, _log
+from rae_nwm_jax.demo.claims import claims_of
+from rae_nwm_jax.demo.stages import CEM, FLOW, REG, Stage, _log
 
 
 def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dict, key) -> Path:
@@ -28,6 +29,27 @@ def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dic
     fig, _ = strips.rollout_strip(flow, tr, steps, key, SamplerConfig("euler", d["sampler_steps"]), pool=[tr],
                                   panels=steps)
     return plots.save(fig, path, dpi=90)
+
+
+def diagnose_scores(d: dict, data: Stage, tokens: Stage, prior, cem, models: dict, seed: int) -> dict:
+    """``eval.planning_diagnostics.score_informativeness`` of each world model on the planning problems."""
+    import jax
+
+    from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.data.miniworld import DATASET
+    from rae_nwm_jax.eval.planning_diagnostics import score_informativeness
+    from rae_nwm_jax.eval.trajectories import load_trajectories
+    from rae_nwm_jax.planning import WorldModelRollout
+
+    trajs = load_trajectories(data.dir, DATASET, "test", cache=tokens.dir / "cache")
+    out = {}
+    for name, (st, sampler) in models.items():
+        wm = load_world_model(st.dir)
+        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(sampler["sampler"], sampler.get("steps")))
+        out[name] = score_informativeness(wm.variables, trajs, rollout_fn=rollout_fn, cfg=cem, prior=prior,
+                                          key=jax.random.key(seed), context=wm.cfg.context, every=d["plan_every"],
+                                          samples=d["diagnosis_samples"], top=cem.num_elites)
+    return out
 
 
 def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, flow: Stage, reg: Stage):
@@ -55,36 +77,48 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     prior = fit_prior(nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET))
     prior_file = str(prior.save(ev.dir / "prior.json"))
     split = {"data": str(data.dir), "dataset": DATASET, "cache": str(tokens.dir / "cache")}
+    seeds = tuple(d["eval_seeds"])
     horizons = tuple(d["eval_horizons"])
-    # The authors' window rule (the same windows for every horizon) with the demo's shorter horizons.
+    # The authors' window rule (the same windows for every horizon) with the demo's shorter horizons;
+    # every window's distance is kept for the paired intervals.
     pred = PredictionConfig(horizons=horizons, rollout_lengths=(d["rollout_steps"],), stride=4,
                             window_frames=max(*horizons, d["rollout_steps"]), max_windows=d["eval_windows"],
-                            batch_size=8)
-    ol, jobs = {}, {}
-    for name, st, sampler in ((FLOW, flow, dict(sampler="euler", steps=d["sampler_steps"])),
-                              ("DINO-Reg", reg, dict(sampler="dino_reg"))):
-        _log(f"open-loop evaluation: {name}")
-        job = EvalJob(checkpoint=str(st.dir), out=str(ev.dir / "open_loop" / st.name), prediction=pred,
-                      seed=d["seed"], **sampler, **split)
-        ol[name] = timed(f"open-loop eval ({name})", run_eval, job).results
-        jobs.setdefault("eval", dataclasses.asdict(job))  # the flow model's: the notebook reruns it
+                            batch_size=8, per_window=True)
+    models = {FLOW: (flow, dict(sampler="euler", steps=d["sampler_steps"])), REG: (reg, dict(sampler="dino_reg"))}
+    ol, ol_seeds, jobs = {}, {FLOW: {}}, {}
+    for name, (st, sampler) in models.items():
+        # DINO-Reg draws nothing: one run is every seed's.
+        for s in seeds if name == FLOW else seeds[:1]:
+            _log(f"open-loop evaluation: {name}, seed {s}")
+            job = EvalJob(checkpoint=str(st.dir), out=str(ev.dir / "open_loop" / f"{st.name}_seed{s}"), prediction=pred,
+                          seed=s, **sampler, **split)
+            res = timed(f"open-loop eval ({name}, seed {s})", run_eval, job).results
+            ol.setdefault(name, res)
+            if name == FLOW:
+                ol_seeds[FLOW][s] = res
+            jobs.setdefault("eval", dataclasses.asdict(job))  # the flow model's first seed: the notebook reruns it
     figures = {"open_loop": plot_open_loop(ev.dir / "dino_vs_horizon.png", ol).name,
                "rollout_strip": timed("rollout strip", rollout_strip, ev.dir / "rollout_strip.png", data, tokens,
-                                      flow.dir, d, jax.random.key(d["seed"])).name,
+                                      flow.dir, d, jax.random.key(seeds[0])).name,
                "loss": plot_losses(ev.dir / "loss_curve.png", {"RAE-NWM (flow matching)": flow.dir,
                                                                "DINO-Reg": reg.dir}).name}
-    _log(f"CEM planning on {d['plan_problems']} held-out problems")
     cem = CEMConfig(num_samples=d["plan_samples"], horizon=d["plan_horizon"], opt_steps=d["plan_iterations"],
-                    rollout_stride=d["plan_stride"])
-    plan_job = PlanJob(checkpoint=str(flow.dir), out=str(ev.dir / "planning"), prior=prior_file, cem=cem,
-                       sampler_steps=d["sampler_steps"], every=4, batch=8, max_problems=d["plan_problems"],
-                       seed=d["seed"], **split)
-    jobs["plan"] = dataclasses.asdict(plan_job)
+                    num_elites=d["plan_elites"], rollout_stride=d["plan_stride"])
+    plans = {FLOW: {}, REG: {}}
+    for name, (st, sampler) in models.items():
+        for s in seeds:
+            _log(f"CEM planning with {name} as the world model, seed {s}")
+            sub = "planning" if (name, s) == (FLOW, seeds[0]) else f"planning_{st.name}_seed{s}"
+            job = PlanJob(checkpoint=str(st.dir), out=str(ev.dir / sub), prior=prior_file, cem=cem,
+                          sampler=sampler["sampler"], sampler_steps=sampler.get("steps"), every=d["plan_every"],
+                          batch=8, max_problems=d["plan_problems"], seed=s, problems="all", **split)
+            jobs.setdefault("plan", dataclasses.asdict(job))
+            plans[name][s] = timed(f"planning ({name}, seed {s})", run_plan, job).results
     # The exact runner jobs, so notebooks/evaluate_checkpoint.ipynb reproduces this report's numbers.
     (ev.dir / "jobs.json").write_text(json.dumps(jobs, indent=1))
-    plan = timed("planning", run_plan, plan_job)
     shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
     figures["plans"] = "plans.png"
+    diagnosis = timed("planning score diagnosis", diagnose_scores, d, data, tokens, prior, cem, models, seeds[0])
     _log(f"closed-loop navigation: {d['nav_episodes']} episodes")
     nav_cfg = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
                         width=d["render"][0], height=d["render"][1], image_size=d["image_size"])
@@ -94,10 +128,13 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         checkpoint=str(flow.dir), encoder=str(encoder_dir), out=str(ev.dir / "navigation"), nav=nav_cfg,
         prior=prior_file, cem=nav_cem, steps=d["sampler_steps"]))
     table = open_loop_rows(ol)
-    rows = plan.results["metrics"]
+    rows = plans[FLOW][seeds[0]]["metrics"]
     metrics = {
         "open_loop": ol, "open_loop_table": table, "planning": rows, "navigation": nav.results["summary"],
-        "prior": plan.results["prior"],
+        "prior": plans[FLOW][seeds[0]]["prior"], "seeds": list(seeds),
+        "planning_seeds": {name: {str(s): r["metrics"] for s, r in by.items()} for name, by in plans.items()},
+        "claims": claims_of(ol_seeds[FLOW], ol[REG], plans, seeds),
+        "diagnosis": diagnosis,
         "checks": {"beats_copy_last_everywhere": all(r[FLOW] < r["copy last frame"] for r in table.values()),
                    "beats_random_ate": rows[CEM]["ate"] < rows["random (prior sample)"]["ate"]},
     }

@@ -69,6 +69,74 @@ def _table(rows: dict[str, dict[str, float]], first: str) -> str:
     return markdown_table(rows, first_col=first)
 
 
+def claims_section(metrics: dict, d: dict) -> list[str]:
+    """The claims table (paired differences, 95 % intervals) and what they show and do not."""
+    from rae_nwm_jax.demo.claims import fmt
+
+    cl = metrics["claims"]
+    seeds = ", ".join(map(str, cl["seeds"]))
+    lines = ["## Claims, with 95 % intervals", "",
+             f"Each row is a paired difference (lower is better for the first method), averaged per unit over "
+             f"the evaluation seeds {seeds} (the sampler's and CEM's noise; one training run per model), with a "
+             "Student-t 95 % interval over the units (evaluation windows or planning problems). "
+             "**holds**: the interval is below zero; **fails**: above; otherwise inside the noise.", "",
+             "| comparison | where | difference [95 % interval] | units | verdict |", "|---|---|---|---|---|"]
+    for where, row in cl["open_loop"].items():
+        for name, c in row.items():
+            lines.append(f"| {name} (DINO distance) | {where} | {fmt(c)} | {c['units']} windows | {c['verdict']} |")
+    for metric, row in cl["planning"].items():
+        for name, c in row.items():
+            lines.append(f"| {name} ({metric}) | planning | {fmt(c)} | {c['units']} problems | {c['verdict']} |")
+    diag = metrics["diagnosis"]
+    lines += ["", "### Is the planning score informative?", "",
+              f"For each planning problem, {next(iter(diag.values()))['samples']} candidates drawn from the CEM prior "
+              "are scored as CEM scores them (the world model's rollout, DINO distance of its last frame to the "
+              "goal). Spearman rank correlation of that score with each candidate's error (1 = the score orders "
+              "candidates exactly by the error), the error of the best-scored candidates next to a random one's, "
+              "and the share of candidates that score better than the logged actions:", "",
+              "| world model | rho(score, ATE) | rho(score, final yaw err) | ATE top / random | yaw err top / random "
+              "| better than logged |", "|---|---|---|---|---|---|"]
+    for name, g in diag.items():
+        m = g["mean"]
+        lines.append(f"| {name} | {m['rho_ate']:.2f} | {m['rho_yaw']:.2f} | {m['top_ate']:.2f} / {m['random_ate']:.2f} "
+                     f"| {m['top_yaw']:.2f} / {m['random_yaw']:.2f} | {m['better_than_logged']:.2f} |")
+    lines += ["", "### What this shows and what it does not", "", *_reading(metrics), ""]
+    return lines
+
+
+def _reading(metrics: dict) -> list[str]:
+    """Plain sentences from the numbers (no verdict is written that the intervals do not give)."""
+    from rae_nwm_jax.demo.stages import FLOW, REG
+
+    cl, diag = metrics["claims"], metrics["diagnosis"]
+    ol = cl["open_loop"]
+    flow_copy = {w: r[f"{FLOW} - copy last"]["verdict"] for w, r in ol.items()}
+    failing = [w for w, v in flow_copy.items() if v != "holds"]
+    reg_1s = next((r[f"{REG} - copy last"] for w, r in ol.items() if w == "direct 1 s"), None)
+    plan = cl["planning"]
+    ate_pm = plan["ate"][f"CEM + {FLOW} - prior mean"]
+    yaw_pm = plan["final_yaw_err"][f"CEM + {FLOW} - prior mean"]
+    vs_reg = plan["ate"][f"CEM + {FLOW} - CEM + {REG}"]
+    g = diag[FLOW]["mean"]
+    out = [
+        f"- Open loop: RAE-NWM is below copy-last with the interval below zero at "
+        f"{len(flow_copy) - len(failing)} of {len(flow_copy)} reported horizons"
+        + (f"; not at {', '.join(failing)}." if failing else "."),
+        (f"- DINO-Reg vs copy-last at 1 s (direct): {reg_1s['mean']:+.3f}, {reg_1s['verdict']}." if reg_1s else
+         "- DINO-Reg vs copy-last at 1 s: not measured (no 1 s horizon)."),
+        f"- Planning, CEM + RAE-NWM vs the prior mean (a plan that never looks at the world model): ATE "
+        f"{ate_pm['mean']:+.3f} ({ate_pm['verdict']}), final yaw error {yaw_pm['mean']:+.3f} ({yaw_pm['verdict']}). "
+        f"The score ranks candidates by final heading (rho {g['rho_yaw']:.2f}) far more than by position "
+        f"(rho {g['rho_ate']:.2f}): here the view tells where the robot looks much better than where it stands, "
+        "so CEM corrects the heading but has little to correct the path with.",
+        f"- CEM + RAE-NWM vs CEM + DINO-Reg on ATE (the paper's claim: RAE-NWM lower): {vs_reg['mean']:+.3f} "
+        f"({vs_reg['verdict']}).",
+        "- Not shown: the spread over training runs (one training seed per model), and anything about "
+        "pretrained DINOv2 features when the encoder is the random stand-in.",
+    ]
+    return out
+
+
 def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict, figures: dict, timings: dict) -> Path:
     checks = metrics["checks"]
     enc_line = ("**Encoder: a randomly initialised small DINOv2 with registers** (no pretrained weights were "
@@ -89,13 +157,17 @@ def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict
         f"**{'yes' if checks['beats_copy_last_everywhere'] else 'NO'}**",
         f"- CEM with the world model beats the random plan on ATE: **{'yes' if checks['beats_random_ate'] else 'NO'}**",
         "",
+        *claims_section(metrics, config["demo"]),
         "## Open-loop prediction (DINO distance, token space; lower is better)", "",
         _table(metrics["open_loop_table"], "horizon"), "",
         f"![DINO distance vs horizon]({figures['open_loop']})", "",
         f"![Rollout strip]({figures['rollout_strip']})", "",
         "## Planning (CEM toward the frame "
         f"{config['demo']['plan_horizon']} steps ahead; waypoint-spacing units, yaw in rad)", "",
+        f"Seed {metrics['seeds'][0]}, {next(iter(metrics['claims']['planning']['ate'].values()))['units']} held-out "
+        "problems (the claims above average the seeds); below, DINO-Reg as the world model on the same problems:", "",
         _table(metrics["planning"], "planner"), "",
+        _table(metrics["planning_seeds"]["DINO-Reg"][str(metrics["seeds"][0])], "planner (DINO-Reg world model)"), "",
         f"![Planned vs true trajectories]({figures['plans']})", "",
         "## Closed-loop image-goal navigation (MiniWorld, held-out layouts; success within 1 m)", "",
         _table(metrics["navigation"], "policy"), "",

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 FLOW = "RAE-NWM (flow, Euler)"  # the world model's name in the open-loop table
+REG = "DINO-Reg"  # the regression baseline's name
 CEM = "CEM + world model"  # the planner's row in run_plan's table
 
 

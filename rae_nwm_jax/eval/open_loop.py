@@ -72,9 +72,10 @@ def _batches(n: int, batch_size: int):
         yield idx, np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
 
 
-def _mean_std(x) -> dict:
+def _mean_std(x, keep: bool = False) -> dict:
     x = np.asarray(x, np.float64)
-    return {"mean": float(x.mean()), "std": float(x.std()), "n": int(x.size)}
+    out = {"mean": float(x.mean()), "std": float(x.std()), "n": int(x.size)}
+    return out | ({"values": x.tolist()} if keep else {})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +98,7 @@ class PredictionConfig:
     batch_size: int = 8
     sampler: SamplerConfig = SamplerConfig()
     metric_size: int = 224  # image metrics compare decoded predictions and real frames at this size
+    per_window: bool = False  # keep each window's DINO distance (and copy-last's) as "values", for paired intervals
 
 
 def rollout_report_steps(length: int, fps: int) -> list[int]:
@@ -159,7 +161,9 @@ class _Decoded:
         out = {k: _mean_std(np.concatenate(v)) for k, v in self.values.items() if v}
         for name, (pred, gt) in self.feats.items():
             if pred:
-                out[name] = {"value": frechet.frechet_distance_from_features(np.concatenate(pred), np.concatenate(gt)),
+                # a feature function may carry its own formula (FID: torcheval's, eval.nets.inception)
+                distance = getattr(self.feature_fns[name], "distance", frechet.frechet_distance_from_features)
+                out[name] = {"value": distance(np.concatenate(pred), np.concatenate(gt)),
                              "n": int(sum(len(p) for p in pred))}
         return out
 
@@ -240,8 +244,8 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
             dists[idx] = np.asarray(dino_distance(pred, gt[idx]))
             if dec is not None:
                 dec.add(np.asarray(pred), gt[idx], _gt_loader(trajs, [wins[j] for j in idx], h))
-        results["direct"][h] = {"seconds": h / FPS, "dino": _mean_std(dists),
-                                "copy_last": _mean_std(dino_distance(ctx[:, -1], gt)),
+        results["direct"][h] = {"seconds": h / FPS, "dino": _mean_std(dists, cfg.per_window),
+                                "copy_last": _mean_std(dino_distance(ctx[:, -1], gt), cfg.per_window),
                                 **(dec.summary() if dec is not None else {})}
     for ri, r in enumerate(cfg.rollout_lengths):
         wins, need = windows_for(r)
@@ -278,8 +282,8 @@ def _evaluate_rollout(apply_fn, variables, trajs, wins, r, fps, cfg, key, make_d
                 d.add(np.asarray(pred[:, s - 1]), fut[idx, s - 1],
                       _gt_loader(trajs, [wins[j] for j in idx], s * per))
     copy = np.asarray(dino_distance(ctx[:, -1:], fut))  # [N, steps]
-    out = {s * per: {"seconds": s * per / FPS, "dino": _mean_std(dists[:, s - 1]),
-                     "copy_last": _mean_std(copy[:, s - 1]), **(decs[s].summary() if decs[s] is not None else {})}
+    out = {s * per: {"seconds": s * per / FPS, "dino": _mean_std(dists[:, s - 1], cfg.per_window),
+                     "copy_last": _mean_std(copy[:, s - 1], cfg.per_window), **(decs[s].summary() if decs[s] is not None else {})}
            for s in report}
     out["per_step_dino_mean"] = dists.mean(axis=0).tolist()
     out["per_step_copy_mean"] = copy.mean(axis=0).tolist()

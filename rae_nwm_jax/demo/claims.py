@@ -1,0 +1,88 @@
+"""The demo's claims as paired differences with 95 % intervals (Student t over windows or problems).
+
+Each claim compares two methods on the same units (evaluation windows or planning problems): the
+per-unit difference is averaged over the evaluation seeds first (the sampler's and CEM's noise), then
+its mean and t-interval are taken over the units. A claim "holds" when the whole interval is below
+zero, "fails" when it is above, and is "inside the noise" when it contains zero.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+def t95(dof: int) -> float:
+    """The 97.5 % quantile of Student's t with ``dof`` degrees of freedom (NaN below 1)."""
+    from scipy.stats import t
+
+    return float(t.ppf(0.975, dof)) if dof >= 1 else math.nan
+
+
+def paired(a, b) -> dict:
+    """``a - b`` for arrays ``[seeds, units]`` (or ``[units]``): mean, 95 % interval, verdict."""
+    a, b = np.atleast_2d(np.asarray(a, np.float64)), np.atleast_2d(np.asarray(b, np.float64))
+    diff = (a.mean(0) - b.mean(0))  # per unit, averaged over seeds
+    n = diff.size
+    mean = float(diff.mean())
+    half = float(t95(n - 1) * diff.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+    lo, hi = mean - half, mean + half
+    verdict = "holds" if hi < 0 else "fails" if lo > 0 else "inside the noise"
+    seed_means = (a - b).mean(1).tolist()  # each seed's own mean difference (the seed-to-seed spread)
+    return {"mean": mean, "lo": lo, "hi": hi, "units": n, "seeds": int(a.shape[0]), "verdict": verdict,
+            "per_seed": seed_means}
+
+
+def interval(x) -> dict:
+    """Mean and 95 % t-interval of ``x [seeds, units]`` averaged over seeds per unit."""
+    x = np.atleast_2d(np.asarray(x, np.float64)).mean(0)
+    half = float(t95(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else math.nan
+    return {"mean": float(x.mean()), "lo": float(x.mean() - half), "hi": float(x.mean() + half), "units": x.size}
+
+
+def fmt(c: dict, digits: int = 3) -> str:
+    return f"{c['mean']:+.{digits}f} [{c['lo']:+.{digits}f}, {c['hi']:+.{digits}f}]"
+
+
+def _values(res: dict, mode: str, h: str, which: str) -> np.ndarray:
+    return np.asarray(res[mode][h][which]["values"])
+
+
+def open_loop_claims(flow_by_seed: dict, reg: dict, flow: str, reg_name: str) -> dict:
+    """``{"<mode> <seconds> s": {"flow - copy": c, "reg - copy": c, "flow - reg": c}}`` per horizon."""
+    first = next(iter(flow_by_seed.values()))
+    out = {}
+    for mode in [m for m in first if m == "direct" or m.startswith("rollout_")]:
+        for h, m in first[mode].items():
+            if not isinstance(m, dict) or "values" not in m.get("dino", {}):
+                continue
+            f = np.stack([_values(r, mode, h, "dino") for r in flow_by_seed.values()])
+            copy, g = _values(first, mode, h, "copy_last"), _values(reg, mode, h, "dino")
+            label = f"{'direct' if mode == 'direct' else 'rollout'} {m['seconds']:g} s"
+            out[label] = {f"{flow} - copy last": paired(f, copy), f"{reg_name} - copy last": paired(g, copy),
+                          f"{flow} - {reg_name}": paired(f, g)}
+    return out
+
+
+def planning_claims(plans: dict, flow: str, reg_name: str, cem_row: str, metrics=("ate", "final_yaw_err")) -> dict:
+    """CEM with each world model against the world-model-free plans and each other, per metric."""
+
+    def per(name, row, metric):
+        return np.stack([np.asarray(r["per_problem"][row][metric]) for r in plans[name].values()])
+
+    out = {}
+    for metric in metrics:
+        f, g = per(flow, cem_row, metric), per(reg_name, cem_row, metric)
+        mean, rand = per(flow, "prior mean", metric), per(flow, "random (prior sample)", metric)
+        out[metric] = {f"CEM + {flow} - prior mean": paired(f, mean),
+                       f"CEM + {flow} - random prior sample": paired(f, rand),
+                       f"CEM + {reg_name} - prior mean": paired(g, mean),
+                       f"CEM + {flow} - CEM + {reg_name}": paired(f, g)}
+    return out
+
+
+def claims_of(flow_by_seed: dict, reg: dict, plans: dict, seeds) -> dict:
+    from rae_nwm_jax.demo.stages import CEM, FLOW, REG
+
+    return {"open_loop": open_loop_claims(flow_by_seed, reg, FLOW, REG),
+            "planning": planning_claims(plans, FLOW, REG, CEM), "seeds": list(seeds)}
