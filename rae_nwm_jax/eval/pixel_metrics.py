@@ -47,7 +47,7 @@ DREAMSIM_SIZE = 224  # dreamsim_args["img_size"]
 # The image-space DINO metric's network: a Hugging Face DINOv2 ViT-B/14 folder without registers
 # (facebook/dinov2-base: the same weights as torch.hub's dinov2_vitb14, which the authors load).
 DINO_METRIC_DIR = "dinov2_vitb14"
-METRICS = ("lpips", "dreamsim", "fid", "fid_pytorch_fid", "dino_image")
+METRICS = ("lpips", "dreamsim", "fid", "fid_pytorch_fid", "dino_image", "depth_l1")
 
 
 def _hub_checkpoint(torch_home, filename: str, what: str) -> Path:
@@ -244,7 +244,8 @@ def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
     Layout of ``weights_dir``: ``torch/hub/checkpoints/{alexnet-owt-7be5be79,
     inception_v3_google-0cc3c7bd, pt_inception-2015-12-05-6726825d}.pth`` (a TORCH_HOME),
     ``lpips/weights/v0.1/alex.pth`` (from the lpips package), ``dreamsim/`` (a dreamsim
-    cache_dir) and ``dinov2_vitb14/`` (a Hugging Face facebook/dinov2-base folder). ``device``
+    cache_dir), ``dinov2_vitb14/`` (a Hugging Face facebook/dinov2-base folder) and
+    ``torch/hub/checkpoints/dpt_large_384.pt`` (MiDaS DPT_Large, for ``depth_l1``). ``device``
     is the torch device of the PyTorch metrics (dreamsim, fid_pytorch_fid).
     """
     root = Path(weights_dir)
@@ -262,4 +263,8 @@ def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
         feature_fns["fid_pytorch_fid"] = pytorch_fid_features(root / "torch", device)
     if "dino_image" in names:
         image_metrics["dino_image"] = dino_image_metric(root / DINO_METRIC_DIR)
+    if "depth_l1" in names:
+        from rae_nwm_jax.eval.nets.midas import midas_depth_metric
+
+        image_metrics["depth_l1"] = midas_depth_metric(root / "torch")
     return image_metrics, feature_fns
