@@ -8,11 +8,13 @@ from pathlib import Path
 
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.eval.open_loop import PredictionConfig
-from rae_nwm_jax.flow.samplers import METHODS, ODE_METHODS, SamplerConfig
+from rae_nwm_jax.flow.samplers import METHODS
 from rae_nwm_jax.options import count, option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 
+RECORDED = "(default: the model's recorded sampler, e.g. a DINO-Reg model's dino_reg, else euler)"
+SAMPLER_HELP = "sampler of each prediction " + RECORDED
 STEPS_HELP = "sampler steps per prediction (default: the model's recorded sampler, else 49 = reference)"
 CHECKPOINT_HELP = "converted world-model folder, training workdir, or the authors' .pth.tar"
 NORM_HELP = ("go on when the tokens' RAE normalization differs from the one the world model was trained on "
@@ -53,7 +55,7 @@ class PlanJob:
     prior: str | None = option(None, "CEM prior: a name (recon, scand, sacson, default) or a prior .json "
                                                 "(default: the dataset's, else 'default')")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
-    sampler: str = option(SamplerConfig().method, "ODE sampler of each prediction", choices=ODE_METHODS)
+    sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
     problems: str | None = option(None, "predefined problems: a navigation_eval.pkl ((trajectory, t, min goal, "
                                   "max goal) tuples) or a rollout_traj_names.txt-style list of trajectories; "
@@ -137,10 +139,12 @@ class EvalJob:
     stats: str | None = option(None, "RAE latent statistics for --encoder")
     decoder: str | None = option(None, "RAE decoder folder: adds DINO distance of decoded, re-encoded frames")
     pixel_weights: str | None = option(
-        None, "folder with torch/hub/checkpoints/*.pth, dreamsim/ and dinov2_vitb14/ (see eval.pixel_metrics); "
-        "needs --decoder")
-    pixel_metrics: tuple[str, ...] = option(("lpips", "dreamsim", "fid", "dino_image"),
-                                            "image metrics of decoded frames (dino_image: the authors' image DINO)")
+        None, "folder with torch/hub/checkpoints/*.pth (AlexNet, Inception-v3, MiDaS dpt_large_384.pt), "
+        "lpips/weights/v0.1/alex.pth, dreamsim/ and dinov2_vitb14/ (see eval.pixel_metrics); needs --decoder")
+    pixel_metrics: tuple[str, ...] = option(("lpips", "dreamsim", "fid", "dino_image", "depth_l1"),
+                                            "image metrics of decoded frames, the authors' five by default "
+                                            "(dino_image: their image DINO; depth_l1: MiDaS depth consistency; "
+                                            "fid_pytorch_fid: pytorch-fid's weights, not theirs)")
     prediction: PredictionConfig = option(PredictionConfig(), flags={
         "horizons": ("--horizons", "direct horizons, frames at 4 fps"),
         "rollout_lengths": ("--rollouts", "sequential rollout lengths, frames"),
@@ -150,8 +154,9 @@ class EvalJob:
         "max_windows": ("--max-windows", "keep at most this many windows (evenly spaced)"),
         "batch_size": ("--batch", "prediction problems per compiled call"),
     }, max_windows={"type": count})
-    sampler: str = option(SamplerConfig().method, "velocity sampler (ab2, dpm2m: 2nd-order multistep, one evaluation "
-                          "per step)", choices=METHODS)
+    sampler: str | None = option(None, "velocity sampler (ab2, dpm2m: 2nd-order multistep, one "
+                                 "evaluation per step; dino_reg: a DINO-Reg model's) " + RECORDED,
+                                 choices=METHODS)
     steps: int | None = option(None, STEPS_HELP, type=count)
     split: str = option("test", "split to evaluate")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")

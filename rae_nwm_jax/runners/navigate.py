@@ -10,8 +10,8 @@ from rae_nwm_jax.options import count, option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.errors import UnknownKeyError
-from rae_nwm_jax.flow.samplers import ODE_METHODS
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, STEPS_HELP, TRUST_HELP, _text
+from rae_nwm_jax.flow.samplers import METHODS
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, SAMPLER_HELP, STEPS_HELP, TRUST_HELP, _text
 
 POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
@@ -41,7 +41,7 @@ class NavigateJob:
     prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
                                                                           "horizon", "rollout_stride")})
-    sampler: str = option("euler", "ODE sampler of each prediction", choices=ODE_METHODS)
+    sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     steps: int | None = option(None, STEPS_HELP, type=count)
 
 

@@ -8,8 +8,8 @@ import dataclasses
 from rae_nwm_jax.options import count, option
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
-from rae_nwm_jax.flow.samplers import ODE_METHODS
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, STEPS_HELP, TRUST_HELP
+from rae_nwm_jax.flow.samplers import METHODS
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, SAMPLER_HELP, STEPS_HELP, TRUST_HELP
 from rae_nwm_jax.serve.planner import Limits
 
 @dataclasses.dataclass(frozen=True)
@@ -21,7 +21,7 @@ class PlannerOptions:
     spacing: float | None = option(None, "metres per model waypoint unit (overrides --dataset)", type=float)
     prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
-    sampler: str = option("euler", "ODE sampler of each prediction", choices=ODE_METHODS)
+    sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
     max_batch: int = option(8, "planning problems per compiled call (batches are padded to powers of two)")
     weights: str = option("ema", "ema | params (workdir) | model (PyTorch checkpoint)")

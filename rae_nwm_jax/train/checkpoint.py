@@ -254,8 +254,16 @@ def trained_token_normalization(workdir) -> bool | None:
 
 def trained_sampler(workdir) -> dict | None:
     """The sampler a run recorded for its model (``config["sampler"]``, e.g. a distilled student's
-    ``{"method": "euler", "num_steps": 4}``); None when not recorded."""
-    return (trained_config(workdir) or {}).get("sampler")
+    ``{"method": "euler", "num_steps": 4}``; a DINO-Reg run's one-evaluation ``dino_reg``); None when
+    not recorded."""
+    cfg = trained_config(workdir) or {}
+    if "sampler" in cfg:
+        return cfg["sampler"]
+    if cfg.get("train", {}).get("objective") == "dino_reg":
+        # DINO-Reg's network maps the context to the frame in one evaluation: an ODE sampler would
+        # integrate a field it never learned.
+        return {"method": "dino_reg", "num_steps": 1}
+    return None
 
 
 def load_trained_world_model(workdir, weights: str = "ema"):
