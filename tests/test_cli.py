@@ -70,3 +70,19 @@ def test_train_and_params_user_errors_exit_2_without_a_traceback(tmp_path, capsy
     err = capsys.readouterr().err
     assert "rae_nwm_b" in err and "Traceback" not in err
     assert not (tmp_path / "w").exists()  # nothing was created for the refused run
+
+
+def test_plan_lpips_score_needs_its_decoder_and_weights(tmp_path, capsys):
+    from rae_nwm_jax.cli import main
+
+    base = ["plan", "--checkpoint", str(tmp_path / "c"), "--cache", "k", "--data", "d", "--dataset", "recon",
+            "--out", str(tmp_path / "o")]
+    assert main([*base, "--score", "lpips", "--decoder", "dec"]) == 2  # no --pixel-weights
+    assert "--score lpips needs --decoder" in capsys.readouterr().err
+    assert main([*base, "--decoder", "dec"]) == 2  # the DINO score decodes nothing
+    assert "only used by --score lpips" in capsys.readouterr().err
+    argv = [*base, "--score", "lpips", "--decoder", "dec", "--pixel-weights", "w"]
+    from rae_nwm_jax.runners.evaluate import PlanJob
+
+    job = options.from_args(PlanJob, build_parser(argv).parse_args(argv))
+    assert (job.score, job.decoder, job.pixel_weights) == ("lpips", "dec", "w")

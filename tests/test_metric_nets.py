@@ -163,3 +163,40 @@ def test_torcheval_fid_formula():
     assert inception.torcheval_fid(real, fake, dtype=np.float32) == pytest.approx(want, rel=1e-4)
     with pytest.raises(ValueError, match=r"\[N >= 2, F\]"):
         inception.torcheval_fid(real[:1], fake)
+
+
+def test_cem_lpips_score_is_the_authors(lpips_files, tmp_path):
+    """planning.scores.LpipsScore vs the authors' planning_eval.py path written in torch on the same
+    decoded frames: decode_latent_to_img (nan_to_num, bicubic to the goal size, clamp) then LPIPS to
+    the logged goal image; tolerance 1e-5 absolute (float32). The goal tokens play no part."""
+    import jax
+    import jax.numpy as jnp
+
+    from rae_nwm_jax.encoders.rae_decoder import RAEDecoderConfig, decode_unclamped, init_rae_decoder
+    from rae_nwm_jax.planning.scores import LpipsScore
+
+    model, home = lpips_files
+    weights = tmp_path / "weights"
+    (weights / "torch" / "hub").mkdir(parents=True)
+    (weights / "torch" / "hub" / "checkpoints").symlink_to(home / "hub" / "checkpoints")
+    (weights / pm.LPIPS_LIN_PATH).parent.mkdir(parents=True)
+    (weights / pm.LPIPS_LIN_PATH).symlink_to(home / tw.LPIPS_LIN_FILE)
+    cfg = RAEDecoderConfig(in_dim=32, hidden=32, depth=1, heads=2, mlp_dim=64, patch=4, grid=4)  # 16 px frames
+    dec = init_rae_decoder(cfg, jax.random.key(0))
+    final = jax.random.normal(jax.random.key(1), (3, 16, 32))
+    decoded = np.asarray(jax.jit(decode_unclamped, static_argnums=0)(cfg, dec, final))
+    with torch.no_grad():  # the authors' decode_latent_to_img, then lpips(pred, goal) with inputs in [0, 1]
+        pred = torch.clamp(F.interpolate(torch.nan_to_num(_nchw(decoded)), size=(64, 64), mode="bicubic",
+                                         align_corners=False), 0.0, 1.0)
+        goal = pred[1:2].clone()  # the goal image is candidate 1's frame: it must score 0
+        want = model(pred, goal.expand_as(pred)).reshape(-1).numpy()
+    goal_image = jnp.asarray(goal[0].permute(1, 2, 0).numpy())
+    score = LpipsScore(cfg)
+    variables = {"decoder": dec, "lpips": pm.lpips_params(weights)}
+    fn = jax.jit(score)
+    got = np.asarray(fn(variables, final, jnp.zeros((16, 32)), {"goal_image": goal_image}))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert abs(got[1]) < 1e-6 and got[0] > 0 and got[2] > 0
+    other = np.asarray(fn(variables, final, jnp.ones((16, 32)), {"goal_image": goal_image}))
+    np.testing.assert_array_equal(other, got)
+    assert hash(score) == hash(LpipsScore(cfg))  # equal settings share the compiled planner

@@ -86,6 +86,15 @@ def _to_torch(images, scale_to_signed: bool, device):
     return x * 2 - 1 if scale_to_signed else x
 
 
+def lpips_params(weights_dir) -> dict:
+    """LPIPS (AlexNet) parameters from a ``--pixel-weights`` folder (``torch/hub/checkpoints/
+    alexnet-owt-7be5be79.pth`` and ``lpips/weights/v0.1/alex.pth``), e.g. for the CEM LPIPS score."""
+    from rae_nwm_jax.eval.nets.torch_weights import load_lpips
+
+    root = Path(weights_dir)
+    return load_lpips(_hub_checkpoint(root / "torch", ALEXNET_FILE, "LPIPS (AlexNet)"), root / LPIPS_LIN_PATH)
+
+
 def lpips_metric(torch_home, lin_file):
     """LPIPS v0.1 (AlexNet) in JAX: ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]`` (lower = closer).
 

@@ -15,7 +15,7 @@ it names), passed to each as ``starts``.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -58,6 +58,43 @@ def planning_batch(trajectories, starts, horizon: int, context: int):
         gt.append(rel[:, :2] / tr.spacing)
         gt_yaw.append(rel[-1, 2])
     return np.stack(ctx), np.stack(goal), np.stack(gt).astype(np.float32), np.asarray(gt_yaw, np.float32)
+
+
+class PlanningScore(NamedTuple):
+    """A CEM score other than the default DINO distance: ``fn`` (hashable, the ``planning.cem`` score
+    signature), its ``variables`` (passed into the planner) and ``inputs(trajectories, starts [B, 2],
+    horizon)`` -> the per-problem pytree (leading axis ``B``) or None."""
+
+    fn: Callable
+    variables: object = None
+    inputs: Callable | None = None
+
+
+def goal_images(trajectories, starts, horizon: int, size: int = 224) -> dict:
+    """``{"goal_image": [B, size, size, 3]}`` in [0, 1]: the logged frame ``horizon`` ahead of each
+    start, read as the authors' planning dataset reads it (the LPIPS score's goal)."""
+    from rae_nwm_jax.data.nwm_format import load_frame
+
+    frames = []
+    for j, t in starts:
+        tr = trajectories[j]
+        if tr.frames_dir is None:
+            raise InvalidInputError(f"the LPIPS planning score needs the goal frames on disk; trajectory {tr.name} "
+                                    "has no frames folder")
+        frames.append(load_frame(tr.frames_dir / f"{t + horizon}.jpg", size))
+    return {"goal_image": np.stack(frames).astype(np.float32) / 255.0}
+
+
+def lpips_planning_score(decoder_dir, pixel_weights, size: int = 224) -> PlanningScore:
+    """The authors' LPIPS planning score (``planning.scores.LpipsScore``) from an RAE decoder folder
+    and a ``--pixel-weights`` folder holding the LPIPS (AlexNet) files."""
+    from rae_nwm_jax.encoders.rae_decoder import load_rae_decoder
+    from rae_nwm_jax.eval.pixel_metrics import lpips_params
+    from rae_nwm_jax.planning.scores import LpipsScore
+
+    dec_cfg, dec_vars = load_rae_decoder(decoder_dir)
+    return PlanningScore(LpipsScore(dec_cfg), {"decoder": dec_vars, "lpips": lpips_params(pixel_weights)},
+                         functools.partial(goal_images, size=size))
 
 
 class PlanningRun(NamedTuple):
@@ -103,12 +140,13 @@ def load_problem_trajectories(data_root, dataset: str, problems, *, cache, spaci
 
 def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, context: int = 4,
                       every: int = 8, batch_size: int = 8, max_problems: int | None = None, mesh=None,
-                      starts=None) -> PlanningRun:
+                      starts=None, score: PlanningScore | None = None) -> PlanningRun:
     """CEM-plan every problem of ``trajectories`` (or the problems ``starts [M, 2]`` of (trajectory, t))
     toward the frame ``cfg.horizon`` ahead.
 
     Problems go through ``planning.cem.plan_sharded`` in batches of ``batch_size`` (the last batch
-    padded, so the planner compiles once); batch ``i`` uses ``fold_in(key, i)``.
+    padded, so the planner compiles once); batch ``i`` uses ``fold_in(key, i)``. ``score``: a CEM
+    score other than the DINO distance (e.g. :func:`lpips_planning_score`).
     """
     from rae_nwm_jax.planning.cem import plan_sharded
 
@@ -120,8 +158,11 @@ def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.Pri
         m = len(idx)
         padded = np.concatenate([idx, np.repeat(idx[-1:], batch_size - m, axis=0)])
         ctx, goal, gt, gt_yaw = planning_batch(trajectories, padded, cfg.horizon, context)
+        scoring = {} if score is None else {
+            "score_fn": score.fn, "score_variables": score.variables,
+            "score_inputs": None if score.inputs is None else score.inputs(trajectories, padded, cfg.horizon)}
         res = plan_sharded(variables, ctx, goal, mu0, sigma0, jax.random.fold_in(key, i),
-                           rollout_fn=rollout_fn, cfg=cfg, mesh=mesh)
+                           rollout_fn=rollout_fn, cfg=cfg, mesh=mesh, **scoring)
         metrics = trajectory_metrics(res.trajectory, gt, res.final_yaw, gt_yaw)
         metrics |= {"score": np.asarray(res.score), "trajectory": np.asarray(res.trajectory), "truth": gt}
         for name, v in metrics.items():
@@ -167,13 +208,14 @@ def baseline_metrics(baseline: dict) -> dict[str, np.ndarray]:
 
 def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, label: str = "CEM + world model",
                      context: int = 4, every: int = 8, batch_size: int = 8, max_problems: int | None = None,
-                     mesh=None, starts=None) -> tuple[dict[str, dict[str, float]], PlanningRun]:
+                     mesh=None, starts=None, score: PlanningScore | None = None
+                     ) -> tuple[dict[str, dict[str, float]], PlanningRun]:
     """CEM with the world model (key ``fold_in(key, 0)``) and both baselines (``fold_in(key, 1)``) on
     the same problems: table rows ``{planner: mean metrics}`` (baselines have no score: NaN) and the
     world model's :class:`PlanningRun`."""
     run = evaluate_planning(variables, trajectories, rollout_fn=rollout_fn, cfg=cfg, prior=prior,
                             key=jax.random.fold_in(key, 0), context=context, every=every, batch_size=batch_size,
-                            max_problems=max_problems, mesh=mesh, starts=starts)
+                            max_problems=max_problems, mesh=mesh, starts=starts, score=score)
     rows = {label: summarize(run.metrics)}
     base = planning_baselines(trajectories, cfg, prior, jax.random.fold_in(key, 1), context=context, every=every,
                               max_problems=max_problems, starts=starts)

@@ -62,18 +62,29 @@ class PlanJob:
                                   "'all': every start of traj_names.txt (default: the split folder's "
                                   "navigation_eval.pkl, else its rollout_traj_names.txt, else all, as the authors)")
     every: int = option(8, "frames between planning starts (without a navigation_eval.pkl)")
+    score: str = option("dino", "CEM score of a candidate's final predicted frame: dino (token-space DINO distance "
+                        "to the goal's tokens, the authors' default) or lpips (the decoded frame vs the logged goal "
+                        "image, AlexNet LPIPS; needs --decoder and --pixel-weights)", choices=("dino", "lpips"))
+    decoder: str | None = option(None, "RAE decoder folder (for --score lpips)")
+    pixel_weights: str | None = option(None, "folder with torch/hub/checkpoints/alexnet-owt-7be5be79.pth and "
+                                       "lpips/weights/v0.1/alex.pth (for --score lpips)")
     batch: int = option(8, "planning problems per compiled call")
     max_problems: int | None = option(None, "stop after this many problems", type=count)
     seed: int = option(0, "random seed", any_int=True)
 
 
 def run_plan(job: PlanJob) -> RunResult:
+    if job.score == "lpips" and not (job.decoder and job.pixel_weights):
+        raise InputError("--score lpips needs --decoder (to decode predictions) and --pixel-weights (the LPIPS files)")
+    if job.score == "dino" and (job.decoder or job.pixel_weights):
+        raise InputError("--decoder / --pixel-weights are only used by --score lpips")
     import jax
 
     from rae_nwm_jax.api import check_token_normalization, load_world_model
     from rae_nwm_jax.data import nwm_format
     from rae_nwm_jax.data.token_cache import TokenCache
-    from rae_nwm_jax.eval.planning import compare_planners, load_problem_trajectories, per_problem, write_planning_report
+    from rae_nwm_jax.eval.planning import (compare_planners, load_problem_trajectories, lpips_planning_score,
+                                          per_problem, write_planning_report)
     from rae_nwm_jax.eval.trajectories import load_trajectories
     from rae_nwm_jax.planning import PRIORS, WorldModelRollout, get_prior
     from rae_nwm_jax.planning import problems as pl
@@ -88,6 +99,7 @@ def run_plan(job: PlanJob) -> RunResult:
         problems = pl.read_problem_list(source)
         if split_root is not None and (split_dir / "traj_names.txt").is_file():
             outside = len(set(problems.names) - set(nwm_format.read_split(split_root, job.dataset, job.split)))
+    score = lpips_planning_score(job.decoder, job.pixel_weights) if job.score == "lpips" else None
     wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
     if not job.ignore_normalization:
         check_token_normalization(wm, TokenCache(job.cache).normalized, f"token cache {job.cache}")
@@ -104,8 +116,8 @@ def run_plan(job: PlanJob) -> RunResult:
     rows, run = compare_planners(
         wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, sampler),
         cfg=job.cem, prior=prior, key=jax.random.key(job.seed), context=wm.cfg.context, every=job.every,
-        batch_size=job.batch, max_problems=job.max_problems, starts=starts)
-    meta = {"problems": len(run.starts), "problem_list": str(source) if source else None,
+        batch_size=job.batch, max_problems=job.max_problems, starts=starts, score=score)
+    meta = {"problems": len(run.starts), "score": job.score, "problem_list": str(source) if source else None,
             # Trajectories of the problem list that the split's traj_names.txt does not list (e.g. NWM's
             # sacson navigation_eval.pkl names RAE-NWM training trajectories).
             "problem_trajectories_outside_split": outside,
