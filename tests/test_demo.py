@@ -20,8 +20,9 @@ TINY = [
     # One block in the world model and the random encoder: every stage still runs, and compiling
     # (most of this run) costs a third less.
     "model.depth=1", "demo.random_encoder.num_hidden_layers=1",
-    # Two evaluation seeds: the claims' seed averaging runs; the diagnosis scores 4 prior samples.
-    "demo.eval_seeds=(0, 1)", "demo.plan_elites=2", "demo.diagnosis_samples=4",
+    # Two seeds (four training runs, two processes at a time): the claims' seed averaging runs; the
+    # diagnosis scores 4 prior samples.
+    "demo.seeds=(0, 1)", "demo.plan_elites=2", "demo.diagnosis_samples=4",
 ]
 
 
@@ -84,8 +85,9 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     assert len(rows) == 3 * len(table) + 8
     for name, where, c, unit in rows:
         name = name if unit == "problems" else f"{name} (DINO distance)"
-        assert f"| {name} | {where} | {fmt(c)} | {c['units']} {unit} | {c['verdict']} |" in report
-        assert c["seeds"] == (1 if name.startswith("DINO-Reg - ") else 2)  # DINO-Reg alone draws nothing
+        per_seed = " / ".join(f"{v:+.3f}" for v in c["per_seed"])
+        assert f"| {name} | {where} | {fmt(c)} | {c['units']} {unit} | {c['verdict']} | {per_seed} |" in report
+        assert c["seeds"] == 2 and len(c["per_seed"]) == 2
         assert c["lo"] <= c["mean"] <= c["hi"]
         assert c["verdict"] == ("holds" if c["hi"] < 0 else "fails" if c["lo"] > 0 else "inside the noise")
     # The planning claims are over every held-out problem of both seeds' runner reports.
@@ -102,7 +104,8 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
 def test_rerun_reuses_finished_stages(demo_dir):
     out, metrics = demo_dir
     marks = {p.parent.name: p.read_text() for p in out.glob("*/stage.json")}
-    assert {"data", "encoder", "tokens", "train_flow", "train_dino_reg", "eval"} <= set(marks)
+    assert {"data", "encoder", "tokens", "train_flow", "train_dino_reg", "train_flow_seed1", "train_dino_reg_seed1",
+            "eval"} <= set(marks)
     again = run_demo(out, overrides=TINY)
     assert again["checks"] == metrics["checks"]
     assert {p.parent.name: p.read_text() for p in out.glob("*/stage.json")} == marks  # nothing redone

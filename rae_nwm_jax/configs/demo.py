@@ -36,9 +36,13 @@ def get_config():
         "rollout_steps": 8,  # one frame per step: a 2 s sequential rollout
         "eval_windows": 24,
         "sampler_steps": 12,  # Euler steps per prediction (the reference's 49 costs 4x more)
-        # Evaluation noise (the flow sampler's and CEM's draws) over these seeds; every claim in the
-        # report is a paired difference with a 95 % interval over windows / problems, seeds averaged.
-        "eval_seeds": (0, 1, 2),
+        # Seed s trains both models (train.seed = data.seed = s) and evaluates them with seed s; every
+        # claim in the report is a paired difference with a 95 % interval over windows / problems,
+        # seeds averaged per unit.
+        "seeds": (0, 1, 2),
+        # Training runs at a time, each its own process with single-threaded XLA kernels (faster for
+        # this model on a small CPU; 1: one after another in this process).
+        "train_workers": 2,
         "plan_problems": None,  # every held-out problem: a start every `plan_every` frames (the authors' 8)
         "plan_every": 8,
         "plan_horizon": 8,

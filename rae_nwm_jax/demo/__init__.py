@@ -24,7 +24,8 @@ from pathlib import Path
 
 from rae_nwm_jax.demo.evaluation import evaluate
 from rae_nwm_jax.demo.report import write_report
-from rae_nwm_jax.demo.stages import Stage, _log, cache_tokens, collect_data, make_encoder, train_config, train_model
+from rae_nwm_jax.demo.stages import Stage, _log, cache_tokens, collect_data, make_encoder, train_config
+from rae_nwm_jax.demo.training import train_models
 
 __all__ = ["Stage", "run_demo"]
 
@@ -40,19 +41,30 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
     data = collect_data(out, d)
     encoder_dir, random_encoder = make_encoder(out, d, encoder)
     tokens = cache_tokens(out, d, data, encoder_dir)
-    flow_stage = train_model(out, "train_flow", train_config(cfg, data, tokens, "flow"))
-    reg_stage = train_model(out, "train_dino_reg", train_config(cfg, data, tokens, "dino_reg"))
-    stages = {"collect data": data, "token cache": tokens, "train RAE-NWM": flow_stage, "train DINO-Reg": reg_stage}
+    seeds = tuple(d["seeds"])
+    runs = {}
+    for s in seeds:  # seed s: both models' initialisation, noise and batches (train.seed, data.seed)
+        for objective, base in (("flow", "train_flow"), ("dino_reg", "train_dino_reg")):
+            cfg_s = train_config(cfg, data, tokens, objective)
+            cfg_s["train"]["seed"], cfg_s["data"]["seed"] = s, s
+            runs[base if s == seeds[0] else f"{base}_seed{s}"] = cfg_s
+    trained = train_models(out, runs, workers=d["train_workers"])
+    flows = {s: trained["train_flow" if s == seeds[0] else f"train_flow_seed{s}"] for s in seeds}
+    regs = {s: trained["train_dino_reg" if s == seeds[0] else f"train_dino_reg_seed{s}"] for s in seeds}
+    stages = {"collect data": data, "token cache": tokens, **{f"train {n}": st for n, st in trained.items()}}
 
-    ev = Stage(out, "eval", {"flow": flow_stage.key, "reg": reg_stage.key, "tokens": tokens.key, "demo": d})
+    ev = Stage(out, "eval", {"flow": [st.key for st in flows.values()], "reg": [st.key for st in regs.values()],
+                             "tokens": tokens.key, "demo": d})
     if not ev.done:
-        metrics, figures, timings = evaluate(ev, d, data, tokens, encoder_dir, flow_stage, reg_stage)
+        metrics, figures, timings = evaluate(ev, d, data, tokens, encoder_dir, flows, regs)
         metrics["random_encoder"] = random_encoder
         (ev.dir / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
         ev.finish({"figures": figures, "timings": timings})
     metrics = json.loads((ev.dir / "metrics.json").read_text())
     # Seconds of the run that completed each stage (a reused stage keeps its original time).
-    timings = {name: st.result["seconds"] for name, st in stages.items() if "seconds" in st.result}
+    # (process_seconds: a run trained in its own process beside others.)
+    timings = {name: st.result.get("process_seconds", st.result["seconds"]) for name, st in stages.items()
+               if "seconds" in st.result}
     timings |= ev.result["timings"]
     for name in ev.result["figures"].values():
         shutil.copy(ev.dir / name, out / name)

@@ -1,8 +1,9 @@
 """The demo's claims as paired differences with 95 % intervals (Student t over windows or problems).
 
 Each claim compares two methods on the same units (evaluation windows or planning problems): the
-per-unit difference is averaged over the evaluation seeds first (the sampler's and CEM's noise), then
-its mean and t-interval are taken over the units. A claim "holds" when the whole interval is below
+per-unit difference is averaged over the seeds first (seed s: the models trained with seed s and
+evaluated with seed s, so both the training run and the sampler's / CEM's draws vary), then its mean
+and t-interval are taken over the units. ``per_seed`` keeps each seed's own mean difference. A claim "holds" when the whole interval is below
 zero, "fails" when it is above, and is "inside the noise" when it contains zero.
 """
 
@@ -48,8 +49,9 @@ def _values(res: dict, mode: str, h: str, which: str) -> np.ndarray:
     return np.asarray(res[mode][h][which]["values"])
 
 
-def open_loop_claims(flow_by_seed: dict, reg: dict, flow: str, reg_name: str) -> dict:
-    """``{"<mode> <seconds> s": {"flow - copy": c, "reg - copy": c, "flow - reg": c}}`` per horizon."""
+def open_loop_claims(flow_by_seed: dict, reg_by_seed: dict, flow: str, reg_name: str) -> dict:
+    """``{"<mode> <seconds> s": {"flow - copy": c, "reg - copy": c, "flow - reg": c}}`` per horizon;
+    ``*_by_seed``: ``{seed: evaluate_prediction results}`` on the same windows."""
     first = next(iter(flow_by_seed.values()))
     out = {}
     for mode in [m for m in first if m == "direct" or m.startswith("rollout_")]:
@@ -57,7 +59,8 @@ def open_loop_claims(flow_by_seed: dict, reg: dict, flow: str, reg_name: str) ->
             if not isinstance(m, dict) or "values" not in m.get("dino", {}):
                 continue
             f = np.stack([_values(r, mode, h, "dino") for r in flow_by_seed.values()])
-            copy, g = _values(first, mode, h, "copy_last"), _values(reg, mode, h, "dino")
+            copy = _values(first, mode, h, "copy_last")
+            g = np.stack([_values(r, mode, h, "dino") for r in reg_by_seed.values()])
             label = f"{'direct' if mode == 'direct' else 'rollout'} {m['seconds']:g} s"
             out[label] = {f"{flow} - copy last": paired(f, copy), f"{reg_name} - copy last": paired(g, copy),
                           f"{flow} - {reg_name}": paired(f, g)}
@@ -81,8 +84,9 @@ def planning_claims(plans: dict, flow: str, reg_name: str, cem_row: str, metrics
     return out
 
 
-def claims_of(flow_by_seed: dict, reg: dict, plans: dict, seeds) -> dict:
+def claims_of(open_loop: dict, plans: dict, seeds) -> dict:
+    """Every claim of the report from ``{model: {seed: results}}`` of the open loop and of planning."""
     from rae_nwm_jax.demo.stages import CEM, FLOW, REG
 
-    return {"open_loop": open_loop_claims(flow_by_seed, reg, FLOW, REG),
+    return {"open_loop": open_loop_claims(open_loop[FLOW], open_loop[REG], FLOW, REG),
             "planning": planning_claims(plans, FLOW, REG, CEM), "seeds": list(seeds)}

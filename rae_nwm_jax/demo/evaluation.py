@@ -52,7 +52,7 @@ def diagnose_scores(d: dict, data: Stage, tokens: Stage, prior, cem, models: dic
     return out
 
 
-def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, flow: Stage, reg: Stage):
+def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, flows: dict, regs: dict):
     """The ``eval``, ``plan`` and ``navigate`` runners on the demo's models; returns the metrics,
     the figures (file names under ``ev.dir``) and the seconds each part took."""
     import jax
@@ -77,43 +77,40 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     prior = fit_prior(nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET))
     prior_file = str(prior.save(ev.dir / "prior.json"))
     split = {"data": str(data.dir), "dataset": DATASET, "cache": str(tokens.dir / "cache")}
-    seeds = tuple(d["eval_seeds"])
+    seeds = tuple(d["seeds"])
     horizons = tuple(d["eval_horizons"])
     # The authors' window rule (the same windows for every horizon) with the demo's shorter horizons;
     # every window's distance is kept for the paired intervals.
     pred = PredictionConfig(horizons=horizons, rollout_lengths=(d["rollout_steps"],), stride=4,
                             window_frames=max(*horizons, d["rollout_steps"]), max_windows=d["eval_windows"],
                             batch_size=8, per_window=True)
-    models = {FLOW: (flow, dict(sampler="euler", steps=d["sampler_steps"])), REG: (reg, dict(sampler="dino_reg"))}
-    ol, ol_seeds, jobs = {}, {FLOW: {}}, {}
-    for name, (st, sampler) in models.items():
-        # DINO-Reg draws nothing: one run is every seed's.
-        for s in seeds if name == FLOW else seeds[:1]:
-            _log(f"open-loop evaluation: {name}, seed {s}")
-            job = EvalJob(checkpoint=str(st.dir), out=str(ev.dir / "open_loop" / f"{st.name}_seed{s}"), prediction=pred,
-                          seed=s, **sampler, **split)
-            res = timed(f"open-loop eval ({name}, seed {s})", run_eval, job).results
-            ol.setdefault(name, res)
-            if name == FLOW:
-                ol_seeds[FLOW][s] = res
-            jobs.setdefault("eval", dataclasses.asdict(job))  # the flow model's first seed: the notebook reruns it
-    figures = {"open_loop": plot_open_loop(ev.dir / "dino_vs_horizon.png", ol).name,
-               "rollout_strip": timed("rollout strip", rollout_strip, ev.dir / "rollout_strip.png", data, tokens,
-                                      flow.dir, d, jax.random.key(seeds[0])).name,
-               "loss": plot_losses(ev.dir / "loss_curve.png", {"RAE-NWM (flow matching)": flow.dir,
-                                                               "DINO-Reg": reg.dir}).name}
+    # Seed s: the models trained with seed s, evaluated with seed s (the sampler's and CEM's draws).
+    models = {FLOW: (flows, dict(sampler="euler", steps=d["sampler_steps"])), REG: (regs, dict(sampler="dino_reg"))}
+    ol_seeds, plans, jobs = {FLOW: {}, REG: {}}, {FLOW: {}, REG: {}}, {}
     cem = CEMConfig(num_samples=d["plan_samples"], horizon=d["plan_horizon"], opt_steps=d["plan_iterations"],
                     num_elites=d["plan_elites"], rollout_stride=d["plan_stride"])
-    plans = {FLOW: {}, REG: {}}
-    for name, (st, sampler) in models.items():
-        for s in seeds:
-            _log(f"CEM planning with {name} as the world model, seed {s}")
-            sub = "planning" if (name, s) == (FLOW, seeds[0]) else f"planning_{st.name}_seed{s}"
+    for s in seeds:
+        for name, (by_seed, sampler) in models.items():
+            st = by_seed[s]
+            _log(f"open-loop evaluation and CEM planning: {name}, seed {s}")
+            job = EvalJob(checkpoint=str(st.dir), out=str(ev.dir / "open_loop" / st.name), prediction=pred,
+                          seed=s, **sampler, **split)
+            ol_seeds[name][s] = timed(f"open-loop eval ({name}, seed {s})", run_eval, job).results
+            jobs.setdefault("eval", dataclasses.asdict(job))  # the first seed's flow model: the notebook reruns it
+            sub = "planning" if (name, s) == (FLOW, seeds[0]) else f"planning_{st.name}"
             job = PlanJob(checkpoint=str(st.dir), out=str(ev.dir / sub), prior=prior_file, cem=cem,
                           sampler=sampler["sampler"], sampler_steps=sampler.get("steps"), every=d["plan_every"],
                           batch=8, max_problems=d["plan_problems"], seed=s, problems="all", **split)
             jobs.setdefault("plan", dataclasses.asdict(job))
             plans[name][s] = timed(f"planning ({name}, seed {s})", run_plan, job).results
+    ol = {name: by[seeds[0]] for name, by in ol_seeds.items()}
+    flow, reg = flows[seeds[0]], regs[seeds[0]]
+    figures = {"open_loop": plot_open_loop(ev.dir / "dino_vs_horizon.png", ol).name,
+               "rollout_strip": timed("rollout strip", rollout_strip, ev.dir / "rollout_strip.png", data, tokens,
+                                      flow.dir, d, jax.random.key(seeds[0])).name,
+               "loss": plot_losses(ev.dir / "loss_curve.png", {"RAE-NWM (flow matching)": flow.dir,
+                                                               "DINO-Reg": reg.dir}).name}
+    models = {FLOW: (flow, models[FLOW][1]), REG: (reg, models[REG][1])}
     # The exact runner jobs, so notebooks/evaluate_checkpoint.ipynb reproduces this report's numbers.
     (ev.dir / "jobs.json").write_text(json.dumps(jobs, indent=1))
     shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
@@ -133,7 +130,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         "open_loop": ol, "open_loop_table": table, "planning": rows, "navigation": nav.results["summary"],
         "prior": plans[FLOW][seeds[0]]["prior"], "seeds": list(seeds),
         "planning_seeds": {name: {str(s): r["metrics"] for s, r in by.items()} for name, by in plans.items()},
-        "claims": claims_of(ol_seeds[FLOW], ol[REG], plans, seeds),
+        "claims": claims_of(ol_seeds, plans, seeds),
         "diagnosis": diagnosis,
         "checks": {"beats_copy_last_everywhere": all(r[FLOW] < r["copy last frame"] for r in table.values()),
                    "beats_random_ate": rows[CEM]["ate"] < rows["random (prior sample)"]["ate"]},

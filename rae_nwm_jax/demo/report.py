@@ -77,16 +77,20 @@ def claims_section(metrics: dict, d: dict) -> list[str]:
     seeds = ", ".join(map(str, cl["seeds"]))
     lines = ["## Claims, with 95 % intervals", "",
              f"Each row is a paired difference (lower is better for the first method), averaged per unit over "
-             f"the evaluation seeds {seeds} (the sampler's and CEM's noise; one training run per model), with a "
-             "Student-t 95 % interval over the units (evaluation windows or planning problems). "
+             f"the seeds {seeds} (seed s: both models trained with seed s and evaluated with seed s, so the "
+             "training run and the sampler's and CEM's draws all vary), with a Student-t 95 % interval over the "
+             "units (evaluation windows or planning problems) and each seed's own mean in the last column. "
              "**holds**: the interval is below zero; **fails**: above; otherwise inside the noise.", "",
-             "| comparison | where | difference [95 % interval] | units | verdict |", "|---|---|---|---|---|"]
+             "| comparison | where | difference [95 % interval] | units | verdict | per seed |",
+             "|---|---|---|---|---|---|"]
     for where, row in cl["open_loop"].items():
         for name, c in row.items():
-            lines.append(f"| {name} (DINO distance) | {where} | {fmt(c)} | {c['units']} windows | {c['verdict']} |")
+            lines.append(f"| {name} (DINO distance) | {where} | {fmt(c)} | {c['units']} windows | {c['verdict']} "
+                         f"| {_seeds(c)} |")
     for metric, row in cl["planning"].items():
         for name, c in row.items():
-            lines.append(f"| {name} ({metric}) | planning | {fmt(c)} | {c['units']} problems | {c['verdict']} |")
+            lines.append(f"| {name} ({metric}) | planning | {fmt(c)} | {c['units']} problems | {c['verdict']} "
+                         f"| {_seeds(c)} |")
     diag = metrics["diagnosis"]
     lines += ["", "### Is the planning score informative?", "",
               f"For each planning problem, {next(iter(diag.values()))['samples']} candidates drawn from the CEM prior "
@@ -102,6 +106,10 @@ def claims_section(metrics: dict, d: dict) -> list[str]:
                      f"| {m['top_yaw']:.2f} / {m['random_yaw']:.2f} | {m['better_than_logged']:.2f} |")
     lines += ["", "### What this shows and what it does not", "", *_reading(metrics), ""]
     return lines
+
+
+def _seeds(c: dict) -> str:
+    return " / ".join(f"{v:+.3f}" for v in c["per_seed"])
 
 
 def _reading(metrics: dict) -> list[str]:
@@ -131,8 +139,10 @@ def _reading(metrics: dict) -> list[str]:
         "so CEM corrects the heading but has little to correct the path with.",
         f"- CEM + RAE-NWM vs CEM + DINO-Reg on ATE (the paper's claim: RAE-NWM lower): {vs_reg['mean']:+.3f} "
         f"({vs_reg['verdict']}).",
-        "- Not shown: the spread over training runs (one training seed per model), and anything about "
-        "pretrained DINOv2 features when the encoder is the random stand-in.",
+        f"- Seeds: {len(cl['seeds'])} training runs per model; with so few, an interval over problems or windows "
+        "says how sure the comparison is on these problems for these runs, and the per-seed column shows how much "
+        "a training run moves it. Nothing here is about pretrained DINOv2 features when the encoder is the random "
+        "stand-in.",
     ]
     return out
 

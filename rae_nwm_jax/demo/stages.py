@@ -117,21 +117,3 @@ def train_config(config: dict, data: Stage, tokens: Stage, objective: str) -> di
     if objective == "dino_reg":
         cfg["train"]["num_steps"] = config["demo"]["dino_reg_steps"]
     return cfg
-
-
-def train_model(out: Path, name: str, cfg: dict) -> Stage:
-    from rae_nwm_jax.runners.train import TrainJob, run_train
-
-    from rae_nwm_jax.flow.path import DINO_REG_INPUT
-
-    # DINO-Reg's fixed input is part of what the stage trained (a change retrains it).
-    extra = {"dino_reg_input": DINO_REG_INPUT} if cfg["train"]["objective"] == "dino_reg" else {}
-    st = Stage(out, name, {"config": cfg, **extra})
-    if not st.done:
-        _log(f"{name}: training {cfg['train']['num_steps']} steps ({cfg['train']['objective']})")
-        res = run_train(TrainJob(config=cfg, workdir=str(st.dir)))
-        if res.results["status"] != "done":
-            raise RuntimeError(f"{name}: training stopped with status {res.results['status']!r} at step "
-                               f"{res.results['step']}")
-        st.finish({"step": res.results["step"]})
-    return st
