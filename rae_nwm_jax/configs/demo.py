@@ -40,9 +40,9 @@ def get_config():
         # claim in the report is a paired difference with a 95 % interval over windows / problems,
         # seeds averaged per unit.
         "seeds": (0, 1, 2),
-        # Training runs at a time, each its own process with single-threaded XLA kernels (faster for
-        # this model on a small CPU; 1: one after another in this process).
-        "train_workers": 2,
+        # XLA's CPU kernels single-threaded for the demo's process (its tiny model trains 1.5x faster
+        # per step so on 2 cores; demo/training.py), set when the demo starts JAX.
+        "single_thread_kernels": True,
         "plan_problems": None,  # every held-out problem: a start every `plan_every` frames (the authors' 8)
         "plan_every": 8,
         "plan_horizon": 8,

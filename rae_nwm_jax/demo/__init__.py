@@ -25,9 +25,18 @@ from pathlib import Path
 from rae_nwm_jax.demo.evaluation import evaluate
 from rae_nwm_jax.demo.report import write_report
 from rae_nwm_jax.demo.stages import Stage, _log, cache_tokens, collect_data, make_encoder, train_config
-from rae_nwm_jax.demo.training import train_models
+from rae_nwm_jax.demo.training import single_thread_kernels, train_models
 
 __all__ = ["Stage", "run_demo"]
+
+
+def _compilation_cache(out: Path) -> None:
+    """XLA's persistent compilation cache under ``OUT/xla_cache`` unless one is configured: the seeds'
+    training runs and evaluations compile the same programs, and a resumed demo compiles nothing twice."""
+    import jax
+
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(out / "xla_cache"))
 
 
 def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "demo", overrides=()) -> dict:
@@ -38,6 +47,8 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
     out.mkdir(parents=True, exist_ok=True)
     cfg = apply_overrides(load_config(config) if isinstance(config, str) else copy.deepcopy(config), overrides)
     d = cfg["demo"]
+    single_thread = single_thread_kernels() if d["single_thread_kernels"] else False
+    _compilation_cache(out)
     data = collect_data(out, d)
     encoder_dir, random_encoder = make_encoder(out, d, encoder)
     tokens = cache_tokens(out, d, data, encoder_dir)
@@ -48,7 +59,7 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
             cfg_s = train_config(cfg, data, tokens, objective)
             cfg_s["train"]["seed"], cfg_s["data"]["seed"] = s, s
             runs[base if s == seeds[0] else f"{base}_seed{s}"] = cfg_s
-    trained = train_models(out, runs, workers=d["train_workers"])
+    trained = train_models(out, runs, single_thread)
     flows = {s: trained["train_flow" if s == seeds[0] else f"train_flow_seed{s}"] for s in seeds}
     regs = {s: trained["train_dino_reg" if s == seeds[0] else f"train_dino_reg_seed{s}"] for s in seeds}
     stages = {"collect data": data, "token cache": tokens, **{f"train {n}": st for n, st in trained.items()}}
@@ -62,9 +73,7 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
         ev.finish({"figures": figures, "timings": timings})
     metrics = json.loads((ev.dir / "metrics.json").read_text())
     # Seconds of the run that completed each stage (a reused stage keeps its original time).
-    # (process_seconds: a run trained in its own process beside others.)
-    timings = {name: st.result.get("process_seconds", st.result["seconds"]) for name, st in stages.items()
-               if "seconds" in st.result}
+    timings = {name: st.result["seconds"] for name, st in stages.items() if "seconds" in st.result}
     timings |= ev.result["timings"]
     for name in ev.result["figures"].values():
         shutil.copy(ev.dir / name, out / name)

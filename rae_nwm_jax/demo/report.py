@@ -104,7 +104,7 @@ def claims_section(metrics: dict, d: dict) -> list[str]:
         m = g["mean"]
         lines.append(f"| {name} | {m['rho_ate']:.2f} | {m['rho_yaw']:.2f} | {m['top_ate']:.2f} / {m['random_ate']:.2f} "
                      f"| {m['top_yaw']:.2f} / {m['random_yaw']:.2f} | {m['better_than_logged']:.2f} |")
-    lines += ["", "### What this shows and what it does not", "", *_reading(metrics), ""]
+    lines += ["", "### What this shows and what it does not", "", *_reading(metrics, d), ""]
     return lines
 
 
@@ -112,7 +112,19 @@ def _seeds(c: dict) -> str:
     return " / ".join(f"{v:+.3f}" for v in c["per_seed"])
 
 
-def _reading(metrics: dict) -> list[str]:
+def _navigation_line(metrics: dict, d: dict) -> str:
+    from rae_nwm_jax.eval.navigation import NavConfig
+
+    nav, cfg = metrics["navigation"], NavConfig()
+    reach = d["nav_max_steps"] * cfg.greedy_step + cfg.success_radius
+    srs = ", ".join(f"{name} {row['sr']:.2f}" for name, row in nav.items())
+    return (f"- Navigation (seed {metrics['seeds'][0]}'s model, {d['nav_episodes']} episodes): SR {srs}. With "
+            f"{d['nav_max_steps']} steps of at most {cfg.greedy_step:g} m and goals {cfg.min_goal_dist:g}-"
+            f"{cfg.max_goal_dist:g} m away, a goal farther than {reach:g} m (steps x step + the {cfg.success_radius:g} m "
+            "radius) is out of reach for any policy: these episodes test reachability more than planning.")
+
+
+def _reading(metrics: dict, d: dict) -> list[str]:
     """Plain sentences from the numbers (no verdict is written that the intervals do not give)."""
     from rae_nwm_jax.demo.stages import FLOW, REG
 
@@ -139,6 +151,7 @@ def _reading(metrics: dict) -> list[str]:
         "so CEM corrects the heading but has little to correct the path with.",
         f"- CEM + RAE-NWM vs CEM + DINO-Reg on ATE (the paper's claim: RAE-NWM lower): {vs_reg['mean']:+.3f} "
         f"({vs_reg['verdict']}).",
+        _navigation_line(metrics, d),
         f"- Seeds: {len(cl['seeds'])} training runs per model; with so few, an interval over problems or windows "
         "says how sure the comparison is on these problems for these runs, and the per-seed column shows how much "
         "a training run moves it. Nothing here is about pretrained DINOv2 features when the encoder is the random "
