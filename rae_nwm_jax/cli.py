@@ -57,7 +57,7 @@ COMMANDS = {
     "navigate": ("navigate", "NavigateJob", "run_navigate",
                  "closed-loop image-goal navigation in MiniWorld: SR / SPL of CEM vs baselines"),
     "probe": ("probe", "ProbeJob", "run_probe",
-              "linear dynamics probe on cached tokens: R^2 vs horizon k, with controls"),
+              "linear dynamics probe (the authors' recipe): R^2 at k, test-time controls; tokens, DINOv2 CLS or pixels"),
 }
 GROUPS = {
     "convert": "convert outside checkpoints into this package's folders",

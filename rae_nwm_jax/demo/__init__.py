@@ -47,7 +47,8 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
     out.mkdir(parents=True, exist_ok=True)
     cfg = apply_overrides(load_config(config) if isinstance(config, str) else copy.deepcopy(config), overrides)
     d = cfg["demo"]
-    single_thread = single_thread_kernels() if d["single_thread_kernels"] else False
+    if d["single_thread_kernels"]:
+        single_thread_kernels()
     _compilation_cache(out)
     data = collect_data(out, d)
     encoder_dir, random_encoder = make_encoder(out, d, encoder)
@@ -59,7 +60,7 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
             cfg_s = train_config(cfg, data, tokens, objective)
             cfg_s["train"]["seed"], cfg_s["data"]["seed"] = s, s
             runs[base if s == seeds[0] else f"{base}_seed{s}"] = cfg_s
-    trained = train_models(out, runs, single_thread)
+    trained = train_models(out, runs)
     flows = {s: trained["train_flow" if s == seeds[0] else f"train_flow_seed{s}"] for s in seeds}
     regs = {s: trained["train_dino_reg" if s == seeds[0] else f"train_dino_reg_seed{s}"] for s in seeds}
     stages = {"collect data": data, "token cache": tokens, **{f"train {n}": st for n, st in trained.items()}}

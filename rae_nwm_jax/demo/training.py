@@ -5,7 +5,7 @@ which XLA's multi-threaded Eigen runs slower than one thread does: on the 2-core
 flow model trains 1.5x faster per step with ``--xla_cpu_multi_thread_eigen=false`` (1000 steps:
 24.8 s vs 37.5 s), and two such runs side by side in two processes are slower still (29 steps/s
 together). So the demo sets that flag for its own process when it starts JAX
-(``demo.single_thread_kernels``), and the stages record it (kernels may round differently).
+(``demo.single_thread_kernels``; a process whose JAX already runs keeps its kernels).
 """
 
 from __future__ import annotations
@@ -29,20 +29,20 @@ def single_thread_kernels() -> bool:
     return SINGLE_THREAD in os.environ.get("XLA_FLAGS", "")
 
 
-def _stage(out: Path, name: str, cfg: dict, single_thread: bool) -> Stage:
+def _stage(out: Path, name: str, cfg: dict) -> Stage:
     from rae_nwm_jax.flow.path import DINO_REG_INPUT
 
-    # DINO-Reg's fixed input is part of what the stage trained (a change retrains it), and so are
-    # single-threaded kernels (they may round reductions differently).
+    # DINO-Reg's fixed input is part of what the stage trained (a change retrains it). The kernels'
+    # threading is not: like the thread count, it is how a run executes, not what it trains.
     extra = {"dino_reg_input": DINO_REG_INPUT} if cfg["train"]["objective"] == "dino_reg" else {}
-    return Stage(out, name, {"config": cfg, **extra, **({"xla_flags": SINGLE_THREAD} if single_thread else {})})
+    return Stage(out, name, {"config": cfg, **extra})
 
 
-def train_models(out: Path, runs: dict[str, dict], single_thread: bool) -> dict[str, Stage]:
+def train_models(out: Path, runs: dict[str, dict]) -> dict[str, Stage]:
     """``{stage name: training config}`` -> the finished stages (reused when their inputs are unchanged)."""
     from rae_nwm_jax.runners.train import TrainJob, run_train
 
-    stages = {name: _stage(out, name, cfg, single_thread) for name, cfg in runs.items()}
+    stages = {name: _stage(out, name, cfg) for name, cfg in runs.items()}
     todo = [name for name, st in stages.items() if not st.done]
     for i, name in enumerate(todo):
         cfg = runs[name]

@@ -54,6 +54,7 @@ def score_informativeness(variables, trajectories, *, rollout_fn, cfg, prior: ts
     logged = np.stack([step_actions_at(trajectories[j], t, h) for j, t in starts])  # [N, H, 3]
     every_act = np.concatenate([np.asarray(acts), logged[:, None]], 1).reshape(n * (samples + 1), h, 3)
     every_act = np.asarray(stride_actions(jnp.asarray(every_act), stride))
+    batch = min(batch, len(every_act))  # one compiled rollout, no larger than the work
     contexts = np.repeat(ctx, samples + 1, axis=0)
     goals = np.repeat(goal, samples + 1, axis=0)
     scores = []
