@@ -20,9 +20,9 @@ TINY = [
     # One block in the world model and the random encoder: every stage still runs, and compiling
     # (most of this run) costs a third less.
     "model.depth=1", "demo.random_encoder.num_hidden_layers=1",
-    # Two seeds (four training runs): the claims' seed averaging runs; the diagnosis scores 4 prior
-    # samples.
-    "demo.seeds=(0, 1)", "demo.plan_elites=2", "demo.diagnosis_samples=4",
+    # Two seeds (four training runs): the claims' seed averaging runs. The planning-score diagnosis is
+    # off here (its own test: tests/test_planning_diagnostics.py).
+    "demo.seeds=(0, 1)", "demo.plan_elites=2", "demo.diagnosis_samples=0",
 ]
 
 

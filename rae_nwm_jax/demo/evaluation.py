@@ -115,7 +115,8 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     (ev.dir / "jobs.json").write_text(json.dumps(jobs, indent=1))
     shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
     figures["plans"] = "plans.png"
-    diagnosis = timed("planning score diagnosis", diagnose_scores, d, data, tokens, prior, cem, models, seeds[0])
+    diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, prior, cem, models, seeds[0])
+                 if d["diagnosis_samples"] else {})
     _log(f"closed-loop navigation: {d['nav_episodes']} episodes")
     nav_cfg = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
                         width=d["render"][0], height=d["render"][1], image_size=d["image_size"])

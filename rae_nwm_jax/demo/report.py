@@ -92,18 +92,19 @@ def claims_section(metrics: dict, d: dict) -> list[str]:
             lines.append(f"| {name} ({metric}) | planning | {fmt(c)} | {c['units']} problems | {c['verdict']} "
                          f"| {_seeds(c)} |")
     diag = metrics["diagnosis"]
-    lines += ["", "### Is the planning score informative?", "",
-              f"For each planning problem, {next(iter(diag.values()))['samples']} candidates drawn from the CEM prior "
-              "are scored as CEM scores them (the world model's rollout, DINO distance of its last frame to the "
-              "goal). Spearman rank correlation of that score with each candidate's error (1 = the score orders "
-              "candidates exactly by the error), the error of the best-scored candidates next to a random one's, "
-              "and the share of candidates that score better than the logged actions:", "",
-              "| world model | rho(score, ATE) | rho(score, final yaw err) | ATE top / random | yaw err top / random "
-              "| better than logged |", "|---|---|---|---|---|---|"]
-    for name, g in diag.items():
-        m = g["mean"]
-        lines.append(f"| {name} | {m['rho_ate']:.2f} | {m['rho_yaw']:.2f} | {m['top_ate']:.2f} / {m['random_ate']:.2f} "
-                     f"| {m['top_yaw']:.2f} / {m['random_yaw']:.2f} | {m['better_than_logged']:.2f} |")
+    if diag:
+        lines += ["", "### Is the planning score informative?", "",
+                  f"For each planning problem, {next(iter(diag.values()))['samples']} candidates drawn from the CEM prior "
+                  "are scored as CEM scores them (the world model's rollout, DINO distance of its last frame to the "
+                  "goal). Spearman rank correlation of that score with each candidate's error (1 = the score orders "
+                  "candidates exactly by the error), the error of the best-scored candidates next to a random one's, "
+                  "and the share of candidates that score better than the logged actions:", "",
+                  "| world model | rho(score, ATE) | rho(score, final yaw err) | ATE top / random | yaw err top / random "
+                  "| better than logged |", "|---|---|---|---|---|---|"]
+        for name, g in diag.items():
+            m = g["mean"]
+            lines.append(f"| {name} | {m['rho_ate']:.2f} | {m['rho_yaw']:.2f} | {m['top_ate']:.2f} / {m['random_ate']:.2f} "
+                         f"| {m['top_yaw']:.2f} / {m['random_yaw']:.2f} | {m['better_than_logged']:.2f} |")
     lines += ["", "### What this shows and what it does not", "", *_reading(metrics, d), ""]
     return lines
 
@@ -128,7 +129,7 @@ def _reading(metrics: dict, d: dict) -> list[str]:
     """Plain sentences from the numbers (no verdict is written that the intervals do not give)."""
     from rae_nwm_jax.demo.stages import FLOW, REG
 
-    cl, diag = metrics["claims"], metrics["diagnosis"]
+    cl = metrics["claims"]
     ol = cl["open_loop"]
     flow_copy = {w: r[f"{FLOW} - copy last"]["verdict"] for w, r in ol.items()}
     failing = [w for w, v in flow_copy.items() if v != "holds"]
@@ -137,7 +138,7 @@ def _reading(metrics: dict, d: dict) -> list[str]:
     ate_pm = plan["ate"][f"CEM + {FLOW} - prior mean"]
     yaw_pm = plan["final_yaw_err"][f"CEM + {FLOW} - prior mean"]
     vs_reg = plan["ate"][f"CEM + {FLOW} - CEM + {REG}"]
-    g = diag[FLOW]["mean"]
+    g = metrics["diagnosis"].get(FLOW, {}).get("mean")
     out = [
         f"- Open loop: RAE-NWM is below copy-last with the interval below zero at "
         f"{len(flow_copy) - len(failing)} of {len(flow_copy)} reported horizons"
@@ -145,10 +146,9 @@ def _reading(metrics: dict, d: dict) -> list[str]:
         (f"- DINO-Reg vs copy-last at 1 s (direct): {reg_1s['mean']:+.3f}, {reg_1s['verdict']}." if reg_1s else
          "- DINO-Reg vs copy-last at 1 s: not measured (no 1 s horizon)."),
         f"- Planning, CEM + RAE-NWM vs the prior mean (a plan that never looks at the world model): ATE "
-        f"{ate_pm['mean']:+.3f} ({ate_pm['verdict']}), final yaw error {yaw_pm['mean']:+.3f} ({yaw_pm['verdict']}). "
-        f"The score ranks candidates by final heading (rho {g['rho_yaw']:.2f}) far more than by position "
-        f"(rho {g['rho_ate']:.2f}): here the view tells where the robot looks much better than where it stands, "
-        "so CEM corrects the heading but has little to correct the path with.",
+        f"{ate_pm['mean']:+.3f} ({ate_pm['verdict']}), final yaw error {yaw_pm['mean']:+.3f} ({yaw_pm['verdict']})."
+        + (f" The score's rank correlation with a candidate's final yaw error is {g['rho_yaw']:.2f}, with its ATE "
+           f"{g['rho_ate']:.2f} (1: the score orders candidates exactly by the error)." if g else ""),
         f"- CEM + RAE-NWM vs CEM + DINO-Reg on ATE (the paper's claim: RAE-NWM lower): {vs_reg['mean']:+.3f} "
         f"({vs_reg['verdict']}).",
         _navigation_line(metrics, d),
