@@ -40,8 +40,8 @@ def get_config():
         # claim in the report is a paired difference with a 95 % interval over windows / problems,
         # seeds averaged per unit.
         "seeds": (0, 1, 2),
-        # XLA's CPU kernels single-threaded for the demo's process (its tiny model trains 1.5x faster
-        # per step so on 2 cores; demo/training.py), set when the demo starts JAX.
+        # XLA's CPU kernels single-threaded for the demo's process, set when the demo starts JAX
+        # (1.05-1.20x per training step on 2 cores, bench/bench_demo_train.py; demo/training.py).
         "single_thread_kernels": True,
         "plan_problems": None,  # every held-out problem: a start every `plan_every` frames (the authors' 8)
         "plan_every": 8,

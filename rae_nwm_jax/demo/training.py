@@ -1,11 +1,11 @@
 """The demo's training stages: every (model, seed) run of the real training loop, one after another.
 
-On a small CPU one training step of the demo's model is a few milliseconds of many tiny kernels,
-which XLA's multi-threaded Eigen runs slower than one thread does: on the 2-core machine the demo's
-flow model trains 1.5x faster per step with ``--xla_cpu_multi_thread_eigen=false`` (1000 steps:
-24.8 s vs 37.5 s), and two such runs side by side in two processes are slower still (29 steps/s
-together). So the demo sets that flag for its own process when it starts JAX
-(``demo.single_thread_kernels``; a process whose JAX already runs keeps its kernels).
+One training step of the demo's model is a few milliseconds of many tiny kernels. The demo runs
+XLA's CPU kernels single-threaded for its own process (``demo.single_thread_kernels``, set when the
+demo starts JAX; a process whose JAX already runs keeps its kernels): ``bench/bench_demo_train.py``
+measured it 1.05x and 1.20x faster per step than the default in two rounds on the 2-core VM, inside
+that VM's drift (``bench/RESULTS.md`` section 8); two training processes side by side were slower
+than one (29 steps/s together).
 """
 
 from __future__ import annotations
