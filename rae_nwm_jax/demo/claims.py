@@ -34,13 +34,6 @@ def paired(a, b) -> dict:
             "per_seed": seed_means}
 
 
-def interval(x) -> dict:
-    """Mean and 95 % t-interval of ``x [seeds, units]`` averaged over seeds per unit."""
-    x = np.atleast_2d(np.asarray(x, np.float64)).mean(0)
-    half = float(t95(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else math.nan
-    return {"mean": float(x.mean()), "lo": float(x.mean() - half), "hi": float(x.mean() + half), "units": x.size}
-
-
 def fmt(c: dict, digits: int = 3) -> str:
     return f"{c['mean']:+.{digits}f} [{c['lo']:+.{digits}f}, {c['hi']:+.{digits}f}]"
 
