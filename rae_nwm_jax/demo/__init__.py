@@ -54,15 +54,16 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
     encoder_dir, random_encoder = make_encoder(out, d, encoder)
     tokens = cache_tokens(out, d, data, encoder_dir)
     seeds = tuple(d["seeds"])
+    # Stage names: the first seed's keep the one-seed demo's (train_flow, train_dino_reg).
+    names = {(objective, s): f"train_{objective}" + ("" if s == seeds[0] else f"_seed{s}")
+             for s in seeds for objective in ("flow", "dino_reg")}
     runs = {}
-    for s in seeds:  # seed s: both models' initialisation, noise and batches (train.seed, data.seed)
-        for objective, base in (("flow", "train_flow"), ("dino_reg", "train_dino_reg")):
-            cfg_s = train_config(cfg, data, tokens, objective)
-            cfg_s["train"]["seed"], cfg_s["data"]["seed"] = s, s
-            runs[base if s == seeds[0] else f"{base}_seed{s}"] = cfg_s
+    for (objective, s), name in names.items():  # seed s: initialisation, noise and batches
+        runs[name] = train_config(cfg, data, tokens, objective)
+        runs[name]["train"]["seed"] = runs[name]["data"]["seed"] = s
     trained = train_models(out, runs)
-    flows = {s: trained["train_flow" if s == seeds[0] else f"train_flow_seed{s}"] for s in seeds}
-    regs = {s: trained["train_dino_reg" if s == seeds[0] else f"train_dino_reg_seed{s}"] for s in seeds}
+    flows = {s: trained[names["flow", s]] for s in seeds}
+    regs = {s: trained[names["dino_reg", s]] for s in seeds}
     stages = {"collect data": data, "token cache": tokens, **{f"train {n}": st for n, st in trained.items()}}
 
     ev = Stage(out, "eval", {"flow": [st.key for st in flows.values()], "reg": [st.key for st in regs.values()],

@@ -110,12 +110,12 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
                                       flow.dir, d, jax.random.key(seeds[0])).name,
                "loss": plot_losses(ev.dir / "loss_curve.png", {"RAE-NWM (flow matching)": flow.dir,
                                                                "DINO-Reg": reg.dir}).name}
-    models = {FLOW: (flow, models[FLOW][1]), REG: (reg, models[REG][1])}
+    first = {name: (by_seed[seeds[0]], sampler) for name, (by_seed, sampler) in models.items()}
     # The exact runner jobs, so notebooks/evaluate_checkpoint.ipynb reproduces this report's numbers.
     (ev.dir / "jobs.json").write_text(json.dumps(jobs, indent=1))
     shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
     figures["plans"] = "plans.png"
-    diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, prior, cem, models, seeds[0])
+    diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, prior, cem, first, seeds[0])
                  if d["diagnosis_samples"] else {})
     _log(f"closed-loop navigation: {d['nav_episodes']} episodes")
     nav_cfg = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],

@@ -16,7 +16,7 @@ import numpy as np
 
 from rae_nwm_jax.eval import planning as pl
 from rae_nwm_jax.eval.open_loop import step_actions_at
-from rae_nwm_jax.eval.trajectory_metrics import ate
+from rae_nwm_jax.eval.trajectory_metrics import ate, final_yaw_error
 from rae_nwm_jax.planning import trajectory_samplers as ts
 from rae_nwm_jax.planning.cem import stride_actions
 from rae_nwm_jax.planning.scores import dino_distance
@@ -27,10 +27,6 @@ def _spearman(a, b) -> float:
     if ra.std() == 0 or rb.std() == 0:
         return float("nan")
     return float(np.corrcoef(ra, rb)[0, 1])
-
-
-def _wrap(a):
-    return np.abs((np.asarray(a) + np.pi) % (2 * np.pi) - np.pi)
 
 
 def score_informativeness(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, context: int = 1,
@@ -50,7 +46,7 @@ def score_informativeness(variables, trajectories, *, rollout_fn, cfg, prior: ts
     acts = jax.vmap(jax.vmap(lambda c: ts.candidate_actions(c, h, cfg.motion_prior)))(ctrl)  # [N, M, H, 3]
     paths = np.asarray(ts.predicted_trajectory(acts))  # [N, M, H, 2]
     cand_ate = np.asarray(ate(paths, np.broadcast_to(gt[:, None], paths.shape)))  # [N, M]
-    cand_yaw = _wrap(np.asarray(acts[..., 2].sum(-1)) - gt_yaw[:, None])
+    cand_yaw = np.asarray(final_yaw_error(acts[..., 2].sum(-1), gt_yaw[:, None]))  # [N, M], as the report's
     logged = np.stack([step_actions_at(trajectories[j], t, h) for j, t in starts])  # [N, H, 3]
     every_act = np.concatenate([np.asarray(acts), logged[:, None]], 1).reshape(n * (samples + 1), h, 3)
     every_act = np.asarray(stride_actions(jnp.asarray(every_act), stride))
