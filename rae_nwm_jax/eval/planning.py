@@ -72,17 +72,15 @@ class PlanningScore(NamedTuple):
 
 def goal_images(trajectories, starts, horizon: int, size: int = 224) -> dict:
     """``{"goal_image": [B, size, size, 3]}`` in [0, 1]: the logged frame ``horizon`` ahead of each
-    start, read as the authors' planning dataset reads it (the LPIPS score's goal)."""
-    from rae_nwm_jax.data.nwm_format import load_frame
+    start, read as the open-loop evaluation reads its truth frames (the LPIPS score's goal)."""
+    from rae_nwm_jax.eval.open_loop import _gt_loader
 
-    frames = []
-    for j, t in starts:
-        tr = trajectories[j]
-        if tr.frames_dir is None:
-            raise InvalidInputError(f"the LPIPS planning score needs the goal frames on disk; trajectory {tr.name} "
-                                    "has no frames folder")
-        frames.append(load_frame(tr.frames_dir / f"{t + horizon}.jpg", size))
-    return {"goal_image": np.stack(frames).astype(np.float32) / 255.0}
+    frames = _gt_loader(trajectories, starts, horizon)(size)
+    if frames is None:
+        name = next(trajectories[j].name for j, _ in starts if trajectories[j].frames_dir is None)
+        raise InvalidInputError(f"the LPIPS planning score needs the goal frames on disk; trajectory {name} "
+                                "has no frames folder")
+    return {"goal_image": frames.astype(np.float32) / 255.0}
 
 
 def lpips_planning_score(decoder_dir, pixel_weights, size: int = 224) -> PlanningScore:
