@@ -8,9 +8,13 @@ default and ``-m "not slow"`` skips them.
 
 import os
 
-# Backend optimisation level 0: compiling dominates the tiny programs' cost, and O0 compiles much
-# faster; rounding differences from fewer fusions are far below every parity tolerance.
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0")
+# Compiling dominates the tiny programs' cost. Backend optimisation level 0 and XLA:CPU's older loop
+# emitters instead of its MLIR fusion emitters (``--xla_cpu_use_fusion_emitters=false``) compile the
+# tiny training step 2.8x faster than O0 alone (1.2 s vs 3.3 s, same run time); rounding differences
+# are far below every parity tolerance. Subprocesses that run with one device take FAST_COMPILE alone.
+FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+os.environ.setdefault("TESTS_ONE_DEVICE_XLA_FLAGS", FAST_COMPILE)
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8 " + FAST_COMPILE)
 # One persistent compilation cache for the run, shared by the xdist workers and the subprocesses.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
@@ -62,8 +66,9 @@ def installed(tmp_path_factory):
                     "--no-index", "-q", str(wheel)], check=True, capture_output=True, timeout=600)  # fmt: skip
     empty = base / "empty"
     empty.mkdir()
-    # One real CPU device as a user has; backend O0 as in this process (it only speeds up compiling).
-    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"}, "XLA_FLAGS": "--xla_backend_optimization_level=0"}
+    # One real CPU device as a user has; the compile flags of this process (they only speed up compiling).
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+           "XLA_FLAGS": os.environ["TESTS_ONE_DEVICE_XLA_FLAGS"]}
 
     def run(args, cwd=empty, timeout=900):
         return subprocess.run([str(venv / "bin" / "rae-nwm"), *args], cwd=cwd, env=env, capture_output=True, text=True,

@@ -2,6 +2,7 @@
 second run reuses the finished stages instead of redoing them."""
 
 import json
+import os
 
 import pytest
 from PIL import Image
@@ -146,7 +147,7 @@ def test_notebook_on_the_demo_reproduces_its_report(demo_dir, tmp_path, monkeypa
     root = Path(__file__).parents[1]
     monkeypatch.setenv("RAE_NWM_DEMO", str(out))
     monkeypatch.setenv("RAE_NWM_OUT", str(tmp_path / "nb"))
-    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")  # one device, as the demo ran
+    monkeypatch.setenv("XLA_FLAGS", os.environ["TESTS_ONE_DEVICE_XLA_FLAGS"])  # one device, as the demo ran
     nb = nbformat.read(root / "notebooks" / "evaluate_checkpoint.ipynb", as_version=4)
     probe = "import matplotlib; print('BACKEND=' + matplotlib.get_backend())"
     cells = []
