@@ -2,6 +2,7 @@
 episodes are seeded and valid, and the whole loop (CEM with a tiny random world model, random walk,
 greedy) runs end to end and reports consistent SR / SPL."""
 
+import dataclasses
 import json
 import math
 
@@ -11,6 +12,7 @@ import pytest
 
 from rae_nwm_jax import geometry
 from rae_nwm_jax.data import miniworld as mw
+from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval import navigation as nav
 from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig
@@ -74,6 +76,13 @@ def test_episodes_are_seeded_and_valid(env):
     assert CFG.min_goal_dist <= a.geodesic <= CFG.max_goal_dist
     assert nav._free(env, a.goal_pos)
     assert env.min_x < a.goal_pos[0] < env.max_x and env.min_z < -a.goal_pos[1] < env.max_z
+    # "bearing": the same goal, its view facing along the start-to-goal line (forward = (cos, sin) yaw)
+    c = nav.sample_episode(env, 10_007, dataclasses.replace(CFG, goal_heading="bearing"))
+    assert c.goal_pos == a.goal_pos and c.start_pos == a.start_pos
+    line = np.subtract(c.goal_pos, c.start_pos) / c.geodesic
+    np.testing.assert_allclose([math.cos(c.goal_yaw), math.sin(c.goal_yaw)], line, atol=1e-9)
+    with pytest.raises(InvalidInputError, match="goal_heading"):
+        nav.sample_episode(env, 10_007, dataclasses.replace(CFG, goal_heading="north"))
 
 
 @pytest.mark.slow  # compiles CEM with the tiny CDiT-DH
@@ -101,8 +110,17 @@ def test_navigate_end_to_end_with_baselines(env, tmp_path):
             assert r["success"] == (r["final_distance"] <= 1.0)
             start = np.array(ep["start_pos"])
             assert np.linalg.norm(np.array(r["track"][0]) - start) == 0.0
+    # every policy's observed frames: the start view plus one per executed step
+    for name, results in report["results"].items():
+        assert [len(v) for v in report["views"][name]] == [r["steps"] + 1 for r in results]
+    assert report["goal_images"].shape == (2, CFG.image_size, CFG.image_size, 3)
     paths = nav.write_report(report, tmp_path)
-    assert json.loads(paths["json"].read_text())["summary"] == report["summary"]
+    saved = json.loads(paths["json"].read_text())
+    assert saved["summary"] == report["summary"] and "views" not in saved and "goal_images" not in saved
+    from PIL import Image
+
+    with Image.open(paths["strip"]) as im:  # start, goal and views of each episode
+        assert im.size[0] > 300 and im.size[1] > 100
     text = paths["md"].read_text()
     assert "| cem |" in text and "| random |" in text and "| greedy |" in text
     # stop threshold above any DINO distance: every policy stops at once, never reaching a goal >= 2 m away

@@ -3,8 +3,10 @@
 Episode. A held-out MiniWorld layout (``env.reset(seed)`` with seeds disjoint from the collection's
 ``0..N-1``; default from 10000), the agent's start pose from that reset, and a goal pose sampled
 uniformly in the room at ``min_goal_dist..max_goal_dist`` metres from the start, clear of walls and
-objects, with a uniform heading. The goal is given only as the image rendered at the goal pose
-(encoded to tokens); the agent sees its own first-person view.
+objects, with a uniform heading (``goal_heading="uniform"``) or facing along the start-to-goal line
+(``"bearing"``, as a logged trajectory's future frame faces the direction of travel). The goal is
+given only as the image rendered at the goal pose (encoded to tokens); the agent sees its own
+first-person view.
 
 Loop (every policy, same rules). Context = the last ``C`` observed frames' tokens (the first
 observation repeated at the start). At each step the agent stops if the DINO distance between its
@@ -56,6 +58,7 @@ from rae_nwm_jax.planning.cem import CEMConfig, plan_sharded
 from rae_nwm_jax.planning.scores import dino_distance
 
 POLICIES = ("cem", "random", "greedy")
+GOAL_HEADINGS = ("uniform", "bearing")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +72,9 @@ class NavConfig:
     min_goal_dist: float = 2.0
     max_goal_dist: float = 5.0
     success_radius: float = 1.0
+    # "uniform": the goal view faces any direction; "bearing": it faces along the start-to-goal line,
+    # as a logged trajectory's future frame faces the direction of travel (the planning problems' goals).
+    goal_heading: str = "uniform"
     stop_distance: float = 0.1
     width: int = 320
     height: int = 240
@@ -101,6 +107,8 @@ def _free(env, pos) -> bool:
 
 def sample_episode(env, seed: int, cfg: NavConfig) -> Episode:
     """Reset ``env`` with ``seed`` and draw a reachable goal pose (rejection sampling, seeded)."""
+    if cfg.goal_heading not in GOAL_HEADINGS:
+        raise InvalidInputError(f"goal_heading must be one of {GOAL_HEADINGS}, got {cfg.goal_heading!r}")
     env.reset(seed=seed)
     start, yaw = mw.get_pose(env)
     rng = np.random.default_rng(seed)
@@ -108,8 +116,10 @@ def sample_episode(env, seed: int, cfg: NavConfig) -> Episode:
     for _ in range(10_000):
         goal = np.array([rng.uniform(env.min_x + r, env.max_x - r), -rng.uniform(env.min_z + r, env.max_z - r)])
         if cfg.min_goal_dist <= np.linalg.norm(goal - start) <= cfg.max_goal_dist and _free(env, goal):
-            return Episode(seed, tuple(map(float, start)), yaw, tuple(map(float, goal)),
-                           float(rng.uniform(-math.pi, math.pi)))
+            heading = float(rng.uniform(-math.pi, math.pi))  # drawn either way: the same goals for both rules
+            if cfg.goal_heading == "bearing":
+                heading = float(math.atan2(goal[1] - start[1], goal[0] - start[0]))
+            return Episode(seed, tuple(map(float, start)), yaw, tuple(map(float, goal)), heading)
     raise InvalidInputError(f"no free goal {cfg.min_goal_dist}..{cfg.max_goal_dist} m from the start in {cfg.env} "
                      f"(seed {seed}); widen the goal-distance range")
 
@@ -184,12 +194,16 @@ def greedy_policy(step: float, turn: float):
 # ---------------------------------------------------------------------------------- the loop
 
 
-def run_policy(policy: Callable, envs, episodes, goal_tokens, encode_fn, cfg: NavConfig, key) -> list[dict]:
-    """All episodes in lockstep (one policy call per step for the whole batch); per-episode results."""
+def run_policy(policy: Callable, envs, episodes, goal_tokens, encode_fn, cfg: NavConfig, key,
+               views: list | None = None) -> list[dict]:
+    """All episodes in lockstep (one policy call per step for the whole batch); per-episode results.
+    ``views``: an empty list to receive each episode's observed frames (``[steps + 1, S, S, 3]`` uint8)."""
     e = len(episodes)
     pos = [np.asarray(ep.start_pos) for ep in episodes]
     yaw = [ep.start_yaw for ep in episodes]
-    obs = np.asarray(encode_fn(np.stack([observe(env, p, y, cfg.image_size) for env, p, y in zip(envs, pos, yaw)])))
+    first = np.stack([observe(env, p, y, cfg.image_size) for env, p, y in zip(envs, pos, yaw)])
+    seen = [[f] for f in first]
+    obs = np.asarray(encode_fn(first))
     context = np.repeat(obs[:, None], cfg.context, axis=1)
     done, stopped = np.zeros(e, bool), np.zeros(e, bool)
     path, steps = np.zeros(e), np.zeros(e, int)
@@ -211,6 +225,8 @@ def run_policy(policy: Callable, envs, episodes, goal_tokens, encode_fn, cfg: Na
                 steps[i] += 1
                 tracks[i].append(list(pos[i]))
             frames.append(observe(envs[i], pos[i], yaw[i], cfg.image_size))
+            if not done[i]:
+                seen[i].append(frames[-1])
         new = np.asarray(encode_fn(np.stack(frames)))
         context = np.where(done[:, None, None, None], context,
                            np.concatenate([context[:, 1:], new[:, None]], axis=1))
@@ -224,6 +240,8 @@ def run_policy(policy: Callable, envs, episodes, goal_tokens, encode_fn, cfg: Na
                     "spl": spl(success, ep.geodesic, float(path[i])), "steps": int(steps[i]),
                     "final_dino": float(np.asarray(dino_distance(context[i, -1], goal_tokens[i]))),
                     "track": tracks[i]})
+    if views is not None:
+        views.extend(np.round(np.stack(v) * 255).astype(np.uint8) for v in seen)
     return out
 
 
@@ -246,27 +264,68 @@ def navigate(encode_fn, cfg: NavConfig, key, *, policies: dict[str, Callable]) -
 
     ``encode_fn(images [B, S, S, 3] in [0, 1]) -> tokens [B, L, D]``; ``policies`` name -> policy
     (``cem_policy``, ``random_policy``, ``greedy_policy``). Returns ``{"summary": {name: metrics},
-    "episodes": [...], "results": {name: [per-episode dicts]}, "config": ...}``.
+    "episodes": [...], "results": {name: [per-episode dicts]}, "config": ...}``, plus ``"views"``
+    (``{name: [per-episode uint8 frames]}``) and ``"goal_images"`` for :func:`write_report`'s strip
+    (not written to the JSON).
     """
     envs = [mw.make_env(cfg.env, cfg.width, cfg.height, seed=cfg.seed + i) for i in range(cfg.episodes)]
+    views = {name: [] for name in policies}
     try:
         episodes = [sample_episode(env, cfg.seed + i, cfg) for i, env in enumerate(envs)]
-        goal_tokens = np.asarray(encode_fn(np.stack([observe(env, ep.goal_pos, ep.goal_yaw, cfg.image_size)
-                                                     for env, ep in zip(envs, episodes)])))
-        results = {name: run_policy(p, envs, episodes, goal_tokens, encode_fn, cfg, jax.random.fold_in(key, j))
+        goals = np.stack([observe(env, ep.goal_pos, ep.goal_yaw, cfg.image_size) for env, ep in zip(envs, episodes)])
+        goal_tokens = np.asarray(encode_fn(goals))
+        results = {name: run_policy(p, envs, episodes, goal_tokens, encode_fn, cfg, jax.random.fold_in(key, j),
+                                    views=views[name])
                    for j, (name, p) in enumerate(policies.items())}
     finally:
         for env in envs:
             env.close()
     return {"summary": {name: summarize(r) for name, r in results.items()},
             "episodes": [dataclasses.asdict(ep) for ep in episodes], "results": results,
-            "config": dataclasses.asdict(cfg)}
+            "config": dataclasses.asdict(cfg), "views": views,
+            "goal_images": np.round(goals * 255).astype(np.uint8)}
 
 
-def write_report(report: dict, out_dir) -> dict[str, Path]:
-    """``navigation.json`` (everything) and ``navigation.md`` (SR / SPL per policy); returns the paths."""
+IMAGE_KEYS = ("views", "goal_images")
+
+
+def write_report(report: dict, out_dir, strip_episodes: int = 3, strip_panels: int = 8) -> dict[str, Path]:
+    """``navigation.json`` (everything but the frames), ``navigation.md`` (SR / SPL per policy) and, when
+    the report has its frames, ``navigation_strip.png`` (:func:`plot_strip`); returns the paths."""
     c = report["config"]
-    return plots.write_report(
-        out_dir, "navigation", report, report["summary"], first_col="policy",
+    saved = {k: v for k, v in report.items() if k not in IMAGE_KEYS}
+    paths = plots.write_report(
+        out_dir, "navigation", saved, report["summary"], first_col="policy",
         title=f"Image-goal navigation, MiniWorld {c['env']}: {c['episodes']} episodes (seeds from {c['seed']})",
         intro=f"Success within {c['success_radius']} m of the goal; SPL with straight-line shortest paths.")
+    if report.get("views"):
+        fig = plot_strip(report, episodes=strip_episodes, panels=strip_panels)
+        paths["strip"] = plots.save(fig, Path(out_dir) / "navigation_strip.png", dpi=90)
+    return paths
+
+
+def plot_strip(report: dict, policy: str | None = None, episodes: int = 3, panels: int = 8):
+    """One row per episode (the first ``episodes``): the start view, the goal image, then up to
+    ``panels`` views along ``policy``'s episode (default: the first policy, the CEM planner when
+    present) evenly spaced from the first step to the last, with the episode's outcome below."""
+    policy = policy or next(iter(report["views"]))
+    views, results = report["views"][policy], report["results"][policy]
+    n = min(episodes, len(views))
+    fig, axes = plots.figure(n, panels + 2, figsize=(1.25 * (panels + 2), 1.5 * n + 0.4), squeeze=False)
+    for row in range(n):
+        frames, r = views[row], results[row]
+        picks = np.unique(np.linspace(1, len(frames) - 1, panels).round().astype(int)) if len(frames) > 1 else []
+        cells = [("start", frames[0]), ("goal image", report["goal_images"][row])]
+        cells += [(f"step {i}", frames[i]) for i in picks]
+        for col, ax in enumerate(axes[row]):
+            ax.axis("off")
+            if col < len(cells):
+                title, img = cells[col]
+                ax.imshow(img, interpolation="nearest")
+                ax.set_title(title, fontsize=7)
+        outcome = "success" if r["success"] else "no success"
+        axes[row][0].text(0, -0.12, f"episode {r['seed']}: {outcome}, {r['final_distance']:.2f} m from the goal",
+                          transform=axes[row][0].transAxes, fontsize=7, va="top")
+    fig.suptitle(f"Navigation: {policy}", fontsize=9)
+    fig.tight_layout()
+    return fig

@@ -32,6 +32,8 @@ class NavigateJob:
         "max_steps": ("--max-steps", "world steps per episode"),
         "min_goal_dist": ("--min-goal-dist", "metres"),
         "max_goal_dist": ("--max-goal-dist", "metres"),
+        "success_radius": ("--success-radius", "success: final position within this many metres of the goal"),
+        "goal_heading": ("--goal-heading", "goal view heading: uniform | bearing (along the start-goal line)"),
         "stop_distance": ("--stop-distance", "stop when DINO(view, goal image) <= this"),
         "image_size": ("--image-size", "encoder input size"),
         "width": ("--width", "render width"),
