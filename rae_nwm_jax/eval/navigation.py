@@ -311,7 +311,8 @@ def plot_strip(report: dict, policy: str | None = None, episodes: int = 3, panel
     policy = policy or next(iter(report["views"]))
     views, results = report["views"][policy], report["results"][policy]
     n = min(episodes, len(views))
-    fig, axes = plots.figure(n, panels + 2, figsize=(1.25 * (panels + 2), 1.5 * n + 0.4), squeeze=False)
+    fig, axes = plots.figure(n, panels + 2, figsize=(1.25 * (panels + 2), 1.5 * n + 0.4), squeeze=False,
+                             layout="constrained")
     for row in range(n):
         frames, r = views[row], results[row]
         picks = np.unique(np.linspace(1, len(frames) - 1, panels).round().astype(int)) if len(frames) > 1 else []
@@ -327,5 +328,4 @@ def plot_strip(report: dict, policy: str | None = None, episodes: int = 3, panel
         axes[row][0].text(0, -0.12, f"episode {r['seed']}: {outcome}, {r['final_distance']:.2f} m from the goal",
                           transform=axes[row][0].transAxes, fontsize=7, va="top")
     fig.suptitle(f"Navigation: {policy}", fontsize=9)
-    fig.tight_layout()
     return fig
