@@ -43,7 +43,7 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     assert saved["checks"] == metrics["checks"]
     report = (out / "report.md").read_text()
     assert "RANDOMLY INITIALISED" in report.upper() or "randomly initialised" in report
-    for png in ("dino_vs_horizon.png", "rollout_strip.png", "loss_curve.png", "plans.png"):
+    for png in ("dino_vs_horizon.png", "rollout_strip.png", "loss_curve.png", "plans.png", "navigation_strip.png"):
         assert f"]({png})" in report
         with Image.open(out / png) as im:
             assert im.size[0] > 100 and im.size[1] > 100
@@ -60,6 +60,15 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     assert set(saved["navigation"]) == {"CEM + world model", "random walk", "goal-greedy (no world model)"}
     for row in saved["navigation"].values():
         assert 0.0 <= row["spl"] <= row["sr"] <= 1.0
+    # CEM against each baseline on the same episodes, paired; the SR difference is the SRs' difference
+    from rae_nwm_jax.demo.claims import fmt
+
+    nav_claims = saved["navigation_claims"]
+    for name in ("random walk", "goal-greedy (no world model)"):
+        c = nav_claims["success"][f"CEM + world model - {name}"]
+        assert c["mean"] == pytest.approx(saved["navigation"]["CEM + world model"]["sr"] - saved["navigation"][name]["sr"])
+        d = nav_claims["final_distance"][f"CEM + world model - {name}"]
+        assert f"- CEM + world model - {name} (final_distance): " + fmt(d) in report
     # The demo composes the runners: their own reports sit in the eval stage, with the same numbers,
     # and both planning evaluations used the prior fitted to the training split.
     ev = out / "eval"
@@ -77,7 +86,6 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     assert trained_token_normalization(out / "train_flow") is False
     assert '"num_steps": 4' in report  # the exact configs are in the report
     # Every claim row (paired difference, interval, verdict) is metrics.json's, over both seeds.
-    from rae_nwm_jax.demo.claims import fmt
 
     claims = saved["claims"]
     assert claims["seeds"] == [0, 1]

@@ -53,8 +53,18 @@ def get_config():
         # the score's noise (ATE 2.33 vs the prior mean's 1.68 on 66 problems) and 12 do not (1.68).
         "plan_elites": 12,
         "diagnosis_samples": 64,  # prior samples per problem scored for the planning-score diagnosis
-        "nav_episodes": 4,
-        "nav_max_steps": 12,
+        # Navigation episodes any policy that drives straight at the goal solves: goals 1.5-3 m away
+        # and 16 steps of at most 0.25 m; the goal view faces along the start-to-goal line (as a logged
+        # future frame faces the direction of travel) and, like the start view, sees 3 m of floor (a
+        # view into a nearby wall is a grey patch that matches every wall; the collection never records
+        # one). Measured on the demo's model: bench/RESULTS.md section 10.
+        "nav_episodes": 8,
+        "nav_max_steps": 16,
+        "nav_min_goal_dist": 1.5,
+        "nav_max_goal_dist": 3.0,
+        "nav_goal_heading": "bearing",
+        "nav_clearance": 3.0,
+        "nav_stop_distance": 0.02,
         "nav_samples": 32,
         "nav_iterations": 1,
     }

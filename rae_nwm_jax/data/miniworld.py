@@ -73,7 +73,7 @@ def render_at_pose(env, position, yaw: float) -> np.ndarray:
     return env.render_obs()
 
 
-def _blocked(env, position, yaw: float, dist: float) -> bool:
+def blocked(env, position, yaw: float, dist: float) -> bool:
     """Whether the agent's disc would hit a wall or entity anywhere on the next ``dist`` metres."""
     heading = np.array([math.cos(yaw), math.sin(yaw)])
     probes = np.linspace(0.0, dist, max(2, int(dist / 0.1) + 1))[1:]
@@ -99,10 +99,10 @@ def explore(env, steps: int, rng: np.random.Generator, *, step: float = STEP, lo
         yaws.append(yaw)
         rate = float(np.clip(0.85 * rate + rng.normal(0.0, 0.08), -max_turn, max_turn))
         new_yaw = yaw + rate
-        if _blocked(env, pos, new_yaw, lookahead):
+        if blocked(env, pos, new_yaw, lookahead):
             # Keep turning the way we turn unless only the other side is free.
-            if _blocked(env, pos, yaw + turn_side * 0.6, lookahead) and \
-                    not _blocked(env, pos, yaw - turn_side * 0.6, lookahead):
+            if blocked(env, pos, yaw + turn_side * 0.6, lookahead) and \
+                    not blocked(env, pos, yaw - turn_side * 0.6, lookahead):
                 turn_side = -turn_side
             yaw, rate = yaw + turn_side * max_turn, 0.0
         else:

@@ -77,6 +77,22 @@ def planning_claims(plans: dict, flow: str, reg_name: str, cem_row: str, metrics
     return out
 
 
+def navigation_claims(results: dict) -> dict:
+    """CEM against each world-model-free policy on the same episodes: the final distance to the goal
+    (metres) and success (0 / 1), paired over episodes. ``results``: ``{policy: [per-episode dicts]}``."""
+    from rae_nwm_jax.runners.navigate import POLICY_LABELS
+
+    cem = POLICY_LABELS["cem"]
+    if cem not in results:
+        return {}
+    out = {}
+    for metric, key in (("final_distance", "final_distance"), ("success", "success")):
+        mine = np.asarray([float(r[key]) for r in results[cem]])
+        out[metric] = {f"{cem} - {name}": paired(mine, np.asarray([float(r[key]) for r in rs]))
+                       for name, rs in results.items() if name != cem}
+    return out
+
+
 def claims_of(open_loop: dict, plans: dict, seeds) -> dict:
     """Every claim of the report from ``{model: {seed: results}}`` of the open loop and of planning."""
     from rae_nwm_jax.demo.stages import CEM, FLOW, REG

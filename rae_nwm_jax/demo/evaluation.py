@@ -10,7 +10,7 @@ from pathlib import Path
 
 from rae_nwm_jax.demo.report import open_loop_rows, plot_losses, plot_open_loop
 from rae_nwm_jax.eval import plots
-from rae_nwm_jax.demo.claims import claims_of
+from rae_nwm_jax.demo.claims import claims_of, navigation_claims
 from rae_nwm_jax.demo.stages import CEM, FLOW, REG, Stage, _log
 
 
@@ -119,16 +119,22 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
                  if d["diagnosis_samples"] else {})
     _log(f"closed-loop navigation: {d['nav_episodes']} episodes")
     nav_cfg = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
+                        min_goal_dist=d["nav_min_goal_dist"], max_goal_dist=d["nav_max_goal_dist"],
+                        goal_heading=d["nav_goal_heading"], goal_clearance=d["nav_clearance"],
+                        start_clearance=d["nav_clearance"], stop_distance=d["nav_stop_distance"],
                         width=d["render"][0], height=d["render"][1], image_size=d["image_size"])
     nav_cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
                         rollout_stride=d["plan_stride"])
     nav = timed("navigation", run_navigate, NavigateJob(
         checkpoint=str(flow.dir), encoder=str(encoder_dir), out=str(ev.dir / "navigation"), nav=nav_cfg,
         prior=prior_file, cem=nav_cem, steps=d["sampler_steps"]))
+    shutil.copy(ev.dir / "navigation" / "navigation_strip.png", ev.dir / "navigation_strip.png")
+    figures["navigation"] = "navigation_strip.png"
     table = open_loop_rows(ol)
     rows = plans[FLOW][seeds[0]]["metrics"]
     metrics = {
         "open_loop": ol, "open_loop_table": table, "planning": rows, "navigation": nav.results["summary"],
+        "navigation_claims": navigation_claims(nav.results["results"]),
         "prior": plans[FLOW][seeds[0]]["prior"], "seeds": list(seeds),
         "planning_seeds": {name: {str(s): r["metrics"] for s, r in by.items()} for name, by in plans.items()},
         "claims": claims_of(ol_seeds, plans, seeds),

@@ -109,20 +109,35 @@ def claims_section(metrics: dict, d: dict) -> list[str]:
     return lines
 
 
+def _fmt(c: dict) -> str:
+    from rae_nwm_jax.demo.claims import fmt
+
+    return fmt(c)
+
+
 def _seeds(c: dict) -> str:
     return " / ".join(f"{v:+.3f}" for v in c["per_seed"])
 
 
 def _navigation_line(metrics: dict, d: dict) -> str:
+    from rae_nwm_jax.demo.claims import fmt
     from rae_nwm_jax.eval.navigation import NavConfig
 
     nav, cfg = metrics["navigation"], NavConfig()
     reach = d["nav_max_steps"] * cfg.greedy_step + cfg.success_radius
     srs = ", ".join(f"{name} {row['sr']:.2f}" for name, row in nav.items())
-    return (f"- Navigation (seed {metrics['seeds'][0]}'s model, {d['nav_episodes']} episodes): SR {srs}. With "
-            f"{d['nav_max_steps']} steps of at most {cfg.greedy_step:g} m and goals {cfg.min_goal_dist:g}-"
-            f"{cfg.max_goal_dist:g} m away, a goal farther than {reach:g} m (steps x step + the {cfg.success_radius:g} m "
-            "radius) is out of reach for any policy: these episodes test reachability more than planning.")
+    line = (f"- Navigation (seed {metrics['seeds'][0]}'s model, {d['nav_episodes']} episodes): SR {srs}. With "
+            f"{d['nav_max_steps']} steps of at most {cfg.greedy_step:g} m and goals {d['nav_min_goal_dist']:g}-"
+            f"{d['nav_max_goal_dist']:g} m away, ")
+    if d["nav_max_goal_dist"] <= reach:
+        line += (f"every goal is within reach of a straight drive (up to {reach:g} m: steps x step + the "
+                 f"{cfg.success_radius:g} m radius), so a policy that knew where the goal is would solve them all.")
+    else:
+        line += (f"a goal farther than {reach:g} m (steps x step + the {cfg.success_radius:g} m radius) is out of "
+                 "reach for any policy: these episodes test reachability more than planning.")
+    for name, c in metrics.get("navigation_claims", {}).get("final_distance", {}).items():
+        line += f" Final distance, {name}: {fmt(c)} m ({c['verdict']}, {c['units']} episodes)."
+    return line
 
 
 def _reading(metrics: dict, d: dict) -> list[str]:
@@ -193,7 +208,13 @@ def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict
         _table(metrics["planning_seeds"]["DINO-Reg"][str(metrics["seeds"][0])], "planner (DINO-Reg world model)"), "",
         f"![Planned vs true trajectories]({figures['plans']})", "",
         "## Closed-loop image-goal navigation (MiniWorld, held-out layouts; success within 1 m)", "",
+        f"Seed {metrics['seeds'][0]}'s model; {config['demo']['nav_episodes']} episodes, goals "
+        f"{config['demo']['nav_min_goal_dist']:g}-{config['demo']['nav_max_goal_dist']:g} m away, "
+        f"{config['demo']['nav_max_steps']} steps; the strip shows the CEM episodes.", "",
         _table(metrics["navigation"], "policy"), "",
+        *[f"- {name} ({metric}): {_fmt(c)} ({c['verdict']}, {c['units']} episodes)"
+          for metric, r in metrics.get("navigation_claims", {}).items() for name, c in r.items()], "",
+        *([f"![Navigation]({figures['navigation']})", ""] if "navigation" in figures else []),
         "## Training", "",
         f"![Training loss]({figures['loss']})", "",
         "## Timings (s)", "",

@@ -3,7 +3,9 @@
 Episode. A held-out MiniWorld layout (``env.reset(seed)`` with seeds disjoint from the collection's
 ``0..N-1``; default from 10000), the agent's start pose from that reset, and a goal pose sampled
 uniformly in the room at ``min_goal_dist..max_goal_dist`` metres from the start, clear of walls and
-objects, with a uniform heading (``goal_heading="uniform"``) or facing along the start-to-goal line
+objects (and, with ``goal_clearance``, with that many metres free ahead of its view; the start is
+turned in place until ``start_clearance`` metres are free ahead of it), with a
+uniform heading (``goal_heading="uniform"``) or facing along the start-to-goal line
 (``"bearing"``, as a logged trajectory's future frame faces the direction of travel). The goal is
 given only as the image rendered at the goal pose (encoded to tokens); the agent sees its own
 first-person view.
@@ -75,6 +77,11 @@ class NavConfig:
     # "uniform": the goal view faces any direction; "bearing": it faces along the start-to-goal line,
     # as a logged trajectory's future frame faces the direction of travel (the planning problems' goals).
     goal_heading: str = "uniform"
+    # The goal view (and the start view) must see at least this many metres of free floor straight
+    # ahead (0: any view; a view into a nearby wall is a uniform grey patch that matches every other
+    # wall, and the collection policy, which turns away from walls 1.5 m ahead, never records one).
+    goal_clearance: float = 0.0
+    start_clearance: float = 0.0
     stop_distance: float = 0.1
     width: int = 320
     height: int = 240
@@ -113,15 +120,27 @@ def sample_episode(env, seed: int, cfg: NavConfig) -> Episode:
     start, yaw = mw.get_pose(env)
     rng = np.random.default_rng(seed)
     r = env.agent.radius
+    if cfg.start_clearance > 0:  # turn the start in place to a heading with that much floor ahead
+        turn = np.random.default_rng([seed, 1])
+        for _ in range(1000):
+            if not mw.blocked(env, start, yaw, cfg.start_clearance):
+                break
+            yaw = float(turn.uniform(-math.pi, math.pi))
+        else:
+            raise InvalidInputError(f"no start heading with {cfg.start_clearance} m clear ahead in {cfg.env} "
+                                    f"(seed {seed}); lower start_clearance")
     for _ in range(10_000):
         goal = np.array([rng.uniform(env.min_x + r, env.max_x - r), -rng.uniform(env.min_z + r, env.max_z - r)])
         if cfg.min_goal_dist <= np.linalg.norm(goal - start) <= cfg.max_goal_dist and _free(env, goal):
             heading = float(rng.uniform(-math.pi, math.pi))  # drawn either way: the same goals for both rules
             if cfg.goal_heading == "bearing":
                 heading = float(math.atan2(goal[1] - start[1], goal[0] - start[0]))
+            if cfg.goal_clearance > 0 and mw.blocked(env, goal, heading, cfg.goal_clearance):
+                continue
             return Episode(seed, tuple(map(float, start)), yaw, tuple(map(float, goal)), heading)
     raise InvalidInputError(f"no free goal {cfg.min_goal_dist}..{cfg.max_goal_dist} m from the start in {cfg.env} "
-                     f"(seed {seed}); widen the goal-distance range")
+                            f"(seed {seed}) with {cfg.goal_clearance} m clear ahead; widen the goal-distance range "
+                            "or lower goal_clearance")
 
 
 def move(env, pos, yaw: float, action) -> tuple[np.ndarray, float, float]:
@@ -307,7 +326,7 @@ def write_report(report: dict, out_dir, strip_episodes: int = 3, strip_panels: i
 def plot_strip(report: dict, policy: str | None = None, episodes: int = 3, panels: int = 8):
     """One row per episode (the first ``episodes``): the start view, the goal image, then up to
     ``panels`` views along ``policy``'s episode (default: the first policy, the CEM planner when
-    present) evenly spaced from the first step to the last, with the episode's outcome below."""
+    present) evenly spaced from the first step to the last, the last titled with the outcome."""
     policy = policy or next(iter(report["views"]))
     views, results = report["views"][policy], report["results"][policy]
     n = min(episodes, len(views))
@@ -316,16 +335,16 @@ def plot_strip(report: dict, policy: str | None = None, episodes: int = 3, panel
     for row in range(n):
         frames, r = views[row], results[row]
         picks = np.unique(np.linspace(1, len(frames) - 1, panels).round().astype(int)) if len(frames) > 1 else []
-        cells = [("start", frames[0]), ("goal image", report["goal_images"][row])]
+        outcome = "success" if r["success"] else "no success"
+        cells = [(f"episode {r['seed']}: start", frames[0]), ("goal image", report["goal_images"][row])]
         cells += [(f"step {i}", frames[i]) for i in picks]
+        if len(cells) > 2:
+            cells[-1] = (f"step {picks[-1]}: {r['final_distance']:.2f} m, {outcome}", cells[-1][1])
         for col, ax in enumerate(axes[row]):
             ax.axis("off")
             if col < len(cells):
                 title, img = cells[col]
                 ax.imshow(img, interpolation="nearest")
                 ax.set_title(title, fontsize=7)
-        outcome = "success" if r["success"] else "no success"
-        axes[row][0].text(0, -0.12, f"episode {r['seed']}: {outcome}, {r['final_distance']:.2f} m from the goal",
-                          transform=axes[row][0].transAxes, fontsize=7, va="top")
     fig.suptitle(f"Navigation: {policy}", fontsize=9)
     return fig

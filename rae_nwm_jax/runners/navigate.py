@@ -34,6 +34,8 @@ class NavigateJob:
         "max_goal_dist": ("--max-goal-dist", "metres"),
         "success_radius": ("--success-radius", "success: final position within this many metres of the goal"),
         "goal_heading": ("--goal-heading", "goal view heading: uniform | bearing (along the start-goal line)"),
+        "goal_clearance": ("--goal-clearance", "metres of free floor the goal view must see ahead (0: any)"),
+        "start_clearance": ("--start-clearance", "turn the start until this many metres are free ahead (0: as reset)"),
         "stop_distance": ("--stop-distance", "stop when DINO(view, goal image) <= this"),
         "image_size": ("--image-size", "encoder input size"),
         "width": ("--width", "render width"),
