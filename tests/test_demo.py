@@ -17,7 +17,7 @@ TINY = [
     "demo.trajectories=3", "demo.steps=36", "demo.render=(64, 48)", "train.num_steps=4",
     "train.checkpoint_every=2", "demo.dino_reg_steps=2", "demo.eval_horizons=(4, 8)", "demo.rollout_steps=4",
     "demo.eval_windows=2", "demo.sampler_steps=2", "demo.plan_problems=2", "demo.plan_samples=8",
-    "demo.plan_iterations=1", "demo.nav_episodes=1", "demo.nav_max_steps=2", "demo.nav_samples=8",
+    "demo.plan_iterations=1", "demo.nav_episodes=1", "demo.nav_max_steps=2", "demo.nav_samples=8", "demo.nav_elites=2",
     # One block in the world model and the random encoder: every stage still runs, and compiling
     # (most of this run) costs a third less.
     "model.depth=1", "demo.random_encoder.num_hidden_layers=1",

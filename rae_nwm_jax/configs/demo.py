@@ -58,14 +58,16 @@ def get_config():
         # future frame faces the direction of travel) and, like the start view, sees 3 m of floor (a
         # view into a nearby wall is a grey patch that matches every wall; the collection never records
         # one). Measured on the demo's model: bench/RESULTS.md section 10.
-        "nav_episodes": 8,
+        "nav_episodes": 12,
         "nav_max_steps": 16,
         "nav_min_goal_dist": 1.5,
         "nav_max_goal_dist": 3.0,
         "nav_goal_heading": "bearing",
         "nav_clearance": 3.0,
         "nav_stop_distance": 0.02,
+        "nav_greedy_turn": 0.25,  # goal-greedy's turn per step: 0.5 rad overshoots the goal's bearing
         "nav_samples": 32,
+        "nav_elites": 12,  # as planning: 3 elites follow the score's noise
         "nav_iterations": 1,
     }
     config["model"].update(

@@ -122,9 +122,10 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
                         min_goal_dist=d["nav_min_goal_dist"], max_goal_dist=d["nav_max_goal_dist"],
                         goal_heading=d["nav_goal_heading"], goal_clearance=d["nav_clearance"],
                         start_clearance=d["nav_clearance"], stop_distance=d["nav_stop_distance"],
+                        greedy_turn=d["nav_greedy_turn"],
                         width=d["render"][0], height=d["render"][1], image_size=d["image_size"])
     nav_cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
-                        rollout_stride=d["plan_stride"])
+                        num_elites=d["nav_elites"], rollout_stride=d["plan_stride"])
     nav = timed("navigation", run_navigate, NavigateJob(
         checkpoint=str(flow.dir), encoder=str(encoder_dir), out=str(ev.dir / "navigation"), nav=nav_cfg,
         prior=prior_file, cem=nav_cem, steps=d["sampler_steps"]))

@@ -335,11 +335,11 @@ def plot_strip(report: dict, policy: str | None = None, episodes: int = 3, panel
     for row in range(n):
         frames, r = views[row], results[row]
         picks = np.unique(np.linspace(1, len(frames) - 1, panels).round().astype(int)) if len(frames) > 1 else []
-        outcome = "success" if r["success"] else "no success"
+        outcome = "reached" if r["success"] else "missed"
         cells = [(f"episode {r['seed']}: start", frames[0]), ("goal image", report["goal_images"][row])]
         cells += [(f"step {i}", frames[i]) for i in picks]
         if len(cells) > 2:
-            cells[-1] = (f"step {picks[-1]}: {r['final_distance']:.2f} m, {outcome}", cells[-1][1])
+            cells[-1] = (f"{picks[-1]}: {r['final_distance']:.2f} m, {outcome}", cells[-1][1])
         for col, ax in enumerate(axes[row]):
             ax.axis("off")
             if col < len(cells):

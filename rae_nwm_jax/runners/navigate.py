@@ -37,6 +37,7 @@ class NavigateJob:
         "goal_clearance": ("--goal-clearance", "metres of free floor the goal view must see ahead (0: any)"),
         "start_clearance": ("--start-clearance", "turn the start until this many metres are free ahead (0: as reset)"),
         "stop_distance": ("--stop-distance", "stop when DINO(view, goal image) <= this"),
+        "greedy_turn": ("--greedy-turn", "goal-greedy's turn in place, radians"),
         "image_size": ("--image-size", "encoder input size"),
         "width": ("--width", "render width"),
         "height": ("--height", "render height"),
