@@ -22,6 +22,10 @@ difference to the reference (Euler, 49 steps) is paired: "vs 49" is the relative
 means with a 95 % t-interval over windows (each window's difference averaged over the seeds), and
 for planning the ATE difference over problems. Also the mean and 95 % t-interval over seeds.
 
+``--navigation`` adds the demo's closed-loop navigation (its episodes, CEM settings and prior; the
+CEM policy only) per sampler and seed: SR and final distance, the latter paired to Euler 49 over
+episodes. Seed ``s`` uses layout seeds from 10000 as the demo, with the policy key folded with ``s``.
+
 ``--search SPEC ...`` is the time-grid search: each ``method:steps`` with each ``--shifts`` value is
 run on the demo's **training-split** windows (``--search-windows``, first seed only); the shift
 whose worst relative difference to Euler 49 over the horizons is smallest is kept, and that setting
@@ -98,6 +102,9 @@ def main():
                                                             "chosen on the training split")
     ap.add_argument("--shifts", type=float, nargs="+", default=[0.25, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0])
     ap.add_argument("--search-windows", type=int, default=48)
+    ap.add_argument("--navigation", action="store_true", help="also the demo's closed-loop navigation (CEM "
+                                                              "policy, its episodes and CEM settings) per sampler "
+                                                              "and seed")
     args = ap.parse_args()
 
     import jax
@@ -131,6 +138,26 @@ def main():
         cfg = dataclasses.replace(cfg, sampler=sampler)
         return per_window(ol.evaluate_prediction(wm.apply_fn, wm.variables, trajectories, jax.random.key(seed), cfg))
 
+    nav_setup = None
+    if args.navigation:
+        from rae_nwm_jax.api import load_encoder
+        from rae_nwm_jax.eval import navigation as nav
+        from rae_nwm_jax.planning import CEMConfig
+
+        d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
+        nav_cfg = nav.NavConfig(**json.loads((demo / "eval" / "navigation" / "navigation.json").read_text())["config"])
+        nav_cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
+                            num_elites=d["nav_elites"], rollout_stride=d["plan_stride"])
+        encoder = load_encoder(demo / "encoder" / "dinov2", image_size=nav_cfg.image_size)
+        nav_setup = (nav, nav_cfg, nav_cem, encoder)
+
+    def navigation(sampler, wm, seed):
+        nav, nav_cfg, nav_cem, encoder = nav_setup
+        policy = nav.cem_policy(WorldModelRollout(wm.apply_fn, sampler), wm.variables, nav_cem, prior, nav_cfg.spacing)
+        key = jax.random.key(nav_cfg.seed) if seed == seeds[0] else jax.random.fold_in(jax.random.key(nav_cfg.seed), seed)
+        rep = nav.navigate(encoder.encode, nav_cfg, key, policies={"cem": policy})
+        return [r["success"] for r in rep["results"]["cem"]], [r["final_distance"] for r in rep["results"]["cem"]]
+
     # ---- the time-grid search, on the training split (first seed's model and noise only)
     search = {}
     if args.search:
@@ -153,7 +180,7 @@ def main():
     configs = [REF] + [c for c in args.configs if c != REF]
     for spec in configs:
         sampler = parse(spec)
-        dino, ate, plan_s = [], [], []
+        dino, ate, plan_s, nav_sr, nav_dist = [], [], [], [], []
         for seed in seeds:
             wm = models[seed]
             dino.append(open_loop(sampler, wm, seed, trajs))
@@ -167,6 +194,10 @@ def main():
                 run = evaluate_planning(wm.variables, trajs, key=jax.random.key(seed), **kw)
                 plan_s.append((time.perf_counter() - t0) / math.ceil(len(run.starts) / pj.batch))
                 ate.append(np.asarray(run.metrics["ate"], np.float64))
+            if nav_setup is not None:
+                ok, dist = navigation(sampler, wm, seed)
+                nav_sr.append(float(np.mean(ok)))
+                nav_dist.append(np.asarray(dist, np.float64))
         raw[spec] = {"dino": {h: np.stack([d[h] for d in dino]) for h in dino[0]},
                      "ate": np.stack(ate) if ate else None}
         r = raw[spec]
@@ -181,6 +212,12 @@ def main():
             if spec != REF:
                 d = r["ate"].mean(0) - raw[REF]["ate"].mean(0)
                 row["ate_vs49"] = t_interval(d)
+        if nav_sr:
+            row["nav_sr"] = t_interval(nav_sr)
+            row["nav_final_m"] = t_interval([x.mean() for x in nav_dist])
+            raw[spec]["nav_dist"] = np.stack(nav_dist)
+            if spec != REF:
+                row["nav_final_vs49"] = t_interval(raw[spec]["nav_dist"].mean(0) - raw[REF]["nav_dist"].mean(0))
         row["within_2pct_everywhere"] = spec != REF and all(abs(v[0]) <= 0.02 for v in row["vs49"].values())
         rows[args.label + spec] = row
         print(f"  done {spec}", flush=True)
@@ -209,6 +246,16 @@ def main():
             cells.append(f"{mu:+.3f} [{mu - hw:+.3f}, {mu + hw:+.3f}]")
         cells.append("yes" if r["within_2pct_everywhere"] else "no")
         print(f"| {spec} | {r['evaluations']} | " + " | ".join(cells) + " |")
+    if args.navigation:
+        print(f"\nNavigation (the demo's episodes, CEM policy), mean +- 95 % t-interval over seeds {seeds}; final "
+              "distance vs 49 paired over episodes\n")
+        print("| sampler | evals | SR | final distance m | final distance - 49 |")
+        print("|---|---|---|---|---|")
+        for spec, r in rows.items():
+            vs = r.get("nav_final_vs49")
+            cell = f"{vs[0]:+.2f} [{vs[0] - vs[1]:+.2f}, {vs[0] + vs[1]:+.2f}]" if vs else ""
+            print(f"| {spec} | {r['evaluations']} | {r['nav_sr'][0]:.2f} +- {r['nav_sr'][1]:.2f} | "
+                  f"{r['nav_final_m'][0]:.2f} +- {r['nav_final_m'][1]:.2f} | {cell} |")
     print("BENCH_SOLVERS " + json.dumps({"machine": m, "args": vars(args), "seeds": seeds, "search": search,
                                          "rows": rows}, default=float))
 

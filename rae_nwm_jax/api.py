@@ -64,11 +64,13 @@ class WorldModel:
         """``apply_fn(variables, x_t, t, y, x_cond, rel_t)``, the same object for equal configs."""
         return apply_fn_for(self.cfg)
 
-    def sampler_for(self, method: str | None = None, steps: int | None = None) -> SamplerConfig:
+    def sampler_for(self, method: str | None = None, steps: int | None = None,
+                    shift: float | None = None) -> SamplerConfig:
         """The sampler to use: what is given, else what the model recorded (a distilled student's
-        steps), else the reference (Euler, 49 steps)."""
+        steps), else the reference (Euler, 49 steps). ``shift``: the time-grid shift (default: the
+        recorded one, else ``sqrt(L * D / 4096)`` from the token shape)."""
         rec = self.sampler or SamplerConfig()
-        return SamplerConfig(method or rec.method, steps or rec.num_steps)
+        return SamplerConfig(method or rec.method, steps or rec.num_steps, shift if shift is not None else rec.shift)
 
     def with_variables(self, variables: dict) -> "WorldModel":
         return dataclasses.replace(self, variables=variables)

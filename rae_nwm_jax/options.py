@@ -41,6 +41,14 @@ def count(text: str) -> int:
     return value
 
 
+def positive(text: str) -> float:
+    """argparse type for a real quantity that must be > 0 (e.g. a time-grid shift)."""
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
 def out_dir(text: str) -> str:
     """argparse type for an output folder: refused up front if a file is in the way."""
     if Path(text).exists() and not Path(text).is_dir():

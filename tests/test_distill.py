@@ -61,6 +61,7 @@ def test_distill_trains_a_student_that_loads_records_its_sampler_and_plans(tmp_p
     assert wm.sampler == SamplerConfig("euler", 2) and "step 3" in wm.source
     # What eval / plan / navigate / serve use without --steps: the student's 2 (the teacher: 49).
     assert wm.sampler_for() == SamplerConfig("euler", 2) and wm.sampler_for(steps=8).num_steps == 8
+    assert wm.sampler_for("dpm2m", 8, 3.0) == SamplerConfig("dpm2m", 8, 3.0)  # --sampler-shift
     assert load_world_model(tmp_path / "teacher").sampler_for() == SamplerConfig("euler", 49)
     assert "teacher" not in wm.variables["constants"]
     moved = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(wm.variables["params"]),

@@ -160,6 +160,11 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
         "mu": [0.01367, 0.0, 0.0], "sigma": [0.00117, 0.00625, 0.1]}  # recon's (PRIORS)
     assert set(saved["metrics"]) == {"CEM + world model", "random (prior sample)", "prior mean"}
     assert set(saved["metrics"]["CEM + world model"]) == {"ate", "rpe", "final_pos_err", "final_yaw_err", "score"}
+    assert saved["sampler_shift"] is None  # the token shape's default grid
+    with pytest.raises(SystemExit) as bad:  # a time-grid shift must be > 0: the user's mistake, exit 2
+        main(["plan", "--checkpoint", str(tmp_path / "wm"), "--cache", str(tmp_path / "cache"), "--data", str(data),
+              "--dataset", "recon", "--out", str(out), "--sampler-shift", "0"])
+    assert bad.value.code == 2 and "--sampler-shift" in capsys.readouterr().err
 
     # The same weights as a training workdir whose newest step (2) is truncated.
     import dataclasses
@@ -167,7 +172,6 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
 
     import grain
     import optax
-    import pytest
 
     from rae_nwm_jax.train.checkpoint import Checkpointer
     from rae_nwm_jax.train.state import create_train_state

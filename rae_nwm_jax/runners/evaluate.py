@@ -9,13 +9,15 @@ from pathlib import Path
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.eval.open_loop import PredictionConfig
 from rae_nwm_jax.flow.samplers import METHODS
-from rae_nwm_jax.options import count, option
+from rae_nwm_jax.options import count, option, positive
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 
 RECORDED = "(default: the model's recorded sampler, e.g. a DINO-Reg model's dino_reg, else euler)"
 SAMPLER_HELP = "sampler of each prediction " + RECORDED
 STEPS_HELP = "sampler steps per prediction (default: the model's recorded sampler, else 49 = reference)"
+SHIFT_HELP = ("time-grid shift of the sampler (default: the model's recorded one, else sqrt(tokens x channels / "
+              "4096)); bench/RESULTS.md section 7 has a measured search, e.g. dpm2m 8 steps at shift 3")
 CHECKPOINT_HELP = "converted world-model folder, training workdir, or the authors' .pth.tar"
 NORM_HELP = ("go on when the tokens' RAE normalization differs from the one the world model was trained on "
              "(by default an error)")
@@ -57,6 +59,7 @@ class PlanJob:
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
     sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
+    sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
     problems: str | None = option(None, "predefined problems: a navigation_eval.pkl ((trajectory, t, min goal, "
                                   "max goal) tuples) or a rollout_traj_names.txt-style list of trajectories; "
                                   "'all': every start of traj_names.txt (default: the split folder's "
@@ -112,7 +115,7 @@ def run_plan(job: PlanJob) -> RunResult:
         trajs = load_problem_trajectories(job.data, job.dataset, problems, cache=job.cache, spacing=job.spacing)
         starts = pl.problem_starts(problems, [tr.name for tr in trajs], [len(tr) for tr in trajs],
                                    horizon=job.cem.horizon, context=wm.cfg.context, every=job.every)
-    sampler = wm.sampler_for(job.sampler, job.sampler_steps)
+    sampler = wm.sampler_for(job.sampler, job.sampler_steps, job.sampler_shift)
     rows, run = compare_planners(
         wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, sampler),
         cfg=job.cem, prior=prior, key=jax.random.key(job.seed), context=wm.cfg.context, every=job.every,
@@ -123,6 +126,7 @@ def run_plan(job: PlanJob) -> RunResult:
             "problem_trajectories_outside_split": outside,
             "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
             "prior": dataclasses.asdict(prior), "sampler": sampler.method, "sampler_steps": sampler.num_steps,
+            "sampler_shift": sampler.shift,
             "seed": job.seed, "per_problem": per_problem(run)}
     paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
                                   f"{len(run.starts)} problems", run=run, meta=meta)
@@ -170,6 +174,7 @@ class EvalJob:
                                  "evaluation per step; dino_reg: a DINO-Reg model's) " + RECORDED,
                                  choices=METHODS)
     steps: int | None = option(None, STEPS_HELP, type=count)
+    sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
     split: str = option("test", "split to evaluate")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
     spacing: float | None = option(None, "metric_waypoint_spacing (m) override (required for a dataset of your own)",
@@ -217,7 +222,8 @@ def run_eval(job: EvalJob) -> RunResult:
     encode_fn = encoder.encode if encoder else None
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
                               split_root=job.split_root, spacing=job.spacing)
-    cfg = dataclasses.replace(job.prediction, context=wm.cfg.context, sampler=wm.sampler_for(job.sampler, job.steps))
+    sampler = wm.sampler_for(job.sampler, job.steps, job.sampler_shift)
+    cfg = dataclasses.replace(job.prediction, context=wm.cfg.context, sampler=sampler)
     res = ol.evaluate_prediction(wm.apply_fn, wm.variables, trajs, jax.random.key(job.seed), cfg,
                                  decode_fn=decode_fn, encode_fn=encode_fn,
                                  image_metrics=image_metrics, feature_fns=feature_fns)

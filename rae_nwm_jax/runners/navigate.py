@@ -11,7 +11,8 @@ from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.errors import UnknownKeyError
 from rae_nwm_jax.flow.samplers import METHODS
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, SAMPLER_HELP, STEPS_HELP, TRUST_HELP, _text
+from rae_nwm_jax.options import positive
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRUST_HELP, _text
 
 POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
@@ -48,6 +49,7 @@ class NavigateJob:
                                                                           "horizon", "rollout_stride")})
     sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     steps: int | None = option(None, STEPS_HELP, type=count)
+    sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
 
 
 def run_navigate(job: NavigateJob) -> RunResult:
@@ -71,7 +73,7 @@ def run_navigate(job: NavigateJob) -> RunResult:
         if not job.ignore_normalization:
             check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
         cfg = dataclasses.replace(cfg, context=wm.cfg.context)
-        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(job.sampler, job.steps))
+        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(job.sampler, job.steps, job.sampler_shift))
         make["cem"] = lambda: nav.cem_policy(rollout_fn, wm.variables, cem, prior, cfg.spacing)
     policies = {POLICY_LABELS[name]: make[name]() for name in POLICIES if name in job.policies}
     report = nav.navigate(encoder.encode, cfg, jax.random.key(cfg.seed), policies=policies)
