@@ -56,6 +56,9 @@ def test_demo_jobs_round_trip_and_variables_override_them(tmp_path):
     assert s.encoder == str(tmp_path / "demo" / "encoder" / "dinov2")
     s = notebook_settings({"RAE_NWM_DEMO": str(tmp_path / "demo"), "RAE_NWM_SAMPLER_STEPS": "4"})
     assert s.eval_job.steps == s.plan_job.sampler_steps == 4
+    assert s.eval_job.sampler_shift is None
+    s = notebook_settings({"RAE_NWM_DEMO": str(tmp_path / "demo"), "RAE_NWM_SAMPLER_SHIFT": "3"})
+    assert s.eval_job.sampler_shift == s.plan_job.sampler_shift == 3.0
     with pytest.raises(InputError, match="jobs.json"):
         notebook_settings({"RAE_NWM_DEMO": str(tmp_path)})
     with pytest.raises(InputError, match="no fields"):

@@ -31,6 +31,7 @@ VARIABLES = {
     "RAE_NWM_SPLIT": "evaluated split [test]",
     "RAE_NWM_SAMPLER": "ODE sampler: euler, heun, ab2 or dpm2m [euler]",
     "RAE_NWM_SAMPLER_STEPS": "sampler steps per prediction [the model's recorded sampler, else 49]",
+    "RAE_NWM_SAMPLER_SHIFT": "time-grid shift of the sampler [the model's recorded one, else from the token shape]",
     "RAE_NWM_HORIZONS": "direct-prediction horizons, frames at 4 fps [4 8 16 32 64]",
     "RAE_NWM_ROLLOUT": "rollout length, frames [64]",
     "RAE_NWM_MAX_WINDOWS": "at most this many evaluation windows [all]",
@@ -146,7 +147,9 @@ def notebook_settings(env=None) -> NotebookSettings:
     stats = _get(env, "RAE_NWM_STATS")
     ev = dataclasses.replace(ev, out=str(out / "open_loop"), prediction=pred, seed=seed, split=split,
                              sampler=pick("RAE_NWM_SAMPLER", str, ev.sampler),
-                             steps=pick("RAE_NWM_SAMPLER_STEPS", int, ev.steps), stats=stats or ev.stats)
+                             steps=pick("RAE_NWM_SAMPLER_STEPS", int, ev.steps),
+                             sampler_shift=pick("RAE_NWM_SAMPLER_SHIFT", float, ev.sampler_shift),
+                             stats=stats or ev.stats)
     if plan is not None:
         cem, samples = plan.cem, pick("RAE_NWM_CEM_SAMPLES", int, plan.cem.num_samples)
         cem = dataclasses.replace(cem, num_samples=samples, num_elites=min(cem.num_elites, samples),
@@ -157,6 +160,7 @@ def notebook_settings(env=None) -> NotebookSettings:
                                    split=split,
                                    sampler=pick("RAE_NWM_SAMPLER", str, plan.sampler),
                                    sampler_steps=pick("RAE_NWM_SAMPLER_STEPS", int, plan.sampler_steps),
+                                   sampler_shift=pick("RAE_NWM_SAMPLER_SHIFT", float, plan.sampler_shift),
                                    every=pick("RAE_NWM_PLAN_EVERY", int, plan.every),
                                    max_problems=pick("RAE_NWM_PLAN_PROBLEMS", int, plan.max_problems))
     return NotebookSettings(ev, plan, encoder, decoder, out, demo)

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 
-from rae_nwm_jax.options import count, option
+from rae_nwm_jax.options import count, option, positive
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.flow.samplers import METHODS
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, SAMPLER_HELP, STEPS_HELP, TRUST_HELP
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRUST_HELP
 from rae_nwm_jax.serve.planner import Limits
 
 @dataclasses.dataclass(frozen=True)
@@ -23,6 +23,7 @@ class PlannerOptions:
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
     sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
+    sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
     max_batch: int = option(8, "planning problems per compiled call (batches are padded to powers of two)")
     weights: str = option("ema", "ema | params (workdir) | model (PyTorch checkpoint)")
     trust_checkpoint: bool = option(False, TRUST_HELP)
@@ -77,9 +78,10 @@ def build_planner(job: PlannerOptions):
     encoder = encoder_for(wm, job.encoder, stats=job.stats)
     if not job.ignore_normalization:
         check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
-    sampler = wm.sampler_for(job.sampler, job.sampler_steps)
+    sampler = wm.sampler_for(job.sampler, job.sampler_steps, job.sampler_shift)
     default = PlanSettings(job.cem.num_samples, job.cem.opt_steps, sampler.num_steps)
-    return Planner(wm, encoder, job.cem, get_prior(job.prior), spacing, default, job.max_batch, sampler.method)
+    return Planner(wm, encoder, job.cem, get_prior(job.prior), spacing, default, job.max_batch, sampler.method,
+                   sampler.shift)
 
 
 def _need(*modules: str) -> None:

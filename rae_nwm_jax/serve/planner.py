@@ -82,7 +82,8 @@ class Planner:
     """
 
     def __init__(self, world_model, encoder, cem: CEMConfig, prior: Prior, spacing: float,
-                 default: PlanSettings | None = None, max_batch: int = 8, sampler: str = "euler"):
+                 default: PlanSettings | None = None, max_batch: int = 8, sampler: str = "euler",
+                 shift: float | None = None):
         cfg = world_model.cfg
         if encoder.image_size is None or encoder.image_size // encoder.patch_size != cfg.grid \
                 or encoder.hidden_size != cfg.in_dim:
@@ -93,6 +94,7 @@ class Planner:
                 f"{cfg.grid * encoder.patch_size})")  # fmt: skip
         self.world_model, self.encoder, self.cem, self.prior, self.spacing = world_model, encoder, cem, prior, spacing
         self.sampler = sampler  # the ODE method; the step count is a session setting
+        self.shift = shift  # the time-grid shift (None: from the token shape)
         self.default = default or PlanSettings(cem.num_samples, cem.opt_steps, 49)
         self.buckets = buckets(max_batch)
         self.mu, self.sigma = (jnp.asarray(a) for a in prior.arrays(cem.num_control_points))
@@ -114,7 +116,7 @@ class Planner:
 
     def rollout_fn(self, sampler_steps: int) -> WorldModelRollout:
         """Equal for equal steps, so each setting compiles once."""
-        return WorldModelRollout(self.world_model.apply_fn, SamplerConfig(self.sampler, sampler_steps))
+        return WorldModelRollout(self.world_model.apply_fn, SamplerConfig(self.sampler, sampler_steps, self.shift))
 
     def encode(self, images) -> np.ndarray:
         """Images ``[B, H, W, 3]`` float in [0, 1] (resized by the encoder) -> tokens ``[B, L, D]``."""
