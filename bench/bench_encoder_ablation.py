@@ -7,8 +7,11 @@ Command (from the repository root), on a finished demo::
 For each seed, the demo's flow model is trained again, with the demo's recorded training config
 (``train_flow``'s, seed s), on tokens that are **raw pixel patches** instead of the random DINOv2's:
 each frame cut into the same 4x4 grid of 14 px patches, each 2x2 average-pooled to 7x7x3 = 147
-numbers, minus the frame's mean patch (``bench_nav_encoders.pixel_patches``; cached with
-``data.token_cache.cache_tokens``, raw, as the demo's random-encoder tokens). Then, on the demo's 33
+numbers, minus the frame's mean patch (``bench_nav_encoders.pixel_patches``), times one constant
+that gives the training split's tokens unit RMS, as the flow's unit-variance noise expects (unscaled,
+the centred patches have an RMS near 0.1 and the flow model learns nothing: DINO-style distance
+1.00 at every horizon against copy-last's 0.42-0.82); cached with ``data.token_cache.cache_tokens``,
+raw, as the demo's random-encoder tokens. Then, on the demo's 33
 held-out planning problems with its CEM settings and prior (``eval/jobs.json``), CEM planning and
 the planning-score diagnosis (``eval.planning_diagnostics.score_informativeness``) run as in the
 demo, and the open loop against copy-last in the pixel-patch space.
@@ -32,6 +35,23 @@ import numpy as np
 
 import common
 from bench_nav_encoders import pixel_patches
+
+
+def unit_rms_scale(data_root, dataset: str, size: int, frames: int = 512) -> float:
+    """``1 / RMS`` of ``pixel_patches`` over the first ``frames`` frames of the training split."""
+    from rae_nwm_jax.data import nwm_format
+
+    images = []
+    for name in nwm_format.read_split(nwm_format.default_split_root(data_root), dataset, "train"):
+        folder = Path(data_root) / dataset / name
+        for i in range(len(list(folder.glob("*.jpg")))):
+            images.append(nwm_format.load_frame(folder / f"{i}.jpg", size).astype(np.float32) / 255.0)
+            if len(images) == frames:
+                break
+        if len(images) == frames:
+            break
+    tokens = pixel_patches(np.stack(images))
+    return float(1.0 / np.sqrt(np.mean(tokens ** 2)))
 
 
 def main():
@@ -66,9 +86,12 @@ def main():
     d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
     seeds0 = json.loads((demo / "metrics.json").read_text())["seeds"]
     cache = out / "cache"
+    scale = unit_rms_scale(demo / "data", ev.dataset, d["image_size"])
+    print(f"pixel-patch scale {scale:.3f} (unit RMS on the training split)")
     if not (cache / "index.json").is_file():
-        token_cache.cache_tokens(demo / "data", cache, pixel_patches, encoder_id={"name": "pixel patches 4x4, pool 2",
-                                 "stats_sha256": None}, image_size=d["image_size"], dtype="float32", batch_size=32)
+        token_cache.cache_tokens(demo / "data", cache, lambda x: scale * pixel_patches(x),
+                                 encoder_id={"name": "pixel patches 4x4, pool 2", "scale": scale, "stats_sha256": None},
+                                 image_size=d["image_size"], dtype="float32", batch_size=32)
 
     def stage(s):
         return "train_flow" if s == seeds0[0] else f"train_flow_seed{s}"
