@@ -10,8 +10,9 @@ import os
 
 # Compiling dominates the tiny programs' cost. Backend optimisation level 0 and XLA:CPU's older loop
 # emitters instead of its MLIR fusion emitters (``--xla_cpu_use_fusion_emitters=false``) compile the
-# tiny training step 2.8x faster than O0 alone (1.2 s vs 3.3 s, same run time); rounding differences
-# are far below every parity tolerance. Subprocesses that run with one device take FAST_COMPILE alone.
+# tiny training step 2.9x faster than O0 alone (1.09 s vs 3.13 s; steps 21 % longer); rounding
+# differences are far below every parity tolerance. Subprocesses that run with one device take
+# FAST_COMPILE alone.
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault("TESTS_ONE_DEVICE_XLA_FLAGS", FAST_COMPILE)
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8 " + FAST_COMPILE)
