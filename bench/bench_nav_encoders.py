@@ -26,12 +26,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 
 import common
+from common import t_interval
 
 
 def pixel_patches(images, grid: int = 4):
@@ -43,15 +43,6 @@ def pixel_patches(images, grid: int = 4):
     x = x.reshape(b, grid, p // pool, pool, grid, p // pool, pool, 3).mean(axis=(3, 6))
     tokens = x.transpose(0, 1, 3, 2, 4, 5).reshape(b, grid * grid, -1)
     return tokens - tokens.mean(axis=1, keepdims=True)
-
-
-def t_interval(xs):
-    from scipy.stats import t
-
-    xs = np.asarray(xs, np.float64)
-    if len(xs) < 2:
-        return float(xs.mean()), float("nan")
-    return float(xs.mean()), float(t.ppf(0.975, len(xs) - 1) * xs.std(ddof=1) / math.sqrt(len(xs)))
 
 
 def main():

@@ -46,18 +46,9 @@ from pathlib import Path
 import numpy as np
 
 import common
+from common import t_interval
 
 REF = "euler:49"
-
-
-def t_interval(xs) -> tuple[float, float]:
-    """Mean and half-width of the two-sided 95 % Student-t interval."""
-    from scipy.stats import t
-
-    xs = np.asarray(xs, np.float64)
-    if len(xs) < 2:
-        return float(xs.mean()), float("nan")
-    return float(xs.mean()), float(t.ppf(0.975, len(xs) - 1) * xs.std(ddof=1) / math.sqrt(len(xs)))
 
 
 def parse(spec: str):
@@ -124,8 +115,7 @@ def main():
     ev, pj = job_from_dict(EvalJob, jobs["eval"]), job_from_dict(PlanJob, jobs["plan"])
     seeds = args.seeds or json.loads((demo / "metrics.json").read_text())["seeds"]
     if args.checkpoint:
-        models = {s: load_world_model(args.checkpoint) for s in seeds[:1]}
-        models = {s: models[seeds[0]] for s in seeds}
+        models = dict.fromkeys(seeds, load_world_model(args.checkpoint))
     else:
         models = {s: load_world_model(demo / ("train_flow" if s == seeds[0] else f"train_flow_seed{s}"))
                   for s in seeds}  # fmt: skip

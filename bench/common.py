@@ -102,6 +102,16 @@ def print_machine(m: dict) -> None:
 # ------------------------------------------------------------------------------------------ timing
 
 
+def t_interval(xs) -> tuple[float, float]:
+    """Mean and half-width of the two-sided 95 % Student-t interval (NaN half-width below 2 values)."""
+    from rae_nwm_jax.demo.claims import t95
+
+    xs = np.asarray(xs, np.float64)
+    if len(xs) < 2:
+        return float(xs.mean()), float("nan")
+    return float(xs.mean()), float(t95(len(xs) - 1) * xs.std(ddof=1) / np.sqrt(len(xs)))
+
+
 def block(x):
     """Wait for a jax pytree (no-op for torch / numpy)."""
     import jax

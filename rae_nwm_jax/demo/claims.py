@@ -86,9 +86,9 @@ def navigation_claims(results: dict) -> dict:
     if cem not in results:
         return {}
     out = {}
-    for metric, key in (("final_distance", "final_distance"), ("success", "success")):
-        mine = np.asarray([float(r[key]) for r in results[cem]])
-        out[metric] = {f"{cem} - {name}": paired(mine, np.asarray([float(r[key]) for r in rs]))
+    for metric in ("final_distance", "success"):
+        mine = np.asarray([float(r[metric]) for r in results[cem]])
+        out[metric] = {f"{cem} - {name}": paired(mine, np.asarray([float(r[metric]) for r in rs]))
                        for name, rs in results.items() if name != cem}
     return out
 

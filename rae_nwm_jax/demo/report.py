@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rae_nwm_jax.demo.claims import fmt
 from rae_nwm_jax.eval import plots
 
 
@@ -71,7 +72,6 @@ def _table(rows: dict[str, dict[str, float]], first: str) -> str:
 
 def claims_section(metrics: dict, d: dict) -> list[str]:
     """The claims table (paired differences, 95 % intervals) and what they show and do not."""
-    from rae_nwm_jax.demo.claims import fmt
 
     cl = metrics["claims"]
     seeds = ", ".join(map(str, cl["seeds"]))
@@ -109,18 +109,11 @@ def claims_section(metrics: dict, d: dict) -> list[str]:
     return lines
 
 
-def _fmt(c: dict) -> str:
-    from rae_nwm_jax.demo.claims import fmt
-
-    return fmt(c)
-
-
 def _seeds(c: dict) -> str:
     return " / ".join(f"{v:+.3f}" for v in c["per_seed"])
 
 
 def _navigation_line(metrics: dict, d: dict) -> str:
-    from rae_nwm_jax.demo.claims import fmt
     from rae_nwm_jax.eval.navigation import NavConfig
 
     nav, cfg = metrics["navigation"], NavConfig()
@@ -212,7 +205,7 @@ def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict
         f"{config['demo']['nav_min_goal_dist']:g}-{config['demo']['nav_max_goal_dist']:g} m away, "
         f"{config['demo']['nav_max_steps']} steps; the strip shows the CEM episodes.", "",
         _table(metrics["navigation"], "policy"), "",
-        *[f"- {name} ({metric}): {_fmt(c)} ({c['verdict']}, {c['units']} episodes)"
+        *[f"- {name} ({metric}): {fmt(c)} ({c['verdict']}, {c['units']} episodes)"
           for metric, r in metrics.get("navigation_claims", {}).items() for name, c in r.items()], "",
         *([f"![Navigation]({figures['navigation']})", ""] if "navigation" in figures else []),
         "## Training", "",
