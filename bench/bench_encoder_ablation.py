@@ -69,6 +69,7 @@ def main():
 
     from rae_nwm_jax.api import load_world_model
     from rae_nwm_jax.data import token_cache
+    from rae_nwm_jax.demo import training_stage
     from rae_nwm_jax.demo.claims import fmt, paired
     from rae_nwm_jax.eval.planning_diagnostics import score_informativeness
     from rae_nwm_jax.eval.trajectories import load_trajectories
@@ -93,28 +94,22 @@ def main():
                                  encoder_id={"name": "pixel patches 4x4, pool 2", "scale": scale, "stats_sha256": None},
                                  image_size=d["image_size"], dtype="float32", batch_size=32)
 
-    def stage(s):
-        return "train_flow" if s == seeds0[0] else f"train_flow_seed{s}"
-
     plans = {"pixel patches": {}, "random DINOv2": {}}
     diag, open_loop = {}, {}
     for s in args.seeds:
-        cfg = copy.deepcopy(trained_config(demo / stage(s)))
+        run = training_stage("flow", s, seeds0)  # the demo's flow run of seed s
+        cfg = copy.deepcopy(trained_config(demo / run))
         cfg["data"].update(token_cache=str(cache), root=str(demo / "data"))
         cfg["model"]["in_dim"] = int(np.asarray(pixel_patches(np.zeros((1, d["image_size"], d["image_size"], 3)))).shape[-1])
         cfg["train"].update(progress=True, tensorboard=False)
         cfg.pop("sampler", None)
         work = out / f"train_flow_seed{s}"
         run_train(TrainJob(config=cfg, workdir=str(work)))
-        for name, ckpt, tokens in (("pixel patches", work, cache), ("random DINOv2", demo / stage(s), Path(pj.cache))):
-            sub = "planning" if name == "random DINOv2" and s == seeds0[0] else f"planning_{stage(s)}"
-            if name == "random DINOv2":
-                saved = demo / "eval" / sub / "plan_metrics.json"
-                plans[name][s] = json.loads(saved.read_text())
-                continue
-            job = dataclasses.replace(pj, checkpoint=str(ckpt), cache=str(tokens), out=str(out / f"planning_seed{s}"),
-                                      seed=s)
-            plans[name][s] = run_plan(job).results
+        job = dataclasses.replace(pj, checkpoint=str(work), cache=str(cache), out=str(out / f"planning_seed{s}"), seed=s)
+        plans["pixel patches"][s] = run_plan(job).results
+        # the random DINOv2's: the demo's own planning run of this seed, on the same problems
+        sub = "planning" if s == seeds0[0] else f"planning_{run}"
+        plans["random DINOv2"][s] = json.loads((demo / "eval" / sub / "plan_metrics.json").read_text())
         job = dataclasses.replace(ev, checkpoint=str(work), cache=str(cache), out=str(out / f"open_loop_seed{s}"), seed=s)
         res = run_eval(job).results
         open_loop[s] = {f"{mode} {m['seconds']:g}s": (m["dino"]["mean"], m["copy_last"]["mean"])

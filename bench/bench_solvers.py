@@ -101,6 +101,7 @@ def main():
     import jax
 
     from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.demo import training_stage
     from rae_nwm_jax.eval import open_loop as ol
     from rae_nwm_jax.eval.planning import evaluate_planning
     from rae_nwm_jax.eval.trajectories import load_trajectories
@@ -117,8 +118,7 @@ def main():
     if args.checkpoint:
         models = dict.fromkeys(seeds, load_world_model(args.checkpoint))
     else:
-        models = {s: load_world_model(demo / ("train_flow" if s == seeds[0] else f"train_flow_seed{s}"))
-                  for s in seeds}  # fmt: skip
+        models = {s: load_world_model(demo / training_stage("flow", s, seeds)) for s in seeds}
     wm0 = models[seeds[0]]
     trajs = load_trajectories(ev.data, ev.dataset, ev.split, cache=ev.cache)
     prior = get_prior(pj.prior)

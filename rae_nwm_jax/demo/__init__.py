@@ -39,6 +39,12 @@ def _compilation_cache(out: Path) -> None:
         jax.config.update("jax_compilation_cache_dir", str(out / "xla_cache"))
 
 
+def training_stage(objective: str, seed: int, seeds) -> str:
+    """The folder of a demo training run: the first seed's keep the one-seed demo's names
+    (``train_flow``, ``train_dino_reg``), the others ``train_<objective>_seed<s>``."""
+    return f"train_{objective}" + ("" if seed == tuple(seeds)[0] else f"_seed{seed}")
+
+
 def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "demo", overrides=()) -> dict:
     """Run (or resume) the demo under ``out``; returns the metrics written to ``out/metrics.json``."""
     from rae_nwm_jax.configs import apply_overrides, load_config
@@ -54,9 +60,7 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
     encoder_dir, random_encoder = make_encoder(out, d, encoder)
     tokens = cache_tokens(out, d, data, encoder_dir)
     seeds = tuple(d["seeds"])
-    # Stage names: the first seed's keep the one-seed demo's (train_flow, train_dino_reg).
-    names = {(objective, s): f"train_{objective}" + ("" if s == seeds[0] else f"_seed{s}")
-             for s in seeds for objective in ("flow", "dino_reg")}
+    names = {(objective, s): training_stage(objective, s, seeds) for s in seeds for objective in ("flow", "dino_reg")}
     runs = {}
     for (objective, s), name in names.items():  # seed s: initialisation, noise and batches
         runs[name] = train_config(cfg, data, tokens, objective)
