@@ -43,31 +43,11 @@ def test_missing_lpips_heads_are_named(tmp_path):
     assert home.is_dir()
 
 
-def test_missing_dreamsim_cache_is_named(tmp_path):
-    with pytest.raises(pm.MissingWeightsError, match="ensemble_lora"):
-        pm.dreamsim_metric(tmp_path)
-    (tmp_path / pm.DREAMSIM_DIR).mkdir()
-    # dreamsim would download when a backbone checkpoint is missing next to ensemble_lora/
-    with pytest.raises(pm.MissingWeightsError, match="dino_vitb16_pretrain.pth, open_clip") as e:
-        pm.dreamsim_metric(tmp_path)
-    assert "ensemble_lora," not in str(e.value)
-
-
 def test_missing_package_is_named(tmp_path):
     if importlib.util.find_spec("pytorch_fid") is not None:
         pytest.skip("pytorch_fid is installed here")
     with pytest.raises(ImportError, match="pip install pytorch-fid"):
         pm.pytorch_fid_features(_hub(tmp_path, pm.PYTORCH_FID_FILE))
-
-
-def test_missing_dreamsim_package_is_named(tmp_path):
-    if importlib.util.find_spec("dreamsim") is not None:
-        pytest.skip("dreamsim is installed here")
-    (tmp_path / pm.DREAMSIM_DIR).mkdir()
-    for f in pm.DREAMSIM_FILES[1:]:
-        (tmp_path / f).write_bytes(b"")
-    with pytest.raises(ImportError, match="pip install dreamsim"):
-        pm.dreamsim_metric(tmp_path)
 
 
 def test_load_metrics_rejects_unknown_names_and_reports_the_first_missing_file(tmp_path):

@@ -31,7 +31,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 RAE_IMAGE_SIZE = 224
 MODES = ("rae", "hf", "cls")
 
-_ACTIVATIONS = {
+ACTIVATIONS = {
     "gelu": functools.partial(jax.nn.gelu, approximate=False),
     "gelu_new": functools.partial(jax.nn.gelu, approximate=True),
     "gelu_pytorch_tanh": functools.partial(jax.nn.gelu, approximate=True),
@@ -67,8 +67,8 @@ class DinoV2Config:
             raise InvalidInputError(f"model_type {self.model_type!r} is not 'dinov2' or 'dinov2_with_registers'")
         if self.hidden_size % self.num_attention_heads:
             raise InvalidInputError(f"hidden_size {self.hidden_size} is not divisible by {self.num_attention_heads} heads")
-        if self.hidden_act not in _ACTIVATIONS:
-            raise InvalidInputError(f"hidden_act {self.hidden_act!r} is not supported; use one of {sorted(_ACTIVATIONS)}")
+        if self.hidden_act not in ACTIVATIONS:
+            raise InvalidInputError(f"hidden_act {self.hidden_act!r} is not supported; use one of {sorted(ACTIVATIONS)}")
 
     @property
     def antialias_pos_embed(self) -> bool:
@@ -200,7 +200,7 @@ class _Mlp(nn.Module):
         if cfg.use_swiglu_ffn:
             gate, up = jnp.split(dense(2 * cfg.mlp_hidden, name="weights_in")(x), 2, axis=-1)
             return dense(cfg.hidden_size, name="weights_out")(jax.nn.silu(gate) * up)
-        h = _ACTIVATIONS[cfg.hidden_act](dense(cfg.mlp_hidden, name="fc1")(x))
+        h = ACTIVATIONS[cfg.hidden_act](dense(cfg.mlp_hidden, name="fc1")(x))
         return dense(cfg.hidden_size, name="fc2")(h)
 
 

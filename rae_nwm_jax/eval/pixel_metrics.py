@@ -8,8 +8,9 @@
   (``eval.nets.inception``), and torcheval's formula for the value (``fid``).
 * ``fid_pytorch_fid``: pytorch-fid's TF-ported Inception (``pt_inception-2015-12-05-6726825d.pth``)
   through the ``pytorch-fid`` package; its values differ from the authors'.
-* ``dreamsim``: the ``dreamsim`` package's ensemble model (PyTorch; it needs torchvision, so it is
-  not tested here), fed the authors' PIL preprocessing (``dreamsim_preprocess``).
+* ``dreamsim``: the dreamsim package's ensemble (DINO, CLIP and OpenCLIP ViT-B/16 with its LoRA) in
+  JAX (``eval.nets.dreamsim``), from dreamsim's own ``cache_dir``, fed the authors' PIL
+  preprocessing (``dreamsim_preprocess``).
 * ``dino_image``: the authors' image-space DINO distance, in JAX.
 
 Nothing is downloaded: each loader takes the folder where the user put the files and names the
@@ -21,6 +22,7 @@ FID formula as ``fn.distance(pred_features, gt_features)``.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 from pathlib import Path
@@ -38,11 +40,6 @@ __all__ = ["MissingWeightsError", "METRICS", "load_metrics"]  # MissingWeightsEr
 PYTORCH_FID_FILE = "pt_inception-2015-12-05-6726825d.pth"
 # The lpips package's linear heads, kept under <weights_dir> at the package's own relative path.
 LPIPS_LIN_PATH = Path("lpips") / "weights" / "v0.1" / "alex.pth"
-# What dreamsim(pretrained=True, dreamsim_type="ensemble") needs in its cache_dir; with any of
-# them absent it downloads, so each is checked first.
-DREAMSIM_FILES = ("ensemble_lora", "dino_vitb16_pretrain.pth", "open_clip_vitb16_pretrain.pth.tar",
-                  "clip_vitb16_pretrain.pth.tar")
-DREAMSIM_DIR = DREAMSIM_FILES[0]
 DREAMSIM_SIZE = 224  # dreamsim_args["img_size"]
 # The image-space DINO metric's network: a Hugging Face DINOv2 ViT-B/14 folder without registers
 # (facebook/dinov2-base: the same weights as torch.hub's dinov2_vitb14, which the authors load).
@@ -136,29 +133,28 @@ def dreamsim_preprocess(images, size: int = DREAMSIM_SIZE) -> np.ndarray:
     return out
 
 
-def dreamsim_metric(cache_dir, device: str = "cpu"):
-    """DreamSim (ensemble, the ``dreamsim`` package): ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]``.
+def dreamsim_metric(cache_dir, configs=None):
+    """DreamSim (the ensemble the authors score with) in JAX: ``fn(pred, gt [B, H, W, 3] in [0, 1])
+    -> [B]`` (``eval.nets.dreamsim``; no dreamsim, peft or torchvision package needed).
 
     ``cache_dir`` is dreamsim's own ``cache_dir`` after ``dreamsim(pretrained=True)`` ran once with
-    internet: it must hold ``ensemble_lora/`` and the three backbone checkpoints beside it.
-    Inputs go through ``dreamsim_preprocess``.
+    internet: ``ensemble_lora/``, ``checkpoints/dino_vitbase16_pretrain.pth`` and the two CLIP
+    ``*_pretrain.pth.tar``. Inputs go through ``dreamsim_preprocess``. ``configs`` (default
+    ``dreamsim.ENSEMBLE``) is for tests with small networks of the same structure.
     """
-    root = Path(cache_dir) if cache_dir is not None else None
-    missing = [f for f in DREAMSIM_FILES if root is None or not (root / f).exists()]
-    if missing:
-        raise MissingWeightsError(f"DreamSim: {', '.join(missing)} missing from {root or '<cache_dir>'}; run "
-                                  "dreamsim(pretrained=True, cache_dir=...) once with internet and copy that "
-                                  "cache_dir here (nothing is downloaded here)")
-    ds = _require("dreamsim", "dreamsim", "DreamSim")
-    import torch
+    import jax
 
-    model, _ = ds.dreamsim(pretrained=True, device=device, cache_dir=str(root))
+    from rae_nwm_jax.eval.nets import dreamsim as ds
+
+    configs = ds.ENSEMBLE if configs is None else tuple(configs)
+    params = ds.load_dreamsim(cache_dir, configs)
+    distance = jax.jit(functools.partial(ds.distance, configs=configs))
+    size = configs[0].image
 
     def fn(pred, gt):
-        a = torch.from_numpy(dreamsim_preprocess(pred)).to(device)
-        b = torch.from_numpy(dreamsim_preprocess(gt)).to(device)
-        with torch.no_grad():
-            return model(a, b).reshape(-1).cpu().numpy()
+        a, b = (dreamsim_preprocess(x, size).transpose(0, 2, 3, 1) for x in (pred, gt))
+        with jax.default_matmul_precision("highest"):  # the authors' networks are fp32 torch
+            return np.asarray(distance(params, a, b))
 
     return fn
 
@@ -255,7 +251,7 @@ def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
     ``lpips/weights/v0.1/alex.pth`` (from the lpips package), ``dreamsim/`` (a dreamsim
     cache_dir), ``dinov2_vitb14/`` (a Hugging Face facebook/dinov2-base folder) and
     ``torch/hub/checkpoints/dpt_large_384.pt`` (MiDaS DPT_Large, for ``depth_l1``). ``device``
-    is the torch device of the PyTorch metrics (dreamsim, fid_pytorch_fid).
+    is the torch device of the one PyTorch metric, fid_pytorch_fid.
     """
     root = Path(weights_dir)
     unknown = set(names) - set(METRICS)
@@ -265,7 +261,7 @@ def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
     if "lpips" in names:
         image_metrics["lpips"] = lpips_metric(root / "torch", root / LPIPS_LIN_PATH)
     if "dreamsim" in names:
-        image_metrics["dreamsim"] = dreamsim_metric(root / "dreamsim", device)
+        image_metrics["dreamsim"] = dreamsim_metric(root / "dreamsim")
     if "fid" in names:
         feature_fns["fid"] = fid_features(root / "torch")
     if "fid_pytorch_fid" in names:

@@ -94,7 +94,10 @@ def resize_bilinear(x: jnp.ndarray, size: tuple[int, int], align_corners: bool) 
 _gelu = functools.partial(jax.nn.gelu, approximate=False)
 
 
-class _Attention(nn.Module):
+class TimmAttention(nn.Module):
+    """timm's / DINO's ViT self-attention (fused ``qkv`` with bias, scale head_dim ** -0.5, ``proj``);
+    MiDaS's and DreamSim's ViTs share it."""
+
     heads: int
 
     @nn.compact
@@ -111,7 +114,7 @@ class _Block(nn.Module):
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:  # [B, L, D], pre-norm, LayerNorm eps 1e-6 (timm)
-        x = x + _Attention(self.cfg.heads, name="attn")(nn.LayerNorm(1e-6, name="norm1")(x))
+        x = x + TimmAttention(self.cfg.heads, name="attn")(nn.LayerNorm(1e-6, name="norm1")(x))
         h = nn.LayerNorm(1e-6, name="norm2")(x)
         h = nn.Dense(self.cfg.width, name="fc2")(_gelu(nn.Dense(self.cfg.mlp_dim, name="fc1")(h)))
         return x + h

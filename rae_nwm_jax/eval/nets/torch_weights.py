@@ -55,8 +55,12 @@ def require_file(path, filename: str, what: str, source: str) -> Path:
     return p
 
 
-def _state_dict(path: Path, what: str) -> dict[str, np.ndarray]:
+def state_dict_file(path: Path, what: str, unwrap: str | None = None) -> dict[str, np.ndarray]:
+    """A weight file's state dict as float32 numpy; ``unwrap`` names the entry holding it when the
+    file is a dict around one (e.g. ``{"state_dict": ...}``)."""
     sd = load_torch_file(path, what)
+    if unwrap is not None and isinstance(sd, dict) and isinstance(sd.get(unwrap), dict):
+        sd = sd[unwrap]
     if not isinstance(sd, dict) or not all(hasattr(v, "shape") for v in sd.values()):
         raise InvalidInputError(f"{what}: {path} is not a state_dict (a dict of tensors), got {type(sd).__name__}")
     return {k: to_numpy(v) for k, v in sd.items()}
@@ -67,26 +71,27 @@ def _torch_layout(kernel: np.ndarray) -> np.ndarray:
     return kernel.transpose(2, 3, 1, 0) if kernel.ndim == 4 else kernel.T
 
 
-def _listed(keys, limit: int = 12) -> str:
+def listed(keys, limit: int = 12) -> str:
     keys = sorted(keys)
     return ", ".join(keys[:limit]) + (f" (+{len(keys) - limit} more)" if len(keys) > limit else "")
 
 
-def convert_state_dict(sd: dict[str, np.ndarray], template, *, module_key, unused: re.Pattern,
+def convert_state_dict(sd: dict[str, np.ndarray], template, *, module_key, unused: re.Pattern | None,
                        what: str, src) -> dict:
     """Flax variables shaped like ``template`` (a pytree of shapes) from torch ``sd``.
 
     ``module_key(path)`` gives the torch module name of a Flax module path; keys matching
-    ``unused`` may be present and are dropped. Errors list every missing, unexpected and
-    mis-shaped key.
+    ``unused`` (None: none) may be present and are dropped; a module's own parameter (e.g. a
+    ``cls_token``) keeps its name. Errors list every missing, unexpected and mis-shaped key.
     """
     flat = traverse_util.flatten_dict(template)
     wanted = {}
     for path, leaf in flat.items():
         collection, *mod, name = path
-        wanted[f"{module_key(tuple(mod))}.{_LEAF[(collection, name)]}"] = (path, tuple(leaf.shape))
+        key = ".".join(filter(None, (module_key(tuple(mod)), _LEAF.get((collection, name), name))))
+        wanted[key] = (path, tuple(leaf.shape))
     missing = set(wanted) - set(sd)
-    unexpected = {k for k in set(sd) - set(wanted) if not unused.match(k)}
+    unexpected = {k for k in set(sd) - set(wanted) if unused is None or not unused.match(k)}
     bad_shape = []
     for key, (path, shape) in wanted.items():
         if key in sd:
@@ -98,11 +103,11 @@ def convert_state_dict(sd: dict[str, np.ndarray], template, *, module_key, unuse
                                  if path[-1] == "kernel" else f"{key} {tuple(sd[key].shape)} (expected {shape})")
     problems = []
     if missing:
-        problems.append(f"missing keys: {_listed(missing)}")
+        problems.append(f"missing keys: {listed(missing)}")
     if unexpected:
-        problems.append(f"unknown keys: {_listed(unexpected)}")
+        problems.append(f"unknown keys: {listed(unexpected)}")
     if bad_shape:
-        problems.append(f"wrong shapes: {_listed(bad_shape)}")
+        problems.append(f"wrong shapes: {listed(bad_shape)}")
     if problems:
         raise InvalidInputError(f"{what}: {src} does not match the network: " + "; ".join(problems))
     out = {}
@@ -126,7 +131,7 @@ def load_inception(path) -> dict:
     what = "FID Inception-v3 (torchvision)"
     p = require_file(path, INCEPTION_FILE, what, "torchvision's Inception_V3_Weights.IMAGENET1K_V1, the weights "
                      "torcheval's FrechetInceptionDistance loads")
-    return convert_state_dict(_state_dict(p, what), inception_template(), module_key=".".join,
+    return convert_state_dict(state_dict_file(p, what), inception_template(), module_key=".".join,
                               unused=_INCEPTION_UNUSED, what=what, src=p)
 
 
@@ -147,18 +152,18 @@ def load_lpips(alexnet_path, lin_path) -> dict:
                      "lpips.LPIPS(net='alex') loads through torch.hub")
     lin = require_file(lin_path, LPIPS_LIN_FILE, what, "the linear heads shipped in the lpips package as "
                        "lpips/weights/v0.1/alex.pth")
-    alexnet = convert_state_dict(_state_dict(a, what), alexnet_template(),
+    alexnet = convert_state_dict(state_dict_file(a, what), alexnet_template(),
                                  module_key=lambda mod: ".".join(mod).replace("features_", "features."),
                                  unused=_ALEXNET_UNUSED, what=what, src=a)
     from rae_nwm_jax.eval.nets.lpips import CHANNELS
 
-    sd = _state_dict(lin, what)
+    sd = state_dict_file(lin, what)
     wanted = {f"lin{k}.model.1.weight": (1, c, 1, 1) for k, c in enumerate(CHANNELS)}
     missing = set(wanted) - set(sd)
     unexpected = set(sd) - set(wanted)
     bad = [f"{k} {tuple(sd[k].shape)} (expected {s})" for k, s in wanted.items() if k in sd and sd[k].shape != s]
     if missing or unexpected or bad:
-        raise InvalidInputError(f"{what}: {lin} is not LPIPS v0.1 AlexNet heads: missing keys: {_listed(missing)}; "
-                                f"unknown keys: {_listed(unexpected)}; wrong shapes: {_listed(bad)}")
+        raise InvalidInputError(f"{what}: {lin} is not LPIPS v0.1 AlexNet heads: missing keys: {listed(missing)}; "
+                                f"unknown keys: {listed(unexpected)}; wrong shapes: {listed(bad)}")
     return {"alexnet": alexnet["params"],
             "lin": [jnp.asarray(sd[k].reshape(-1), jnp.float32) for k in wanted]}
