@@ -73,19 +73,16 @@ def main():
     from rae_nwm_jax.demo.claims import fmt, paired
     from rae_nwm_jax.eval.planning_diagnostics import score_informativeness
     from rae_nwm_jax.eval.trajectories import load_trajectories
-    from rae_nwm_jax.options import job_from_dict
     from rae_nwm_jax.planning import WorldModelRollout, get_prior
-    from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob, run_eval, run_plan
+    from rae_nwm_jax.runners.evaluate import run_eval, run_plan
     from rae_nwm_jax.runners.train import TrainJob, run_train
     from rae_nwm_jax.train.checkpoint import trained_config
 
     demo, out = Path(args.demo), Path(args.out)
     m = common.machine({"demo": args.demo})
     common.print_machine(m)
-    jobs = json.loads((demo / "eval" / "jobs.json").read_text())
-    ev, pj = job_from_dict(EvalJob, jobs["eval"]), job_from_dict(PlanJob, jobs["plan"])
+    ev, pj, seeds0 = common.demo_jobs(demo)
     d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
-    seeds0 = json.loads((demo / "metrics.json").read_text())["seeds"]
     cache = out / "cache"
     scale = unit_rms_scale(demo / "data", ev.dataset, d["image_size"])
     print(f"pixel-patch scale {scale:.3f} (unit RMS on the training split)")

@@ -102,6 +102,19 @@ def print_machine(m: dict) -> None:
 # ------------------------------------------------------------------------------------------ timing
 
 
+def demo_jobs(demo):
+    """A finished demo's recorded open-loop and planning jobs (``eval/jobs.json``) and its seeds."""
+    import json
+
+    from rae_nwm_jax.options import job_from_dict
+    from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob
+
+    demo = Path(demo)
+    jobs = json.loads((demo / "eval" / "jobs.json").read_text())
+    seeds = json.loads((demo / "metrics.json").read_text())["seeds"]
+    return job_from_dict(EvalJob, jobs["eval"]), job_from_dict(PlanJob, jobs["plan"]), seeds
+
+
 def t_interval(xs) -> tuple[float, float]:
     """Mean and half-width of the two-sided 95 % Student-t interval (NaN half-width below 2 values)."""
     from rae_nwm_jax.demo.claims import t95
