@@ -21,9 +21,9 @@ trip) checks the poses. Prints tables and one ``BENCH_ORACLE_SCORE {json}`` line
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
-import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -50,30 +50,34 @@ class OracleViews:
     def __init__(self, trajectories, starts, *, env_name: str, render, image_size: int):
         self.trajectories, self.starts, self.image_size = trajectories, starts, image_size
         self.env_name, self.render = env_name, render
-        # One environment per thread: a jax.pure_callback runs on XLA's threads, and MiniWorld's
-        # OpenGL context renders only on the thread that made it (elsewhere every view is blank).
-        self.local = threading.local()
+        # Every render runs on one worker thread that owns the environment: a jax.pure_callback runs on
+        # XLA's threads (many), and MiniWorld's OpenGL context draws only on the thread that made it
+        # (elsewhere every view is blank).
+        self.worker = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+        self.env, self.current = None, None
 
     def views(self, problems, actions) -> np.ndarray:
         """``[K]`` problem indices, ``[K, H, 3]`` per-step actions -> float32 views ``[K, S, S, 3]`` in [0, 1]."""
+        return self.worker.submit(self._views, np.asarray(problems), np.asarray(actions)).result()
+
+    def _views(self, problems, actions):
         from rae_nwm_jax.data import miniworld as mw
         from rae_nwm_jax.data.actions import action_to_metric
         from rae_nwm_jax.eval.navigation import move, observe
 
-        local = self.local
-        if not hasattr(local, "env"):
-            local.env, local.current = mw.make_env(self.env_name, self.render[0], self.render[1], 0), None
+        if self.env is None:
+            self.env = mw.make_env(self.env_name, self.render[0], self.render[1], 0)
         out = np.empty((len(problems), self.image_size, self.image_size, 3), np.float32)
         for i in np.argsort(problems, kind="stable"):  # one layout reset per trajectory
             j, t = self.starts[int(problems[i])]
             tr = self.trajectories[j]
-            if local.current != j:
-                local.env.reset(seed=reset_seed(tr.name))
-                local.current = j
+            if self.current != j:
+                self.env.reset(seed=reset_seed(tr.name))
+                self.current = j
             pos, yaw = tr.positions[t], float(tr.yaws[t])
             for step in np.asarray(action_to_metric(np.asarray(actions[i], np.float64), tr.spacing)):
-                pos, yaw, _ = move(local.env, pos, yaw, step)
-            out[i] = observe(local.env, pos, yaw, self.image_size)
+                pos, yaw, _ = move(self.env, pos, yaw, step)
+            out[i] = observe(self.env, pos, yaw, self.image_size)
         return out
 
 

@@ -160,6 +160,10 @@ def _reading(metrics: dict, d: dict) -> list[str]:
         f"- CEM + RAE-NWM vs CEM + DINO-Reg on ATE (the paper's claim: RAE-NWM lower): {vs_reg['mean']:+.3f} "
         f"({vs_reg['verdict']}).",
         _navigation_line(metrics, d),
+        "- What limits the comparisons that do not hold at this size was measured outside the demo, on its "
+        "models and problems: training length (`bench/bench_demo_steps.py`, `bench/RESULTS.md` section 12) and "
+        "CEM with MiniWorld itself as a perfect world model under the same score (`bench/bench_oracle_score.py`, "
+        "section 13).",
         f"- Seeds: {len(cl['seeds'])} training runs per model; with so few, an interval over problems or windows "
         "says how sure the comparison is on these problems for these runs, and the per-seed column shows how much "
         "a training run moves it. Nothing here is about pretrained DINOv2 features when the encoder is the random "
