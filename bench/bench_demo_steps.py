@@ -41,9 +41,7 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     args = ap.parse_args()
 
-    from rae_nwm_jax.demo.training import single_thread_kernels
-
-    single_thread_kernels()  # as the demo trains
+    m, ev, pj, seeds0 = common.start_demo_bench(args.demo)
     from rae_nwm_jax.demo import training_stage
     from rae_nwm_jax.demo.claims import fmt, paired
     from rae_nwm_jax.runners.evaluate import run_eval, run_plan
@@ -51,9 +49,6 @@ def main():
     from rae_nwm_jax.train.checkpoint import trained_config
 
     demo, out = Path(args.demo), Path(args.out)
-    m = common.machine({"demo": args.demo})
-    common.print_machine(m)
-    ev, pj, seeds0 = common.demo_jobs(demo)
 
     rows, train_s = {}, {}
     for n in args.steps:

@@ -62,9 +62,7 @@ def main():
     ap.add_argument("--diagnosis-samples", type=int, default=64)
     args = ap.parse_args()
 
-    from rae_nwm_jax.demo.training import single_thread_kernels
-
-    single_thread_kernels()  # as the demo trains
+    m, ev, pj, seeds0 = common.start_demo_bench(args.demo)
     import jax
 
     from rae_nwm_jax.api import load_world_model
@@ -79,9 +77,6 @@ def main():
     from rae_nwm_jax.train.checkpoint import trained_config
 
     demo, out = Path(args.demo), Path(args.out)
-    m = common.machine({"demo": args.demo})
-    common.print_machine(m)
-    ev, pj, seeds0 = common.demo_jobs(demo)
     d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
     cache = out / "cache"
     scale = unit_rms_scale(demo / "data", ev.dataset, d["image_size"])

@@ -145,9 +145,7 @@ def main():
     from rae_nwm_jax.planning import WorldModelRollout, get_prior
 
     demo = Path(args.demo)
-    m = common.machine({"demo": args.demo})
-    common.print_machine(m)
-    ev, pj, seeds0 = common.demo_jobs(demo)
+    m, ev, pj, seeds0 = common.start_demo_bench(demo, single_thread=False)
     d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
     trajs = load_trajectories(pj.data, pj.dataset, pj.split, cache=pj.cache)
     prior = get_prior(pj.prior)

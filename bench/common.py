@@ -102,6 +102,18 @@ def print_machine(m: dict) -> None:
 # ------------------------------------------------------------------------------------------ timing
 
 
+def start_demo_bench(demo, single_thread: bool = True):
+    """The start of a bench on a finished demo: XLA's CPU kernels single-threaded as the demo trains
+    (before JAX starts), the machine printed; returns ``(machine, eval job, plan job, seeds)``."""
+    if single_thread:
+        from rae_nwm_jax.demo.training import single_thread_kernels
+
+        single_thread_kernels()
+    m = machine({"demo": str(demo)})
+    print_machine(m)
+    return (m, *demo_jobs(demo))
+
+
 def demo_jobs(demo):
     """A finished demo's recorded open-loop and planning jobs (``eval/jobs.json``) and its seeds."""
     import json
