@@ -45,8 +45,8 @@ import numpy as np
 from rae_nwm_jax.encoders.dinov2 import ACTIVATIONS, IMAGENET_MEAN, IMAGENET_STD
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval.nets.midas import TimmAttention
-from rae_nwm_jax.eval.nets.torch_weights import (MissingWeightsError, convert_state_dict, listed, require_file,
-                                                 state_dict_file)
+from rae_nwm_jax.eval.nets.torch_weights import (MissingWeightsError, convert_state_dict, expected_keys, listed,
+                                                 require_file, state_dict_file, torch_shape)
 
 OPENAI_CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -189,18 +189,7 @@ def _module_key(mod: tuple[str, ...]) -> str:
 
 def torch_key_shapes(cfg: DreamSimViT) -> dict[str, tuple[int, ...]]:
     """The keys and (torch-layout) shapes the backbone's file must hold, known-unused ones excluded."""
-    from flax import traverse_util
-
-    out = {}
-    for path, leaf in traverse_util.flatten_dict(template(cfg)).items():
-        _, *mod, name = path
-        leaf_name = {"kernel": "weight", "scale": "weight"}.get(name, name)
-        key = ".".join(filter(None, (_module_key(tuple(mod)), leaf_name)))
-        shape = tuple(leaf.shape)
-        if name == "kernel":
-            shape = (shape[3], shape[2], shape[0], shape[1]) if len(shape) == 4 else shape[::-1]
-        out[key] = shape
-    return out
+    return {k: torch_shape(path, shape) for k, (path, shape) in expected_keys(template(cfg), _module_key).items()}
 
 
 def _adapter(cache_dir: Path, configs) -> dict[tuple[int, int], np.ndarray]:

@@ -76,6 +76,23 @@ def listed(keys, limit: int = 12) -> str:
     return ", ".join(keys[:limit]) + (f" (+{len(keys) - limit} more)" if len(keys) > limit else "")
 
 
+def expected_keys(template, module_key) -> dict[str, tuple[tuple, tuple[int, ...]]]:
+    """``{torch key: (Flax variable path, Flax shape)}`` of a template (see ``convert_state_dict``)."""
+    wanted = {}
+    for path, leaf in traverse_util.flatten_dict(template).items():
+        collection, *mod, name = path
+        key = ".".join(filter(None, (module_key(tuple(mod)), _LEAF.get((collection, name), name))))
+        wanted[key] = (path, tuple(leaf.shape))
+    return wanted
+
+
+def torch_shape(path: tuple, shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The torch-layout shape of a Flax variable (kernels transposed back)."""
+    if path[-1] != "kernel":
+        return tuple(shape)
+    return (shape[3], shape[2], shape[0], shape[1]) if len(shape) == 4 else tuple(shape[::-1])
+
+
 def convert_state_dict(sd: dict[str, np.ndarray], template, *, module_key, unused: re.Pattern | None,
                        what: str, src) -> dict:
     """Flax variables shaped like ``template`` (a pytree of shapes) from torch ``sd``.
@@ -84,12 +101,7 @@ def convert_state_dict(sd: dict[str, np.ndarray], template, *, module_key, unuse
     ``unused`` (None: none) may be present and are dropped; a module's own parameter (e.g. a
     ``cls_token``) keeps its name. Errors list every missing, unexpected and mis-shaped key.
     """
-    flat = traverse_util.flatten_dict(template)
-    wanted = {}
-    for path, leaf in flat.items():
-        collection, *mod, name = path
-        key = ".".join(filter(None, (module_key(tuple(mod)), _LEAF.get((collection, name), name))))
-        wanted[key] = (path, tuple(leaf.shape))
+    wanted = expected_keys(template, module_key)
     missing = set(wanted) - set(sd)
     unexpected = {k for k in set(sd) - set(wanted) if unused is None or not unused.match(k)}
     bad_shape = []
