@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rae_nwm_jax.encoders.dinov2 import ACTIVATIONS
 from rae_nwm_jax.encoders.latent_stats import denormalize
 from rae_nwm_jax.folders import Provenance, read_folder, save_folder
 from rae_nwm_jax.hub import resolve
@@ -53,8 +54,8 @@ class RAEDecoderConfig:
             raise InvalidInputError(f"RAEDecoderConfig: hidden={self.hidden} is not divisible by heads={self.heads}")
         if self.hidden % 4:
             raise InvalidInputError(f"RAEDecoderConfig: hidden={self.hidden} must be divisible by 4 (2D sin-cos table)")
-        if self.hidden_act not in _ACTIVATIONS:
-            raise InvalidInputError(f"RAEDecoderConfig: hidden_act={self.hidden_act!r}; supported: {sorted(_ACTIVATIONS)}")
+        if self.hidden_act not in ACTIVATIONS:
+            raise InvalidInputError(f"RAEDecoderConfig: hidden_act={self.hidden_act!r}; supported: {sorted(ACTIVATIONS)}")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -66,14 +67,6 @@ class RAEDecoderConfig:
         if unknown:
             raise InvalidInputError(f"RAEDecoderConfig: unknown fields {unknown}; known: {sorted(known)}")
         return cls(**d)
-
-
-_ACTIVATIONS = {
-    "gelu": lambda x: jax.nn.gelu(x, approximate=False),
-    "gelu_new": lambda x: jax.nn.gelu(x, approximate=True),
-    "relu": jax.nn.relu,
-    "silu": jax.nn.silu,
-}
 
 
 def mae_sincos_pos_embed(dim: int, grid: int) -> np.ndarray:
@@ -113,7 +106,7 @@ class ViTMAELayer(nn.Module):
     def __call__(self, x):  # [B, L, H]
         ln = lambda name: nn.LayerNorm(epsilon=self.cfg.ln_eps, name=name)
         x = x + _Attention(self.cfg, name="attention")(ln("layernorm_before")(x))
-        h = _ACTIVATIONS[self.cfg.hidden_act](nn.Dense(self.cfg.mlp_dim, name="intermediate")(ln("layernorm_after")(x)))
+        h = ACTIVATIONS[self.cfg.hidden_act](nn.Dense(self.cfg.mlp_dim, name="intermediate")(ln("layernorm_after")(x)))
         return x + nn.Dense(self.cfg.hidden, name="output")(h)
 
 
