@@ -107,10 +107,7 @@ def convert_state_dict(sd: dict[str, np.ndarray], template, *, module_key, unuse
     bad_shape = []
     for key, (path, shape) in wanted.items():
         if key in sd:
-            got = sd[key].shape
-            if path[-1] == "kernel":
-                got = _torch_layout(np.empty(got, np.bool_)).shape
-            if tuple(got) != shape:
+            if tuple(sd[key].shape) != torch_shape(path, shape):
                 bad_shape.append(f"{key} {tuple(sd[key].shape)} (expected {shape} after transposing)"
                                  if path[-1] == "kernel" else f"{key} {tuple(sd[key].shape)} (expected {shape})")
     problems = []
