@@ -33,12 +33,6 @@ import numpy as np
 import common
 
 
-def reset_seed(name: str) -> int:
-    """``data.miniworld.collect`` names run i of seed s ``<env>_<s>_<i:04d>`` and resets it with s + i."""
-    *_, seed, index = name.split("_")
-    return int(seed) + int(index)
-
-
 class OracleViews:
     """MiniWorld views after executing candidates' actions in the demo's planning problems.
 
@@ -72,7 +66,7 @@ class OracleViews:
             j, t = self.starts[int(problems[i])]
             tr = self.trajectories[j]
             if self.current != j:
-                self.env.reset(seed=reset_seed(tr.name))
+                self.env.reset(seed=mw.reset_seed(tr.name))
                 self.current = j
             pos, yaw = tr.positions[t], float(tr.yaws[t])
             for step in np.asarray(action_to_metric(np.asarray(actions[i], np.float64), tr.spacing)):

@@ -92,3 +92,9 @@ def test_collect_cli(env, tmp_path):
     assert cli.main(argv) == 0
     assert len(nf.load_split(tmp_path, "miniworld", "train")) == 1
     assert cli.main(argv[:4] + ["--env", "NoSuchRoom"]) == 2  # a clear error, not a traceback
+
+
+def test_a_collected_runs_name_gives_back_its_reset_seed():
+    for env, seed, i in (("OneRoom", 0, 27), ("Maze_S3", 12, 3)):
+        name = mw.trajectory_name(env, seed, i)
+        assert name == f"{env}_{seed}_{i:04d}" and mw.reset_seed(name) == seed + i

@@ -114,6 +114,17 @@ def explore(env, steps: int, rng: np.random.Generator, *, step: float = STEP, lo
     return np.stack(frames), np.stack(positions), np.asarray(yaws)
 
 
+def trajectory_name(env_name: str, seed: int, index: int) -> str:
+    """The name ``collect`` gives run ``index`` of ``seed``; ``reset_seed`` reads the reset seed back."""
+    return f"{env_name}_{seed}_{index:04d}"
+
+
+def reset_seed(name: str) -> int:
+    """The seed ``collect`` reset the environment with for the run named ``name`` (``seed + index``)."""
+    *_, seed, index = name.split("_")
+    return int(seed) + int(index)
+
+
 def collect(out, env_name: str = "OneRoom", trajectories: int = 10, seed: int = 0, steps: int = 200,
             width: int = 320, height: int = 240, progress: bool = True) -> list[str]:
     """Write ``trajectories`` exploration runs to ``<out>/miniworld/`` with splits in ``<out>/data_splits``.
@@ -133,7 +144,7 @@ def collect(out, env_name: str = "OneRoom", trajectories: int = 10, seed: int = 
     for i in tqdm(range(trajectories), desc=f"collect {env_name}", disable=not progress):
         env.reset(seed=seed + i)
         frames, positions, yaws = explore(env, steps, np.random.default_rng((seed, i)))
-        name = f"{env_name}_{seed}_{i:04d}"
+        name = trajectory_name(env_name, seed, i)
         nwm_format.write_trajectory(out / DATASET / name, frames, positions, yaws)
         spacings.append(np.linalg.norm(np.diff(positions, axis=0), axis=1).mean())
         names.append(name)
