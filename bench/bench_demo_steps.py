@@ -43,7 +43,7 @@ def main():
 
     m, ev, pj, seeds0 = common.start_demo_bench(args.demo)
     from rae_nwm_jax.demo import training_stage
-    from rae_nwm_jax.demo.claims import fmt, paired
+    from rae_nwm_jax.demo.claims import fmt, horizons, paired
     from rae_nwm_jax.runners.evaluate import run_eval, run_plan
     from rae_nwm_jax.runners.train import TrainJob, run_train
     from rae_nwm_jax.train.checkpoint import trained_config
@@ -72,15 +72,7 @@ def main():
                                                  seed=s)).results
             plans[s] = run_plan(dataclasses.replace(pj, checkpoint=str(work), out=str(out / f"planning_{tag}"),
                                                     seed=s)).results
-        claims = {}
-        first = ol[args.seeds[0]]
-        for mode in [k for k in first if k == "direct" or k.startswith("rollout_")]:
-            for h, res in first[mode].items():
-                if not isinstance(res, dict) or "values" not in res.get("dino", {}):
-                    continue
-                f = np.stack([np.asarray(ol[s][mode][h]["dino"]["values"]) for s in args.seeds])
-                label = f"{'direct' if mode == 'direct' else 'rollout'} {res['seconds']:g} s"
-                claims[f"flow - copy last, {label}"] = paired(f, np.asarray(res["copy_last"]["values"]))
+        claims = {f"flow - copy last, {label}": paired(f, copy) for label, _, _, copy, f in horizons(ol)}
         for metric in ("ate", "final_yaw_err"):
             def per(row):
                 return np.stack([np.asarray(plans[s]["per_problem"][row][metric]) for s in args.seeds])

@@ -42,21 +42,28 @@ def _values(res: dict, mode: str, h: str, which: str) -> np.ndarray:
     return np.asarray(res[mode][h][which]["values"])
 
 
-def open_loop_claims(flow_by_seed: dict, reg_by_seed: dict, flow: str, reg_name: str) -> dict:
-    """``{"<mode> <seconds> s": {"flow - copy": c, "reg - copy": c, "flow - reg": c}}`` per horizon;
-    ``*_by_seed``: ``{seed: evaluate_prediction results}`` on the same windows."""
-    first = next(iter(flow_by_seed.values()))
-    out = {}
+def horizons(by_seed: dict):
+    """``(label "<direct|rollout> <seconds> s", mode, horizon, copy-last values [windows],
+    DINO values [seeds, windows])`` for every reported horizon of ``{seed: evaluate_prediction
+    results}`` kept per window (the first seed's copy-last: the windows are the same)."""
+    first = next(iter(by_seed.values()))
     for mode in [m for m in first if m == "direct" or m.startswith("rollout_")]:
         for h, m in first[mode].items():
             if not isinstance(m, dict) or "values" not in m.get("dino", {}):
                 continue
-            f = np.stack([_values(r, mode, h, "dino") for r in flow_by_seed.values()])
-            copy = _values(first, mode, h, "copy_last")
-            g = np.stack([_values(r, mode, h, "dino") for r in reg_by_seed.values()])
             label = f"{'direct' if mode == 'direct' else 'rollout'} {m['seconds']:g} s"
-            out[label] = {f"{flow} - copy last": paired(f, copy), f"{reg_name} - copy last": paired(g, copy),
-                          f"{flow} - {reg_name}": paired(f, g)}
+            yield (label, mode, h, _values(first, mode, h, "copy_last"),
+                   np.stack([_values(r, mode, h, "dino") for r in by_seed.values()]))
+
+
+def open_loop_claims(flow_by_seed: dict, reg_by_seed: dict, flow: str, reg_name: str) -> dict:
+    """``{"<mode> <seconds> s": {"flow - copy": c, "reg - copy": c, "flow - reg": c}}`` per horizon;
+    ``*_by_seed``: ``{seed: evaluate_prediction results}`` on the same windows."""
+    out = {}
+    for label, mode, h, copy, f in horizons(flow_by_seed):
+        g = np.stack([_values(r, mode, h, "dino") for r in reg_by_seed.values()])
+        out[label] = {f"{flow} - copy last": paired(f, copy), f"{reg_name} - copy last": paired(g, copy),
+                      f"{flow} - {reg_name}": paired(f, g)}
     return out
 
 
