@@ -48,6 +48,9 @@ def test_flags_reach_nested_configs():
     argv = ["navigate", "--checkpoint", "c", "--encoder", "e", "--out", "o", "--horizon", "8", "--stride", "4"]
     nav = options.from_args(NavigateJob, build_parser(argv).parse_args(argv))
     assert (nav.cem.horizon, nav.cem.rollout_stride) == (8, 4)  # the demo's navigation CEM, from the CLI
+    assert nav.draw_seed is None  # the draws follow the layout seed unless given
+    nav = options.from_args(NavigateJob, build_parser(argv + ["--draw-seed", "2"]).parse_args(argv + ["--draw-seed", "2"]))
+    assert nav.draw_seed == 2
 
 
 def test_help_imports_no_runner_and_no_jax():

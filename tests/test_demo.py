@@ -63,18 +63,31 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     # CEM against each baseline on the same episodes, paired; the SR difference is the SRs' difference
     from rae_nwm_jax.demo.claims import fmt
 
+    # Navigation with every seed's model: the table is the seeds' mean of each seed's runner summary.
+    nav_seeds = saved["navigation_seeds"]
+    assert sorted(nav_seeds) == ["0", "1"]
+    for name, row in saved["navigation"].items():
+        for k, v in row.items():
+            assert v == pytest.approx(sum(nav_seeds[s][name][k] for s in nav_seeds) / 2)
     nav_claims = saved["navigation_claims"]
     for name in ("random walk", "goal-greedy (no world model)"):
         c = nav_claims["success"][f"CEM + world model - {name}"]
         assert c["mean"] == pytest.approx(saved["navigation"]["CEM + world model"]["sr"] - saved["navigation"][name]["sr"])
+        assert c["higher_is_better"] and c["seeds"] == 2
+        assert c["verdict"] == ("holds" if c["lo"] > 0 else "fails" if c["hi"] < 0 else "inside the noise")
         d = nav_claims["final_distance"][f"CEM + world model - {name}"]
-        assert f"- CEM + world model - {name} (final_distance): " + fmt(d) in report
+        assert f"- CEM + world model - {name} (final distance, m, lower is better): {fmt(d)} ({d['verdict']}" in report
+        sr = nav_claims["success_rate"][name]
+        assert sr["mean"] == pytest.approx(saved["navigation"][name]["sr"])
+        assert f"- {name} (SR, higher is better): {fmt(sr)} ({sr['verdict']}" in report
     # The demo composes the runners: their own reports sit in the eval stage, with the same numbers,
     # and both planning evaluations used the prior fitted to the training split.
     ev = out / "eval"
     runner_plan = json.loads((ev / "planning" / "plan_metrics.json").read_text())["metrics"]
     assert json.dumps(runner_plan, sort_keys=True) == json.dumps(plan, sort_keys=True)  # NaN-safe
-    assert json.loads((ev / "navigation" / "navigation.json").read_text())["summary"] == saved["navigation"]
+    for s, sub in (("0", "navigation"), ("1", "navigation_train_flow_seed1")):
+        runner_nav = json.loads((ev / sub / "navigation.json").read_text())
+        assert runner_nav["summary"] == nav_seeds[s] and runner_nav["draw_seed"] == int(s)
     assert json.loads((ev / "prior.json").read_text()) == saved["prior"]
     assert saved["prior"]["mu"][0] > 0  # the collection drives forward
     # The random encoder has no RAE statistics: the demo caches raw tokens, said so in the cache, and
@@ -118,6 +131,9 @@ def test_rerun_reuses_finished_stages(demo_dir):
     again = run_demo(out, overrides=TINY)
     assert again["checks"] == metrics["checks"]
     assert {p.parent.name: p.read_text() for p in out.glob("*/stage.json")} == marks  # nothing redone
+    # How often a run checkpoints is how it executes, not what it trains: still nothing redone
+    run_demo(out, overrides=[*TINY, "train.checkpoint_every=3"])
+    assert {p.parent.name: p.read_text() for p in out.glob("*/stage.json")} == marks
 
 
 def test_stage_redoes_only_what_changed(tmp_path):

@@ -22,7 +22,7 @@ import json
 import shutil
 from pathlib import Path
 
-from rae_nwm_jax.demo.evaluation import evaluate
+from rae_nwm_jax.demo.evaluation import EVAL_VERSION, evaluate
 from rae_nwm_jax.demo.report import write_report
 from rae_nwm_jax.demo.stages import Stage, _log, cache_tokens, collect_data, make_encoder, train_config
 from rae_nwm_jax.demo.training import single_thread_kernels, train_models
@@ -71,7 +71,7 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
     stages = {"collect data": data, "token cache": tokens, **{f"train {n}": st for n, st in trained.items()}}
 
     ev = Stage(out, "eval", {"flow": [st.key for st in flows.values()], "reg": [st.key for st in regs.values()],
-                             "tokens": tokens.key, "demo": d})
+                             "tokens": tokens.key, "demo": d, "version": EVAL_VERSION})
     if not ev.done:
         metrics, figures, timings = evaluate(ev, d, data, tokens, encoder_dir, flows, regs)
         metrics["random_encoder"] = random_encoder

@@ -4,7 +4,8 @@ Each claim compares two methods on the same units (evaluation windows or plannin
 per-unit difference is averaged over the seeds first (seed s: the models trained with seed s and
 evaluated with seed s, so both the training run and the sampler's / CEM's draws vary), then its mean
 and t-interval are taken over the units. ``per_seed`` keeps each seed's own mean difference. A claim "holds" when the whole interval is below
-zero, "fails" when it is above, and is "inside the noise" when it contains zero.
+zero (above zero for a higher-is-better metric, a success rate), "fails" when it is on the other
+side, and is "inside the noise" when it contains zero.
 """
 
 from __future__ import annotations
@@ -20,18 +21,21 @@ def t95(dof: int) -> float:
     return float(t.ppf(0.975, dof)) if dof >= 1 else math.nan
 
 
-def paired(a, b) -> dict:
-    """``a - b`` for arrays ``[seeds, units]`` (or ``[units]``): mean, 95 % interval, verdict."""
+def paired(a, b, higher_is_better: bool = False) -> dict:
+    """``a - b`` for arrays ``[seeds, units]`` (or ``[units]``): mean, 95 % interval, verdict. The
+    verdict reads the interval on the better side: below zero, or above it for a ``higher_is_better``
+    metric (a success rate)."""
     a, b = np.atleast_2d(np.asarray(a, np.float64)), np.atleast_2d(np.asarray(b, np.float64))
     diff = (a.mean(0) - b.mean(0))  # per unit, averaged over seeds
     n = diff.size
     mean = float(diff.mean())
     half = float(t95(n - 1) * diff.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
     lo, hi = mean - half, mean + half
-    verdict = "holds" if hi < 0 else "fails" if lo > 0 else "inside the noise"
+    better, worse = (lo > 0, hi < 0) if higher_is_better else (hi < 0, lo > 0)
+    verdict = "holds" if better else "fails" if worse else "inside the noise"
     seed_means = (a - b).mean(1).tolist()  # each seed's own mean difference (the seed-to-seed spread)
     return {"mean": mean, "lo": lo, "hi": hi, "units": n, "seeds": int(a.shape[0]), "verdict": verdict,
-            "per_seed": seed_means}
+            "per_seed": seed_means, "higher_is_better": higher_is_better}
 
 
 def fmt(c: dict, digits: int = 3) -> str:
@@ -84,19 +88,26 @@ def planning_claims(plans: dict, flow: str, reg_name: str, cem_row: str, metrics
     return out
 
 
-def navigation_claims(results: dict) -> dict:
-    """CEM against each world-model-free policy on the same episodes: the final distance to the goal
-    (metres) and success (0 / 1), paired over episodes. ``results``: ``{policy: [per-episode dicts]}``."""
+def navigation_claims(by_seed: dict) -> dict:
+    """CEM against each world-model-free policy on the same episodes, paired over episodes with each
+    episode averaged over the seeds: the final distance to the goal (metres, lower is better) and
+    success (0 / 1, higher is better); and each baseline's success against zero (its SR is above zero
+    when the interval is). ``by_seed``: ``{seed: {policy: [per-episode dicts]}}`` on the same episodes."""
     from rae_nwm_jax.runners.navigate import POLICY_LABELS
 
     cem = POLICY_LABELS["cem"]
-    if cem not in results:
-        return {}
+    first = next(iter(by_seed.values()))
+
+    def per(name, metric):
+        return np.stack([[float(r[metric]) for r in results[name]] for results in by_seed.values()])
+
     out = {}
-    for metric in ("final_distance", "success"):
-        mine = np.asarray([float(r[metric]) for r in results[cem]])
-        out[metric] = {f"{cem} - {name}": paired(mine, np.asarray([float(r[metric]) for r in rs]))
-                       for name, rs in results.items() if name != cem}
+    if cem in first:
+        for metric in ("final_distance", "success"):
+            out[metric] = {f"{cem} - {name}": paired(per(cem, metric), per(name, metric), metric == "success")
+                           for name in first if name != cem}
+    out["success_rate"] = {name: paired(per(name, "success"), np.zeros_like(per(name, "success")), True)
+                           for name in first if name != cem}
     return out
 
 

@@ -8,10 +8,16 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
+
 from rae_nwm_jax.demo.report import open_loop_rows, plot_losses, plot_open_loop
 from rae_nwm_jax.eval import plots
 from rae_nwm_jax.demo.claims import claims_of, navigation_claims
 from rae_nwm_jax.demo.stages import CEM, FLOW, REG, Stage, _log
+
+# Part of the eval stage's inputs: a finished evaluation is redone when what it measures changes
+# (2: navigation with every seed's model and draws).
+EVAL_VERSION = 2
 
 
 def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dict, key) -> Path:
@@ -117,7 +123,6 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     figures["plans"] = "plans.png"
     diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, prior, cem, first, seeds[0])
                  if d["diagnosis_samples"] else {})
-    _log(f"closed-loop navigation: {d['nav_episodes']} episodes")
     nav_cfg = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
                         min_goal_dist=d["nav_min_goal_dist"], max_goal_dist=d["nav_max_goal_dist"],
                         goal_heading=d["nav_goal_heading"], goal_clearance=d["nav_clearance"],
@@ -126,16 +131,23 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
                         width=d["render"][0], height=d["render"][1], image_size=d["image_size"])
     nav_cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
                         num_elites=d["nav_elites"], rollout_stride=d["plan_stride"])
-    nav = timed("navigation", run_navigate, NavigateJob(
-        checkpoint=str(flow.dir), encoder=str(encoder_dir), out=str(ev.dir / "navigation"), nav=nav_cfg,
-        prior=prior_file, cem=nav_cem, steps=d["sampler_steps"]))
+    nav = {}  # seed s: the same episodes, seed s's flow model, the policies' draws from seed s
+    for s in seeds:
+        _log(f"closed-loop navigation: {d['nav_episodes']} episodes, seed {s}")
+        sub = "navigation" if s == seeds[0] else f"navigation_{flows[s].name}"
+        nav[s] = timed(f"navigation (seed {s})", run_navigate, NavigateJob(
+            checkpoint=str(flows[s].dir), encoder=str(encoder_dir), out=str(ev.dir / sub), nav=nav_cfg,
+            prior=prior_file, cem=nav_cem, steps=d["sampler_steps"], draw_seed=s)).results
     shutil.copy(ev.dir / "navigation" / "navigation_strip.png", ev.dir / "navigation_strip.png")
     figures["navigation"] = "navigation_strip.png"
     table = open_loop_rows(ol)
     rows = plans[FLOW][seeds[0]]["metrics"]
     metrics = {
-        "open_loop": ol, "open_loop_table": table, "planning": rows, "navigation": nav.results["summary"],
-        "navigation_claims": navigation_claims(nav.results["results"]),
+        "open_loop": ol, "open_loop_table": table, "planning": rows,
+        "navigation": {name: {k: float(np.mean([r["summary"][name][k] for r in nav.values()])) for k in row}
+                       for name, row in nav[seeds[0]]["summary"].items()},  # the seeds' mean
+        "navigation_seeds": {str(s): r["summary"] for s, r in nav.items()},
+        "navigation_claims": navigation_claims({s: r["results"] for s, r in nav.items()}),
         "prior": plans[FLOW][seeds[0]]["prior"], "seeds": list(seeds),
         "planning_seeds": {name: {str(s): r["metrics"] for s, r in by.items()} for name, by in plans.items()},
         "claims": claims_of(ol_seeds, plans, seeds),

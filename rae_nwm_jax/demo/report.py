@@ -113,14 +113,21 @@ def _seeds(c: dict) -> str:
     return " / ".join(f"{v:+.3f}" for v in c["per_seed"])
 
 
+def _nav_claim(name: str, metric: str, c: dict) -> str:
+    what = {"final_distance": "final distance, m", "success": "success", "success_rate": "SR"}[metric]
+    side = "higher is better" if c.get("higher_is_better") else "lower is better"
+    return (f"{name} ({what}, {side}): {fmt(c)} ({c['verdict']}, {c['units']} episodes, {c['seeds']} seeds: "
+            f"{_seeds(c)})")
+
+
 def _navigation_line(metrics: dict, d: dict) -> str:
     from rae_nwm_jax.eval.navigation import NavConfig
 
     nav, cfg = metrics["navigation"], NavConfig()
     reach = d["nav_max_steps"] * cfg.greedy_step + cfg.success_radius
     srs = ", ".join(f"{name} {row['sr']:.2f}" for name, row in nav.items())
-    line = (f"- Navigation (seed {metrics['seeds'][0]}'s model, {d['nav_episodes']} episodes): SR {srs}. With "
-            f"{d['nav_max_steps']} steps of at most {cfg.greedy_step:g} m and goals {d['nav_min_goal_dist']:g}-"
+    line = (f"- Navigation ({len(metrics['seeds'])} seeds' models, {d['nav_episodes']} episodes each): mean SR {srs}. "
+            f"With {d['nav_max_steps']} steps of at most {cfg.greedy_step:g} m and goals {d['nav_min_goal_dist']:g}-"
             f"{d['nav_max_goal_dist']:g} m away, ")
     if d["nav_max_goal_dist"] <= reach:
         line += (f"every goal is within reach of a straight drive (up to {reach:g} m: steps x step + the "
@@ -128,8 +135,12 @@ def _navigation_line(metrics: dict, d: dict) -> str:
     else:
         line += (f"a goal farther than {reach:g} m (steps x step + the {cfg.success_radius:g} m radius) is out of "
                  "reach for any policy: these episodes test reachability more than planning.")
-    for name, c in metrics.get("navigation_claims", {}).get("final_distance", {}).items():
-        line += f" Final distance, {name}: {fmt(c)} m ({c['verdict']}, {c['units']} episodes)."
+    cl = metrics.get("navigation_claims", {})
+    for name, c in cl.get("success_rate", {}).items():
+        line += f" SR of {name}: {fmt(c)} ({c['verdict']})."
+    for metric in ("success", "final_distance"):
+        for name, c in cl.get(metric, {}).items():
+            line += f" {'SR' if metric == 'success' else 'Final distance'}, {name}: {fmt(c)} ({c['verdict']})."
     return line
 
 
@@ -205,12 +216,14 @@ def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict
         _table(metrics["planning_seeds"]["DINO-Reg"][str(metrics["seeds"][0])], "planner (DINO-Reg world model)"), "",
         f"![Planned vs true trajectories]({figures['plans']})", "",
         "## Closed-loop image-goal navigation (MiniWorld, held-out layouts; success within 1 m)", "",
-        f"Seed {metrics['seeds'][0]}'s model; {config['demo']['nav_episodes']} episodes, goals "
+        f"Each seed's flow model on the same {config['demo']['nav_episodes']} episodes (goals "
         f"{config['demo']['nav_min_goal_dist']:g}-{config['demo']['nav_max_goal_dist']:g} m away, "
-        f"{config['demo']['nav_max_steps']} steps; the strip shows the CEM episodes.", "",
-        _table(metrics["navigation"], "policy"), "",
-        *[f"- {name} ({metric}): {fmt(c)} ({c['verdict']}, {c['units']} episodes)"
-          for metric, r in metrics.get("navigation_claims", {}).items() for name, c in r.items()], "",
+        f"{config['demo']['nav_max_steps']} steps), the policies' draws from the seed; the table is the mean over "
+        f"the seeds {', '.join(map(str, metrics['seeds']))}, each claim paired over episodes with each episode "
+        f"averaged over the seeds; the strip shows seed {metrics['seeds'][0]}'s CEM episodes.", "",
+        _table(metrics["navigation"], "policy (mean over seeds)"), "",
+        *[f"- {_nav_claim(name, metric, c)}" for metric, r in metrics.get("navigation_claims", {}).items()
+          for name, c in r.items()], "",
         *([f"![Navigation]({figures['navigation']})", ""] if "navigation" in figures else []),
         "## Training", "",
         f"![Training loss]({figures['loss']})", "",

@@ -16,6 +16,8 @@ from pathlib import Path
 from rae_nwm_jax.demo.stages import Stage, _log
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false"
+# Training settings that change how a run executes, not the model it trains (not in a stage's key).
+HOW_IT_RUNS = ("checkpoint_every", "async_checkpointing")
 
 
 def single_thread_kernels() -> bool:
@@ -33,9 +35,11 @@ def _stage(out: Path, name: str, cfg: dict) -> Stage:
     from rae_nwm_jax.flow.path import DINO_REG_INPUT
 
     # DINO-Reg's fixed input is part of what the stage trained (a change retrains it). The kernels'
-    # threading is not: like the thread count, it is how a run executes, not what it trains.
+    # threading is not: like the thread count, it is how a run executes, not what it trains; nor is
+    # how often it checkpoints (the steps are the same).
     extra = {"dino_reg_input": DINO_REG_INPUT} if cfg["train"]["objective"] == "dino_reg" else {}
-    return Stage(out, name, {"config": cfg, **extra})
+    trained = {**cfg, "train": {k: v for k, v in cfg["train"].items() if k not in HOW_IT_RUNS}}
+    return Stage(out, name, {"config": trained, **extra})
 
 
 def train_models(out: Path, runs: dict[str, dict]) -> dict[str, Stage]:

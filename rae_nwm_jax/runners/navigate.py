@@ -44,6 +44,8 @@ class NavigateJob:
         "height": ("--height", "render height"),
     }, seed={"any_int": True})
     policies: tuple[str, ...] = option(POLICIES, "policies to compare", choices=POLICIES)
+    draw_seed: int | None = option(None, "seed of the policies' random draws (CEM's candidates, the random walk); "
+                                   "default: the first layout seed, --seed", type=int)
     prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
                                                                           "horizon", "rollout_stride")})
@@ -76,6 +78,8 @@ def run_navigate(job: NavigateJob) -> RunResult:
         rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(job.sampler, job.steps, job.sampler_shift))
         make["cem"] = lambda: nav.cem_policy(rollout_fn, wm.variables, cem, prior, cfg.spacing)
     policies = {POLICY_LABELS[name]: make[name]() for name in POLICIES if name in job.policies}
-    report = nav.navigate(encoder.encode, cfg, jax.random.key(cfg.seed), policies=policies)
+    draw_seed = cfg.seed if job.draw_seed is None else job.draw_seed
+    report = nav.navigate(encoder.encode, cfg, jax.random.key(draw_seed), policies=policies)
+    report["draw_seed"] = draw_seed
     paths = nav.write_report(report, job.out)
     return RunResult(report, list(paths.values()), _text(paths))
