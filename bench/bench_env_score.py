@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 import common
-from bench_oracle_score import OracleRollout, OracleViews, oracle_scorer
+from rae_nwm_jax.eval.oracle import OracleRollout, OracleViews, oracle_scorer
 
 
 def scene(out: Path, env: str, d: dict, encoder_dir: Path, trajectories: int, steps: int, held_out: int):

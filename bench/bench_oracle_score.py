@@ -21,101 +21,15 @@ trip) checks the poses. Prints tables and one ``BENCH_ORACLE_SCORE {json}`` line
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 import common
-
-
-class OracleViews:
-    """MiniWorld views after executing candidates' actions in the demo's planning problems.
-
-    From the problem's logged pose at t, each per-step action (model units -> metres and radians) is
-    driven as the navigation episodes drive (``eval.navigation.move``: straight, halting before a
-    wall, then the turn), in the held-out trajectory's layout rebuilt from its reset seed; the view
-    at the end pose is rendered."""
-
-    def __init__(self, trajectories, starts, *, env_name: str, render, image_size: int):
-        self.trajectories, self.starts, self.image_size = trajectories, starts, image_size
-        self.env_name, self.render = env_name, render
-        # Every render runs on one worker thread that owns the environment: a jax.pure_callback runs on
-        # XLA's threads (many), and MiniWorld's OpenGL context draws only on the thread that made it
-        # (elsewhere every view is blank).
-        self.worker = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-        self.env, self.current = None, None
-
-    def views(self, problems, actions) -> np.ndarray:
-        """``[K]`` problem indices, ``[K, H, 3]`` per-step actions -> float32 views ``[K, S, S, 3]`` in [0, 1]."""
-        return self.worker.submit(self._views, np.asarray(problems), np.asarray(actions)).result()
-
-    def _views(self, problems, actions):
-        from rae_nwm_jax.data import miniworld as mw
-        from rae_nwm_jax.data.actions import action_to_metric
-        from rae_nwm_jax.eval.navigation import move, observe
-
-        if self.env is None:
-            self.env = mw.make_env(self.env_name, self.render[0], self.render[1], 0)
-        out = np.empty((len(problems), self.image_size, self.image_size, 3), np.float32)
-        for i in np.argsort(problems, kind="stable"):  # one layout reset per trajectory
-            j, t = self.starts[int(problems[i])]
-            tr = self.trajectories[j]
-            if self.current != j:
-                self.env.reset(seed=mw.reset_seed(tr.name))
-                self.current = j
-            pos, yaw = tr.positions[t], float(tr.yaws[t])
-            for step in np.asarray(action_to_metric(np.asarray(actions[i], np.float64), tr.spacing)):
-                pos, yaw, _ = move(self.env, pos, yaw, step)
-            out[i] = observe(self.env, pos, yaw, self.image_size)
-        return out
-
-
-def oracle_scorer(views: OracleViews, goals, encode, batch: int = 256):
-    """``(problems [K], actions [K, H, 3]) -> [K]``: DINO distance between the goal tokens and the
-    encoded view at each candidate's end pose (``score_informativeness``'s ``scorer``)."""
-    from rae_nwm_jax.planning.scores import dino_distance
-
-    def score(problems, actions):
-        out = np.empty(len(problems), np.float32)
-        for b in range(0, len(problems), batch):
-            sl = slice(b, b + batch)
-            tokens = np.asarray(encode(views.views(problems[sl], actions[sl])))
-            out[sl] = np.asarray(dino_distance(tokens, goals[problems[sl]]))
-        return out
-
-    return score
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class OracleRollout:
-    """A CEM ``rollout_fn`` whose every step is the encoded view at the candidate's end pose (only the
-    last step is scored). The problem is found from its context tokens; the views come from a host
-    callback (``jax.pure_callback``), the encoding runs in the traced program."""
-
-    views: OracleViews
-    contexts: dict  # context tokens (bytes of frame t) -> problem index
-    encode: Callable
-
-    def _render(self, last_context, actions):
-        problem = self.contexts[np.asarray(last_context, np.float32).tobytes()]
-        return self.views.views(np.full(len(actions), problem), np.asarray(actions))
-
-    def __call__(self, variables, context, actions, frames_per_step, key):
-        import jax
-        import jax.numpy as jnp
-
-        del variables, key
-        b, t = actions.shape[:2]
-        s = self.views.image_size
-        images = jax.pure_callback(self._render, jax.ShapeDtypeStruct((b, s, s, 3), jnp.float32), context[0, -1],
-                                   actions, vmap_method="sequential")
-        tokens = self.encode(images)
-        return jnp.broadcast_to(tokens[:, None], (b, t, *tokens.shape[1:]))
+from rae_nwm_jax.eval.oracle import OracleRollout, OracleViews, oracle_scorer
 
 
 def main():

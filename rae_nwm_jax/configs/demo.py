@@ -52,7 +52,10 @@ def get_config():
         # 12 of 48: with the demo's weakly position-informative score, 3 elites (the authors') follow
         # the score's noise (ATE 2.33 vs the prior mean's 1.68 on 66 problems) and 12 do not (1.68).
         "plan_elites": 12,
-        "diagnosis_samples": 64,  # prior samples per problem scored for the planning-score diagnosis
+        "diagnosis_samples": 32,  # prior samples per problem scored for the planning-score diagnosis
+        # ... and scored by MiniWorld itself, a perfect world model (eval.oracle): how informative the
+        # score is, whatever the model (bench/RESULTS.md sections 13-14)
+        "diagnosis_oracle": True,
         # Navigation episodes any policy that drives straight at the goal solves: goals 1.5-3 m away
         # and 16 steps of at most 0.25 m; the goal view faces along the start-to-goal line (as a logged
         # future frame faces the direction of travel) and, like the start view, sees 3 m of floor (a
@@ -69,6 +72,10 @@ def get_config():
         "nav_samples": 32,
         "nav_elites": 12,  # as planning: 3 elites follow the score's noise
         "nav_iterations": 1,
+        # Euler steps per prediction inside the navigation CEM (16 decisions x 12 episodes x 3 seeds): with
+        # 4 instead of 49 the three seeds' models end as close to the goal (1.88 vs 1.96 m, paired
+        # difference -0.09 [-0.36, +0.18]; bench/RESULTS.md section 7b) at a twelfth of the cost.
+        "nav_sampler_steps": 4,
     }
     config["model"].update(
         in_dim=64, grid=IMAGE_SIZE // 14, hidden=64, depth=2, heads=4,

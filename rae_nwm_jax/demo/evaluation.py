@@ -13,7 +13,7 @@ import numpy as np
 from rae_nwm_jax.demo.report import open_loop_rows, plot_losses, plot_open_loop
 from rae_nwm_jax.eval import plots
 from rae_nwm_jax.demo.claims import claims_of, navigation_claims
-from rae_nwm_jax.demo.stages import CEM, FLOW, REG, Stage, _log
+from rae_nwm_jax.demo.stages import CEM, FLOW, ORACLE, REG, Stage, _log
 
 # Part of the eval stage's inputs: a finished evaluation is redone when what it measures changes
 # (2: navigation with every seed's model and draws).
@@ -37,24 +37,42 @@ def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dic
     return plots.save(fig, path, dpi=90)
 
 
-def diagnose_scores(d: dict, data: Stage, tokens: Stage, prior, cem, models: dict, seed: int) -> dict:
-    """``eval.planning_diagnostics.score_informativeness`` of each world model on the planning problems."""
+def diagnose_scores(d: dict, data: Stage, tokens: Stage, encoder_dir: Path, prior, cem, models: dict,
+                    seed: int) -> dict:
+    """``eval.planning_diagnostics.score_informativeness`` of each world model on the planning problems,
+    and with ``demo.diagnosis_oracle`` of MiniWorld itself (``eval.oracle``: the view each candidate's
+    actions really lead to, through the same encoder and score) on the same prior draws."""
     import jax
 
-    from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.api import load_encoder, load_world_model
     from rae_nwm_jax.data.miniworld import DATASET
+    from rae_nwm_jax.eval import planning as pl
+    from rae_nwm_jax.eval.oracle import OracleViews, oracle_scorer
     from rae_nwm_jax.eval.planning_diagnostics import score_informativeness
     from rae_nwm_jax.eval.trajectories import load_trajectories
     from rae_nwm_jax.planning import WorldModelRollout
 
     trajs = load_trajectories(data.dir, DATASET, "test", cache=tokens.dir / "cache")
-    out = {}
+    out, context = {}, 1
     for name, (st, sampler) in models.items():
         wm = load_world_model(st.dir)
+        context = wm.cfg.context
         rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(sampler["sampler"], sampler.get("steps")))
         out[name] = score_informativeness(wm.variables, trajs, rollout_fn=rollout_fn, cfg=cem, prior=prior,
-                                          key=jax.random.key(seed), context=wm.cfg.context, every=d["plan_every"],
+                                          key=jax.random.key(seed), context=context, every=d["plan_every"],
                                           samples=d["diagnosis_samples"], top=cem.num_elites)
+    if d["diagnosis_oracle"]:
+        starts = pl.planning_starts([len(tr) for tr in trajs], cem.horizon, context, d["plan_every"])
+        _, goals, _, _ = pl.planning_batch(trajs, starts, cem.horizon, context)
+        views = OracleViews(trajs, starts, env_name=d["env"], render=d["render"], image_size=d["image_size"])
+        encoder = load_encoder(str(encoder_dir), image_size=d["image_size"])
+        try:
+            out[ORACLE] = score_informativeness(None, trajs, rollout_fn=None, cfg=cem, prior=prior,
+                                                key=jax.random.key(seed), context=context, every=d["plan_every"],
+                                                samples=d["diagnosis_samples"], top=cem.num_elites,
+                                                scorer=oracle_scorer(views, goals, encoder.encode))
+        finally:
+            views.close()
     return out
 
 
@@ -121,8 +139,8 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     (ev.dir / "jobs.json").write_text(json.dumps(jobs, indent=1))
     shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
     figures["plans"] = "plans.png"
-    diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, prior, cem, first, seeds[0])
-                 if d["diagnosis_samples"] else {})
+    diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, encoder_dir, prior, cem, first,
+                       seeds[0]) if d["diagnosis_samples"] else {})
     nav_cfg = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
                         min_goal_dist=d["nav_min_goal_dist"], max_goal_dist=d["nav_max_goal_dist"],
                         goal_heading=d["nav_goal_heading"], goal_clearance=d["nav_clearance"],
@@ -137,7 +155,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         sub = "navigation" if s == seeds[0] else f"navigation_{flows[s].name}"
         nav[s] = timed(f"navigation (seed {s})", run_navigate, NavigateJob(
             checkpoint=str(flows[s].dir), encoder=str(encoder_dir), out=str(ev.dir / sub), nav=nav_cfg,
-            prior=prior_file, cem=nav_cem, steps=d["sampler_steps"], draw_seed=s)).results
+            prior=prior_file, cem=nav_cem, steps=d["nav_sampler_steps"], draw_seed=s)).results
     shutil.copy(ev.dir / "navigation" / "navigation_strip.png", ev.dir / "navigation_strip.png")
     figures["navigation"] = "navigation_strip.png"
     table = open_loop_rows(ol)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from rae_nwm_jax.demo.claims import fmt
+from rae_nwm_jax.demo.stages import ORACLE
 from rae_nwm_jax.eval import plots
 
 
@@ -98,7 +99,10 @@ def claims_section(metrics: dict, d: dict) -> list[str]:
                   "are scored as CEM scores them (the world model's rollout, DINO distance of its last frame to the "
                   "goal). Spearman rank correlation of that score with each candidate's error (1 = the score orders "
                   "candidates exactly by the error), the error of the best-scored candidates next to a random one's, "
-                  "and the share of candidates that score better than the logged actions:", "",
+                  "and the share of candidates that score better than the logged actions"
+                  + (f"; the row \"{ORACLE}\" scores the same candidates by the view MiniWorld renders where "
+                     "each one's actions really lead (a perfect world model under the same encoder and score)"
+                     if ORACLE in diag else "") + ":", "",
                   "| world model | rho(score, ATE) | rho(score, final yaw err) | ATE top / random | yaw err top / random "
                   "| better than logged |", "|---|---|---|---|---|---|"]
         for name, g in diag.items():
@@ -158,6 +162,7 @@ def _reading(metrics: dict, d: dict) -> list[str]:
     yaw_pm = plan["final_yaw_err"][f"CEM + {FLOW} - prior mean"]
     vs_reg = plan["ate"][f"CEM + {FLOW} - CEM + {REG}"]
     g = metrics["diagnosis"].get(FLOW, {}).get("mean")
+    oracle = metrics["diagnosis"].get(ORACLE, {}).get("mean")
     out = [
         f"- Open loop: RAE-NWM is below copy-last with the interval below zero at "
         f"{len(flow_copy) - len(failing)} of {len(flow_copy)} reported horizons"
@@ -167,14 +172,22 @@ def _reading(metrics: dict, d: dict) -> list[str]:
         f"- Planning, CEM + RAE-NWM vs the prior mean (a plan that never looks at the world model): ATE "
         f"{ate_pm['mean']:+.3f} ({ate_pm['verdict']}), final yaw error {yaw_pm['mean']:+.3f} ({yaw_pm['verdict']})."
         + (f" The score's rank correlation with a candidate's final yaw error is {g['rho_yaw']:.2f}, with its ATE "
-           f"{g['rho_ate']:.2f} (1: the score orders candidates exactly by the error)." if g else ""),
+           f"{g['rho_ate']:.2f} (1: the score orders candidates exactly by the error)." if g else "")
+        + (f" With MiniWorld itself as the world model (the oracle row, same candidates) the same score's rank "
+           f"correlation is {oracle['rho_yaw']:.2f} with the yaw error and {oracle['rho_ate']:.2f} with ATE"
+           + (": even a perfect model's score orders candidates by their heading more than by their path."
+              if oracle["rho_ate"] < oracle["rho_yaw"] else ".") if oracle else ""),
         f"- CEM + RAE-NWM vs CEM + DINO-Reg on ATE (the paper's claim: RAE-NWM lower): {vs_reg['mean']:+.3f} "
         f"({vs_reg['verdict']}).",
         _navigation_line(metrics, d),
         "- What limits the comparisons that do not hold at this size was measured outside the demo, on its "
-        "models and problems: training length (`bench/bench_demo_steps.py`, `bench/RESULTS.md` section 12) and "
+        "models and problems: training length (`bench/bench_demo_steps.py`, `bench/RESULTS.md` section 12), "
         "CEM with MiniWorld itself as a perfect world model under the same score (`bench/bench_oracle_score.py`, "
-        "section 13).",
+        "section 13) and that oracle in other scenes and at 8x8 tokens (`bench/bench_env_score.py`, section 14). "
+        "The smallest setting tried that puts RAE-NWM below copy-last at 8 of the 9 horizons is 20000 training steps "
+        "instead of 5000; none tried reaches it at the first rollout step (0.25 s). No training length tried "
+        "brings CEM + RAE-NWM below the prior mean on ATE; the oracle gets there on 44 other OneRoom problems "
+        "at the demo's CEM budget, not on these 33 even at five times that budget.",
         f"- Seeds: {len(cl['seeds'])} training runs per model; with so few, an interval over problems or windows "
         "says how sure the comparison is on these problems for these runs, and the per-seed column shows how much "
         "a training run moves it. Nothing here is about pretrained DINOv2 features when the encoder is the random "
@@ -218,7 +231,10 @@ def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict
         "## Closed-loop image-goal navigation (MiniWorld, held-out layouts; success within 1 m)", "",
         f"Each seed's flow model on the same {config['demo']['nav_episodes']} episodes (goals "
         f"{config['demo']['nav_min_goal_dist']:g}-{config['demo']['nav_max_goal_dist']:g} m away, "
-        f"{config['demo']['nav_max_steps']} steps), the policies' draws from the seed; the table is the mean over "
+        f"{config['demo']['nav_max_steps']} steps; CEM re-plans every step with {config['demo']['nav_samples']} "
+        f"candidates, {config['demo']['nav_elites']} elites, {config['demo']['nav_iterations']} iteration(s) and "
+        f"{config['demo']['nav_sampler_steps']} Euler steps per prediction), the policies' draws from the seed; "
+        "the table is the mean over "
         f"the seeds {', '.join(map(str, metrics['seeds']))}, each claim paired over episodes with each episode "
         f"averaged over the seeds; the strip shows seed {metrics['seeds'][0]}'s CEM episodes.", "",
         _table(metrics["navigation"], "policy (mean over seeds)"), "",

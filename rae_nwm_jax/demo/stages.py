@@ -12,6 +12,7 @@ from pathlib import Path
 FLOW = "RAE-NWM (flow, Euler)"  # the world model's name in the open-loop table
 REG = "DINO-Reg"  # the regression baseline's name
 CEM = "CEM + world model"  # the planner's row in run_plan's table
+ORACLE = "oracle: MiniWorld renders each candidate"  # the planning-score diagnosis of a perfect world model
 
 
 def _digest(obj) -> str:
