@@ -87,8 +87,8 @@ def get_config():
     )
     config["train"].update(
         lr=2e-3, end_lr=2e-4, ema_decay=0.995, global_batch=8, num_steps=5000,
-        # A checkpoint every 1000 steps (an interrupted demo redoes at most ~30 s of training): each
-        # save cost 0.3-2 s of the 2-core VM's time, 20 of them per run at 250.
+        # A checkpoint every 1000 steps: an interrupted demo redoes at most 1000 steps, and the 2-core
+        # VM serialises 5 saves per run instead of 20 (how often is not part of a stage's key).
         log_every=25, checkpoint_every=1000, eval_every=0, progress=True,
     )
     config["data"].update(
