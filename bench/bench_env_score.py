@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 import common
-from rae_nwm_jax.eval.oracle import OracleRollout, OracleViews, oracle_scorer
+from rae_nwm_jax.eval.oracle import oracle_for_problems
 
 
 def scene(out: Path, env: str, d: dict, encoder_dir: Path, trajectories: int, steps: int, held_out: int):
@@ -94,11 +94,9 @@ def main():
         root, cache = scene(out, env, d, encoder_dir, args.trajectories, args.steps, args.problems_from)
         prior = fit_prior(nwm_format.load_split(root, mw.DATASET, "train"), nwm_format.spacing_for(mw.DATASET))
         trajs = load_trajectories(root, mw.DATASET, "test", cache=cache)
-        starts = pl.planning_starts([len(tr) for tr in trajs], cem.horizon, 1, pj.every)
-        ctx, goals, _, _ = pl.planning_batch(trajs, starts, cem.horizon, 1)
-        views = OracleViews(trajs, starts, env_name=env, render=d["render"], image_size=d["image_size"])
-        score = oracle_scorer(views, goals, encoder.encode)
-        rollout = OracleRollout(views, {c[-1].tobytes(): i for i, c in enumerate(ctx)}, encoder.encode)
+        _, starts, score, rollout = oracle_for_problems(trajs, horizon=cem.horizon, context=1, every=pj.every,
+                                                        encode=encoder.encode, env_name=env, render=d["render"],
+                                                        image_size=d["image_size"])
         diag, runs = {}, {}
         for s in args.seeds:
             res = score_informativeness(None, trajs, rollout_fn=None, scorer=score, cfg=cem, prior=prior,

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 import common
-from rae_nwm_jax.eval.oracle import OracleRollout, OracleViews, oracle_scorer
+from rae_nwm_jax.eval.oracle import oracle_for_problems
 
 
 def main():
@@ -60,11 +60,9 @@ def main():
     encoder = load_encoder(str(demo / "encoder" / "dinov2"), image_size=d["image_size"])
     models = {s: load_world_model(demo / training_stage("flow", s, seeds0)) for s in args.seeds}
     context = models[args.seeds[0]].cfg.context
-    starts = pl.planning_starts([len(tr) for tr in trajs], pj.cem.horizon, context, pj.every)
-    ctx, goals, _, _ = pl.planning_batch(trajs, starts, pj.cem.horizon, context)
-    views = OracleViews(trajs, starts, env_name=d["env"], render=d["render"], image_size=d["image_size"])
-    oracle_score = oracle_scorer(views, goals, encoder.encode)
-    oracle_rollout = OracleRollout(views, {c[-1].tobytes(): i for i, c in enumerate(ctx)}, encoder.encode)
+    starts, oracle_score, oracle_rollout = oracle_for_problems(
+        trajs, horizon=pj.cem.horizon, context=context, every=pj.every, encode=encoder.encode, env_name=d["env"],
+        render=d["render"], image_size=d["image_size"])[1:]
     settings = {}
     for spec in args.cem:
         if spec == "demo":

@@ -10,7 +10,7 @@ import pytest
 from rae_nwm_jax.data import miniworld as mw
 from rae_nwm_jax.eval import planning as pl
 from rae_nwm_jax.eval.open_loop import step_actions_at
-from rae_nwm_jax.eval.oracle import OracleRollout, OracleViews, oracle_scorer
+from rae_nwm_jax.eval.oracle import oracle_for_problems, oracle_scorer
 from rae_nwm_jax.eval.trajectories import load_trajectories
 
 from helpers import miniworld_env_or_skip
@@ -36,15 +36,19 @@ def problems(tmp_path_factory):
     trajs = load_trajectories(root, mw.DATASET, "train", encode_fn=encode, image_size=SIZE)
     starts = pl.planning_starts([len(tr) for tr in trajs], H, 1, 8)
     ctx, goals, _, _ = pl.planning_batch(trajs, starts, H, 1)
-    views = OracleViews(trajs, starts, env_name="OneRoom", render=RENDER, image_size=SIZE)
+    oracle = oracle_for_problems(trajs, horizon=H, context=1, every=8, encode=encode, env_name="OneRoom",
+                                 render=RENDER, image_size=SIZE)
+    np.testing.assert_array_equal(oracle.starts, starts)  # numbered as the planning evaluations number them
     logged = np.stack([step_actions_at(trajs[j], t, H) for j, t in starts])
-    yield trajs, starts, ctx, goals, views, logged
-    views.close()
+    yield trajs, starts, ctx, goals, oracle, logged
+    oracle.views.close()
 
 
 def test_logged_actions_lead_back_to_the_goal_view(problems):
-    trajs, starts, _, goals, views, logged = problems
-    score = oracle_scorer(views, goals, encode)
+    trajs, starts, _, goals, oracle, logged = problems
+    score = oracle.score
+    np.testing.assert_array_equal(score(np.arange(2), logged[:2]), oracle_scorer(oracle.views, goals, encode)(
+        np.arange(2), logged[:2]))
     idx = np.arange(len(starts))
     truth = score(idx, logged)
     assert truth.max() < 0.02, truth  # the render at the logged end pose vs the JPEG-stored frame
@@ -57,8 +61,8 @@ def test_logged_actions_lead_back_to_the_goal_view(problems):
 
 
 def test_the_cem_rollout_sees_the_same_views_inside_a_compiled_program(problems):
-    trajs, starts, ctx, goals, views, logged = problems
-    rollout = OracleRollout(views, {c[-1].tobytes(): i for i, c in enumerate(ctx)}, encode)
+    trajs, starts, ctx, goals, oracle, logged = problems
+    rollout, views = oracle.rollout, oracle.views
     p = len(starts) - 1
     cands = np.repeat(logged[p][None], 3, 0)
     cands[1, :, 2] += 0.3
@@ -76,7 +80,8 @@ def test_views_are_the_same_from_any_calling_thread(problems):
     one the environment's own thread draws (a GL context used from another thread draws nothing)."""
     import concurrent.futures
 
-    _, starts, _, _, views, logged = problems
+    _, starts, _, _, oracle, logged = problems
+    views = oracle.views
     idx = np.arange(len(starts))
     here = views.views(idx, logged)
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as other:

@@ -46,8 +46,7 @@ def diagnose_scores(d: dict, data: Stage, tokens: Stage, encoder_dir: Path, prio
 
     from rae_nwm_jax.api import load_encoder, load_world_model
     from rae_nwm_jax.data.miniworld import DATASET
-    from rae_nwm_jax.eval import planning as pl
-    from rae_nwm_jax.eval.oracle import OracleViews, oracle_scorer
+    from rae_nwm_jax.eval.oracle import oracle_for_problems
     from rae_nwm_jax.eval.planning_diagnostics import score_informativeness
     from rae_nwm_jax.eval.trajectories import load_trajectories
     from rae_nwm_jax.planning import WorldModelRollout
@@ -62,17 +61,17 @@ def diagnose_scores(d: dict, data: Stage, tokens: Stage, encoder_dir: Path, prio
                                           key=jax.random.key(seed), context=context, every=d["plan_every"],
                                           samples=d["diagnosis_samples"], top=cem.num_elites)
     if d["diagnosis_oracle"]:
-        starts = pl.planning_starts([len(tr) for tr in trajs], cem.horizon, context, d["plan_every"])
-        _, goals, _, _ = pl.planning_batch(trajs, starts, cem.horizon, context)
-        views = OracleViews(trajs, starts, env_name=d["env"], render=d["render"], image_size=d["image_size"])
         encoder = load_encoder(str(encoder_dir), image_size=d["image_size"])
+        oracle = oracle_for_problems(trajs, horizon=cem.horizon, context=context, every=d["plan_every"],
+                                     encode=encoder.encode, env_name=d["env"], render=d["render"],
+                                     image_size=d["image_size"])
         try:
             out[ORACLE] = score_informativeness(None, trajs, rollout_fn=None, cfg=cem, prior=prior,
                                                 key=jax.random.key(seed), context=context, every=d["plan_every"],
                                                 samples=d["diagnosis_samples"], top=cem.num_elites,
-                                                scorer=oracle_scorer(views, goals, encoder.encode))
+                                                scorer=oracle.score)
         finally:
-            views.close()
+            oracle.views.close()
     return out
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -114,3 +114,27 @@ class OracleRollout:
                                    actions, vmap_method="sequential")
         tokens = self.encode(images)
         return jnp.broadcast_to(tokens[:, None], (b, t, *tokens.shape[1:]))
+
+
+class ProblemOracle(NamedTuple):
+    """The oracle of a set of planning problems: its ``views``, the problem ``starts`` (``[M, 2]``),
+    the diagnosis ``score`` (:func:`oracle_scorer`) and CEM's ``rollout`` (:class:`OracleRollout`)."""
+
+    views: OracleViews
+    starts: np.ndarray
+    score: Callable
+    rollout: OracleRollout
+
+
+def oracle_for_problems(trajectories, *, horizon: int, context: int, every: int, encode: Callable, env_name: str,
+                        render, image_size: int) -> ProblemOracle:
+    """The oracle on the planning problems of ``eval.planning`` (``planning_starts`` /
+    ``planning_batch``: the problems ``score_informativeness`` and ``compare_planners`` number the same
+    way); ``views.close()`` when done."""
+    from rae_nwm_jax.eval import planning as pl
+
+    starts = pl.planning_starts([len(tr) for tr in trajectories], horizon, context, every)
+    ctx, goals, _, _ = pl.planning_batch(trajectories, starts, horizon, context)
+    views = OracleViews(trajectories, starts, env_name=env_name, render=render, image_size=image_size)
+    return ProblemOracle(views, starts, oracle_scorer(views, goals, encode),
+                         OracleRollout(views, {c[-1].tobytes(): i for i, c in enumerate(ctx)}, encode))
