@@ -70,7 +70,7 @@ def test_the_cem_rollout_sees_the_same_views_inside_a_compiled_program(problems)
     out = jax.jit(rollout)(None, jnp.repeat(jnp.asarray(ctx[p])[None], 3, 0), jnp.asarray(cands), 1,
                            jax.random.key(0))
     assert out.shape == (3, H, 16, 192)
-    direct = np.asarray(encode(views.views(np.full(3, p), cands)))
+    direct = np.asarray(encode(views.problem_views(np.full(3, p), cands)))
     np.testing.assert_allclose(np.asarray(out[:, -1]), direct, atol=1e-6)
     assert np.abs(direct[0] - direct[1]).max() > 1e-3  # different actions, different views (not blank)
 
@@ -83,8 +83,48 @@ def test_views_are_the_same_from_any_calling_thread(problems):
     _, starts, _, _, oracle, logged = problems
     views = oracle.views
     idx = np.arange(len(starts))
-    here = views.views(idx, logged)
+    here = views.problem_views(idx, logged)
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as other:
-        there = other.submit(views.views, idx, logged).result()
+        there = other.submit(views.problem_views, idx, logged).result()
     np.testing.assert_array_equal(there, here)
     assert here.std() > 0.05  # a real view, not a blank frame
+
+
+def test_navigation_oracle_plans_from_each_agents_own_pose():
+    """eval.oracle.NavigationOracle in a real closed loop: run_policy hands it every agent's pose, and
+    its CEM rollout (a host callback inside the compiled planner) sees the view from that pose in that
+    episode's layout, exactly as a fresh environment on this thread renders it."""
+    from rae_nwm_jax.eval import navigation as nav
+    from rae_nwm_jax.eval.oracle import NavigationOracle
+    from rae_nwm_jax.planning.cem import CEMConfig
+    from rae_nwm_jax.planning.trajectory_samplers import get_prior
+
+    miniworld_env_or_skip(*RENDER).close()
+    cfg = nav.NavConfig(episodes=2, max_steps=2, min_goal_dist=1.5, max_goal_dist=3.0, goal_heading="bearing",
+                        width=RENDER[0], height=RENDER[1], image_size=SIZE, context=1, stop_distance=0.0)
+    cem = CEMConfig(num_samples=8, num_elites=3, horizon=H, opt_steps=1, rollout_stride=2)
+    oracle = NavigationOracle(cem, get_prior("default"), encode, env_name=cfg.env, render=RENDER,
+                              image_size=SIZE, spacing=cfg.spacing)
+    try:
+        assert oracle.cem.rollout_stride == 1  # the simulator drives every step
+        report = nav.navigate(encode, cfg, jax.random.key(0), policies={"oracle": oracle})
+        res = report["results"]["oracle"]
+        assert [r["steps"] for r in res] == [2, 2] and all(r["path_length"] > 0 for r in res)
+        # The last step's agents: the rollout's view with no further action is their own view.
+        assert len(oracle.where) == 2
+        ctx = np.stack([np.frombuffer(b, np.float32).reshape(16, 192) for b in oracle.where])[:, None]
+        still = jnp.zeros((2, H, 3))
+        for i, (layout, pos, yaw, _) in enumerate(oracle.where.values()):
+            env = mw.make_env(cfg.env, *RENDER, seed=layout)
+            try:
+                want = np.asarray(encode(nav.observe(env, pos, yaw, SIZE)[None]))[0]
+            finally:
+                env.close()
+            np.testing.assert_allclose(want, ctx[i, 0], atol=1e-6)  # the pose is that agent's: its own view
+            got = jax.jit(oracle.rollout)(None, jnp.repeat(jnp.asarray(ctx[i])[None], 2, 0), still, 1,
+                                          jax.random.key(1))
+            np.testing.assert_allclose(np.asarray(got[0, -1]), want, atol=1e-6)
+            assert layout in (cfg.seed, cfg.seed + 1)
+        assert len({k for k in oracle.where}) == 2 and np.abs(ctx[0] - ctx[1]).max() > 1e-3
+    finally:
+        oracle.views.close()

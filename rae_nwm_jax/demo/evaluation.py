@@ -75,6 +75,22 @@ def diagnose_scores(d: dict, data: Stage, tokens: Stage, encoder_dir: Path, prio
     return out
 
 
+def navigation_settings(d: dict):
+    """The demo's navigation episodes and CEM (``NavConfig``, ``CEMConfig``) from its ``demo`` config."""
+    from rae_nwm_jax.eval.navigation import NavConfig
+    from rae_nwm_jax.planning import CEMConfig
+
+    nav = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
+                    min_goal_dist=d["nav_min_goal_dist"], max_goal_dist=d["nav_max_goal_dist"],
+                    goal_heading=d["nav_goal_heading"], goal_clearance=d["nav_clearance"],
+                    start_clearance=d["nav_clearance"], stop_distance=d["nav_stop_distance"],
+                    greedy_turn=d["nav_greedy_turn"], width=d["render"][0], height=d["render"][1],
+                    image_size=d["image_size"])
+    cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
+                    num_elites=d["nav_elites"], rollout_stride=d["plan_stride"])
+    return nav, cem
+
+
 def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, flows: dict, regs: dict):
     """The ``eval``, ``plan`` and ``navigate`` runners on the demo's models; returns the metrics,
     the figures (file names under ``ev.dir``) and the seconds each part took."""
@@ -82,7 +98,6 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
 
     from rae_nwm_jax.data import nwm_format
     from rae_nwm_jax.data.miniworld import DATASET
-    from rae_nwm_jax.eval.navigation import NavConfig
     from rae_nwm_jax.eval.open_loop import PredictionConfig
     from rae_nwm_jax.planning import CEMConfig, fit_prior
     from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob, run_eval, run_plan
@@ -140,14 +155,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     figures["plans"] = "plans.png"
     diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, encoder_dir, prior, cem, first,
                        seeds[0]) if d["diagnosis_samples"] else {})
-    nav_cfg = NavConfig(env=d["nav_env"], episodes=d["nav_episodes"], seed=10_000, max_steps=d["nav_max_steps"],
-                        min_goal_dist=d["nav_min_goal_dist"], max_goal_dist=d["nav_max_goal_dist"],
-                        goal_heading=d["nav_goal_heading"], goal_clearance=d["nav_clearance"],
-                        start_clearance=d["nav_clearance"], stop_distance=d["nav_stop_distance"],
-                        greedy_turn=d["nav_greedy_turn"],
-                        width=d["render"][0], height=d["render"][1], image_size=d["image_size"])
-    nav_cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
-                        num_elites=d["nav_elites"], rollout_stride=d["plan_stride"])
+    nav_cfg, nav_cem = navigation_settings(d)
     nav = {}  # seed s: the same episodes, seed s's flow model, the policies' draws from seed s
     for s in seeds:
         _log(f"closed-loop navigation: {d['nav_episodes']} episodes, seed {s}")

@@ -139,12 +139,16 @@ def _navigation_line(metrics: dict, d: dict) -> str:
     else:
         line += (f"a goal farther than {reach:g} m (steps x step + the {cfg.success_radius:g} m radius) is out of "
                  "reach for any policy: these episodes test reachability more than planning.")
+    # The two navigation claims the demo makes (every comparison is listed under Navigation below).
+    from rae_nwm_jax.runners.navigate import POLICY_LABELS
+
     cl = metrics.get("navigation_claims", {})
-    for name, c in cl.get("success_rate", {}).items():
-        line += f" SR of {name}: {fmt(c)} ({c['verdict']})."
-    for metric in ("success", "final_distance"):
-        for name, c in cl.get(metric, {}).items():
-            line += f" {'SR' if metric == 'success' else 'Final distance'}, {name}: {fmt(c)} ({c['verdict']})."
+    greedy = cl.get("success_rate", {}).get(POLICY_LABELS["greedy"])
+    cem_random = cl.get("success", {}).get(f"{POLICY_LABELS['cem']} - {POLICY_LABELS['random']}")
+    if greedy:
+        line += f" Goal-greedy's SR above zero: {fmt(greedy)} ({greedy['verdict']})."
+    if cem_random:
+        line += f" CEM's SR above the random walk's: {fmt(cem_random)} ({cem_random['verdict']})."
     return line
 
 
@@ -183,11 +187,16 @@ def _reading(metrics: dict, d: dict) -> list[str]:
         "- What limits the comparisons that do not hold at this size was measured outside the demo, on its "
         "models and problems: training length (`bench/bench_demo_steps.py`, `bench/RESULTS.md` section 12), "
         "CEM with MiniWorld itself as a perfect world model under the same score (`bench/bench_oracle_score.py`, "
-        "section 13) and that oracle in other scenes and at 8x8 tokens (`bench/bench_env_score.py`, section 14). "
+        "section 13), that oracle in other scenes and at 8x8 tokens (`bench/bench_env_score.py`, section 14) and "
+        "as CEM's world model in these navigation episodes (`bench/bench_nav_oracle.py`, section 15). "
         "The smallest setting tried that puts RAE-NWM below copy-last at 8 of the 9 horizons is 20000 training steps "
         "instead of 5000; none tried reaches it at the first rollout step (0.25 s). No training length tried "
         "brings CEM + RAE-NWM below the prior mean on ATE; the oracle gets there on 44 other OneRoom problems "
-        "at the demo's CEM budget, not on these 33 even at five times that budget.",
+        "at the demo's CEM budget, not on these 33 even at five times that budget. Nor does any setting tried put "
+        "CEM's navigation SR above the random walk's, even with the oracle as its world model: at the demo's CEM "
+        "it navigates no better than RAE-NWM, and the smallest setting where it ends closer to the goal than the "
+        "random walk (interval clear of zero) is six times the candidates and two iterations, its SR still "
+        "inside the noise on 12 episodes.",
         f"- Seeds: {len(cl['seeds'])} training runs per model; with so few, an interval over problems or windows "
         "says how sure the comparison is on these problems for these runs, and the per-seed column shows how much "
         "a training run moves it. Nothing here is about pretrained DINOv2 features when the encoder is the random "

@@ -172,7 +172,8 @@ def observe(env, pos, yaw, image_size: int) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------ policies
 # A policy maps (context [E, C, L, D], goal [E, L, D], d_now [E], d_prev [E], key) to actions
-# [E, 3] in metres / radians in each agent's frame.
+# [E, 3] in metres / radians in each agent's frame. One with ``needs_poses = True`` also gets
+# ``poses=[(layout seed, position [2], yaw)]``, the agents' true poses (eval.oracle.NavigationOracle).
 
 
 def cem_policy(rollout_fn, variables, cem: CEMConfig, prior: ts.Prior, spacing: float):
@@ -235,7 +236,9 @@ def run_policy(policy: Callable, envs, episodes, goal_tokens, encode_fn, cfg: Na
         done |= stop
         if done.all() or step == cfg.max_steps:
             break
-        acts = policy(context, goal_tokens, d_now, d_prev, jax.random.fold_in(key, step))
+        extra = {"poses": [(ep.seed, p, y) for ep, p, y in zip(episodes, pos, yaw)]} \
+            if getattr(policy, "needs_poses", False) else {}
+        acts = policy(context, goal_tokens, d_now, d_prev, jax.random.fold_in(key, step), **extra)
         frames = []
         for i in range(e):
             if not done[i]:
