@@ -198,3 +198,15 @@ def test_notebook_on_the_demo_reproduces_its_report(demo_dir, tmp_path, monkeypa
     retrieved = saved["rollout_strip"]["retrieved"]
     assert all(name in train_names for name, _ in retrieved), (retrieved, train_names)  # never the query's frames
     assert saved["rollout_strip"]["trajectory"] not in train_names
+
+
+def test_each_training_stage_times_its_own_run(demo_dir):
+    """A training stage's ``seconds`` (the report's Timings) is its own run's time, not the time since
+    the first training run began: it fits between the previous stage's finish and its own."""
+    out, _ = demo_dir
+    marks = sorted((out / name / "stage.json" for name in os.listdir(out) if name.startswith("train_")),
+                   key=lambda p: p.stat().st_mtime)
+    assert len(marks) == 4
+    for before, after in zip(marks, marks[1:]):
+        seconds = json.loads(after.read_text())["result"]["seconds"]
+        assert 0 < seconds <= after.stat().st_mtime - before.stat().st_mtime + 0.05, (after.parent.name, seconds)

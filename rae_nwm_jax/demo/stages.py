@@ -41,6 +41,10 @@ class Stage:
         if not marker.is_file():
             marker.write_text(json.dumps({"key": self.key, "inputs": inputs, "done": False}, default=str, indent=1))
 
+    def start_clock(self) -> None:
+        """Count ``seconds`` from now (a stage created long before its work starts)."""
+        self._t0 = time.perf_counter()
+
     @property
     def done(self) -> bool:
         return json.loads((self.dir / "stage.json").read_text())["done"]

@@ -52,6 +52,7 @@ def train_models(out: Path, runs: dict[str, dict]) -> dict[str, Stage]:
         cfg = runs[name]
         _log(f"{name} ({i + 1} of {len(todo)} to train): {cfg['train']['num_steps']} steps "
              f"({cfg['train']['objective']}, seed {cfg['train']['seed']})")
+        stages[name].start_clock()  # its own time, not since the first run began
         res = run_train(TrainJob(config=cfg, workdir=str(stages[name].dir)))
         if res.results["status"] != "done":
             raise RuntimeError(f"{name}: training stopped with status {res.results['status']!r} at step "
