@@ -20,7 +20,8 @@ settings) with the wall time of one planning call (``batch`` problems) and of on
 problem's share). Every sampler gets the same initial noise per window (same key), so its
 difference to the reference (Euler, 49 steps) is paired: "vs 49" is the relative difference of the
 means with a 95 % t-interval over windows (each window's difference averaged over the seeds), and
-for planning the ATE difference over problems. Also the mean and 95 % t-interval over seeds.
+for planning the ATE difference over problems. Also the mean and 95 % t-interval over seeds, and each
+sampler's paired difference to copy-last-frame at every horizon: the demo's open-loop claim.
 
 ``--navigation`` adds the demo's closed-loop navigation (its episodes, CEM settings and prior; the
 CEM policy only) per sampler and seed: SR and final distance, the latter paired to Euler 49 over
@@ -58,15 +59,16 @@ def parse(spec: str):
     return SamplerConfig(method, int(steps), float(shift[0]) if shift else None)
 
 
-def per_window(res: dict) -> dict[str, np.ndarray]:
-    """``{"direct 1s": [windows], "rollout_4fps 0.25s": ...}``: each window's DINO distance."""
+def per_window(res: dict, which: str = "dino") -> dict[str, np.ndarray]:
+    """``{"direct 1s": [windows], "rollout_4fps 0.25s": ...}``: each window's DINO distance (``which``:
+    ``"dino"`` the model's, ``"copy_last"`` the copy-last-frame baseline's)."""
     out = {}
     for mode, per_h in res.items():
         if mode != "direct" and not mode.startswith("rollout_"):
             continue
         for m in per_h.values():
-            if isinstance(m, dict) and "values" in m.get("dino", {}):
-                out[f"{mode} {m['seconds']:g}s"] = np.asarray(m["dino"]["values"], np.float64)
+            if isinstance(m, dict) and "values" in m.get(which, {}):
+                out[f"{mode} {m['seconds']:g}s"] = np.asarray(m[which]["values"], np.float64)
     return out
 
 
@@ -102,6 +104,7 @@ def main():
 
     from rae_nwm_jax.api import load_world_model
     from rae_nwm_jax.demo import training_stage
+    from rae_nwm_jax.demo.claims import fmt, paired
     from rae_nwm_jax.eval import open_loop as ol
     from rae_nwm_jax.eval.planning import evaluate_planning
     from rae_nwm_jax.eval.trajectories import load_trajectories
@@ -124,9 +127,14 @@ def main():
     prior = get_prior(pj.prior)
     base_cfg = dataclasses.replace(ev.prediction, context=wm0.cfg.context, per_window=True)
 
+    copy_last = {}  # the copy-last baseline on the held-out windows (the same for every sampler and seed)
+
     def open_loop(sampler, wm, seed, trajectories, cfg=base_cfg):
         cfg = dataclasses.replace(cfg, sampler=sampler)
-        return per_window(ol.evaluate_prediction(wm.apply_fn, wm.variables, trajectories, jax.random.key(seed), cfg))
+        res = ol.evaluate_prediction(wm.apply_fn, wm.variables, trajectories, jax.random.key(seed), cfg)
+        if trajectories is trajs and not copy_last:
+            copy_last.update(per_window(res, "copy_last"))
+        return per_window(res)
 
     nav_setup = None
     if args.navigation:
@@ -236,6 +244,17 @@ def main():
             cells.append(f"{mu:+.3f} [{mu - hw:+.3f}, {mu + hw:+.3f}]")
         cells.append("yes" if r["within_2pct_everywhere"] else "no")
         print(f"| {spec} | {r['evaluations']} | " + " | ".join(cells) + " |")
+    print("\nSampler - copy last frame, the demo's open-loop claim (DINO distance; paired over windows, each "
+          "window averaged over the seeds, 95 % t-interval; **holds**: below zero)\n")
+    print("| sampler | evals | " + " | ".join(horizons) + " | holds at |")
+    print("|---" * (3 + len(horizons)) + "|")
+    for spec in configs:
+        cl = {h: paired(raw[spec]["dino"][h], copy_last[h]) for h in horizons}
+        rows[args.label + spec]["vs_copy_last"] = cl
+        cells = [fmt(c) + (" **holds**" if c["verdict"] == "holds" else "") for c in cl.values()]
+        held = sum(c["verdict"] == "holds" for c in cl.values())
+        print(f"| {args.label}{spec} | {rows[args.label + spec]['evaluations']} | " + " | ".join(cells)
+              + f" | {held} of {len(cl)} |")
     if args.navigation:
         print(f"\nNavigation (the demo's episodes, CEM policy), mean +- 95 % t-interval over seeds {seeds}; final "
               "distance vs 49 paired over episodes\n")
