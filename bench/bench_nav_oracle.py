@@ -14,7 +14,8 @@ again beside it (they must reproduce the demo's navigation JSON: a check of the 
 Every comparison is paired over episodes with each episode averaged over the seeds (95 % t-interval):
 the oracle against the random walk (the demo's unmet "CEM above random on SR"), and against the demo's
 CEM with the learned model. ``--cem`` adds SAMPLES:ELITES:ITERATIONS[:HORIZON] settings for the oracle
-('demo': the demo's own; the horizon in frames, default the demo's 8). Prints tables and one ``BENCH_NAV_ORACLE {json}`` line.
+('demo': the demo's own; the horizon in frames, default the demo's 8). Prints tables and one
+``BENCH_NAV_ORACLE {json}`` line.
 """
 
 from __future__ import annotations
