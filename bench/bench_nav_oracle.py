@@ -30,7 +30,6 @@ import numpy as np
 
 import common
 
-CEM_LEARNED, RANDOM, GREEDY = "CEM + world model", "random walk", "goal-greedy (no world model)"
 
 
 def main():
@@ -50,6 +49,10 @@ def main():
     from rae_nwm_jax.eval import navigation as nav
     from rae_nwm_jax.eval.oracle import NavigationOracle
     from rae_nwm_jax.planning import get_prior
+    from rae_nwm_jax.runners.navigate import POLICY_LABELS
+
+    # the demo's policy names in its navigation JSON
+    CEM_LEARNED, RANDOM, GREEDY = (POLICY_LABELS[k] for k in ("cem", "random", "greedy"))
 
     demo = Path(args.demo)
     m = common.machine({"demo": str(demo)})

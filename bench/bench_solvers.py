@@ -140,12 +140,11 @@ def main():
     if args.navigation:
         from rae_nwm_jax.api import load_encoder
         from rae_nwm_jax.eval import navigation as nav
-        from rae_nwm_jax.planning import CEMConfig
+        from rae_nwm_jax.demo.evaluation import navigation_settings
 
         d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
         nav_cfg = nav.NavConfig(**json.loads((demo / "eval" / "navigation" / "navigation.json").read_text())["config"])
-        nav_cem = CEMConfig(num_samples=d["nav_samples"], horizon=d["plan_horizon"], opt_steps=d["nav_iterations"],
-                            num_elites=d["nav_elites"], rollout_stride=d["plan_stride"])
+        nav_cem = navigation_settings(d)[1]  # the demo's navigation CEM
         encoder = load_encoder(demo / "encoder" / "dinov2", image_size=nav_cfg.image_size)
         nav_setup = (nav, nav_cfg, nav_cem, encoder)
 
