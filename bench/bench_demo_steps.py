@@ -10,7 +10,9 @@ recorded training config (``train_flow``'s, seed s) and only ``train.num_steps =
 learning rate still decays linearly over the whole run, to the same end value), on the demo's own
 token cache; N equal to the demo's own count reuses the demo's checkpoint. Each model then runs the
 demo's open-loop job and its CEM planning job (``eval/jobs.json``: the same 24 held-out windows,
-33 problems, CEM settings, prior and sampler; seed s's evaluation key).
+33 problems, CEM settings, prior and sampler; seed s's evaluation key). ``--max-windows N`` keeps N of
+the test split's windows under the same rule instead of the demo's 24 (0: all of them);
+``--no-planning`` skips the planning jobs.
 
 Reported per N, paired over windows or problems with each unit's difference averaged over the
 seeds (``demo.claims.paired``, 95 % t-interval): the flow model - copy-last at every reported
@@ -39,6 +41,9 @@ def main():
     ap.add_argument("--out", required=True)
     ap.add_argument("--steps", type=int, nargs="+", required=True)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--max-windows", type=int, default=None,
+                    help="held-out open-loop windows (0: every window of the test split; default: the demo's)")
+    ap.add_argument("--no-planning", action="store_true", help="open loop only (skip the CEM planning jobs)")
     args = ap.parse_args()
 
     m, ev, pj, seeds0 = common.start_demo_bench(args.demo)
@@ -49,6 +54,10 @@ def main():
     from rae_nwm_jax.train.checkpoint import trained_config
 
     demo, out = Path(args.demo), Path(args.out)
+    if args.max_windows is not None:  # the same window rule, more (or all) of its windows
+        ev = dataclasses.replace(ev, prediction=dataclasses.replace(ev.prediction,
+                                                                    max_windows=args.max_windows or None))
+    wtag = "" if args.max_windows is None else f"_w{args.max_windows or 'all'}"
 
     rows, train_s = {}, {}
     for n in args.steps:
@@ -68,12 +77,14 @@ def main():
                     raise RuntimeError(f"{work}: training stopped ({res.results['status']}) at {res.results['step']}")
                 train_s[f"{n} seed {s}"] = time.perf_counter() - t0
             tag = f"{n}_seed{s}"
-            ol[s] = run_eval(dataclasses.replace(ev, checkpoint=str(work), out=str(out / f"open_loop_{tag}"),
+            ol[s] = run_eval(dataclasses.replace(ev, checkpoint=str(work), out=str(out / f"open_loop_{tag}{wtag}"),
                                                  seed=s)).results
+            if args.no_planning:
+                continue
             plans[s] = run_plan(dataclasses.replace(pj, checkpoint=str(work), out=str(out / f"planning_{tag}"),
                                                     seed=s)).results
         claims = {f"flow - copy last, {label}": paired(f, copy) for label, _, _, copy, f in horizons(ol)}
-        for metric in ("ate", "final_yaw_err"):
+        for metric in () if args.no_planning else ("ate", "final_yaw_err"):
             def per(row):
                 return np.stack([np.asarray(plans[s]["per_problem"][row][metric]) for s in args.seeds])
 
@@ -82,7 +93,8 @@ def main():
             claims[f"CEM - random prior sample ({metric})"] = paired(cem, per("random (prior sample)"))
         rows[n] = claims
 
-    print(f"\nseeds {args.seeds}; training seconds: " + ", ".join(f"{k}: {v:.0f}" for k, v in train_s.items()))
+    n_win = next(iter(next(iter(rows.values())).values()))["units"]
+    print(f"\nseeds {args.seeds}; {n_win} held-out windows; training seconds: " + ", ".join(f"{k}: {v:.0f}" for k, v in train_s.items()))
     names = list(next(iter(rows.values())))
     print("\n| comparison | " + " | ".join(f"{n} steps" for n in rows) + " |")
     print("|---|" + "---|" * len(rows))
