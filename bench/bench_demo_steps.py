@@ -9,9 +9,9 @@ For each step count N and seed s, the demo's flow model of seed s is trained aga
 recorded training config (``train_flow``'s, seed s) and only ``train.num_steps = N`` changed (the
 learning rate still decays linearly over the whole run, to the same end value), on the demo's own
 token cache; N equal to the demo's own count reuses the demo's checkpoint. Each model then runs the
-demo's open-loop job and its CEM planning job (``eval/jobs.json``: the same 24 held-out windows,
+demo's open-loop job and its CEM planning job (``eval/jobs.json``: the same held-out windows,
 33 problems, CEM settings, prior and sampler; seed s's evaluation key). ``--max-windows N`` keeps N of
-the test split's windows under the same rule instead of the demo's 24 (0: all of them);
+the test split's windows under the same rule instead of the demo's (0: all of them);
 ``--no-planning`` skips the planning jobs.
 
 Reported per N, paired over windows or problems with each unit's difference averaged over the
@@ -75,7 +75,8 @@ def main():
                 res = run_train(TrainJob(config=cfg, workdir=str(work)))
                 if res.results["status"] != "done":
                     raise RuntimeError(f"{work}: training stopped ({res.results['status']}) at {res.results['step']}")
-                train_s[f"{n} seed {s}"] = time.perf_counter() - t0
+                if res.results["losses"]:  # trained now (a finished run under --out resumes at its end)
+                    train_s[f"{n} seed {s}"] = time.perf_counter() - t0
             tag = f"{n}_seed{s}"
             ol[s] = run_eval(dataclasses.replace(ev, checkpoint=str(work), out=str(out / f"open_loop_{tag}{wtag}"),
                                                  seed=s)).results

@@ -34,7 +34,10 @@ def get_config():
         "dino_reg_steps": 1500,
         "eval_horizons": (4, 8, 16),  # frames ahead at 4 fps: 1, 2, 4 s (the paper's shortest horizons)
         "rollout_steps": 8,  # one frame per step: a 2 s sequential rollout
-        "eval_windows": 24,
+        # Every held-out window under the rule (60 on the 3 test trajectories, stride 4); the first 4 fps
+        # rollout step is within 0.03 of copy-last, and 24 of them could not resolve that (bench/RESULTS.md
+        # section 12b).
+        "eval_windows": None,
         "sampler_steps": 12,  # Euler steps per prediction (the reference's 49 costs 4x more)
         # Seed s trains both models (train.seed = data.seed = s) and evaluates them with seed s; every
         # claim in the report is a paired difference with a 95 % interval over windows / problems,
