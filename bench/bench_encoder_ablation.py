@@ -77,7 +77,7 @@ def main():
     from rae_nwm_jax.train.checkpoint import trained_config
 
     demo, out = Path(args.demo), Path(args.out)
-    d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
+    d = common.demo_settings(demo)
     cache = out / "cache"
     scale = unit_rms_scale(demo / "data", ev.dataset, d["image_size"])
     print(f"pixel-patch scale {scale:.3f} (unit RMS on the training split)")

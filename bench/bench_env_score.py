@@ -79,7 +79,7 @@ def main():
 
     demo, out = Path(args.demo), Path(args.out)
     m, _, pj, _ = common.start_demo_bench(demo, single_thread=False)
-    d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
+    d = common.demo_settings(demo)
     d["image_size"] = args.image_size or d["image_size"]
     encoder_dir = demo / "encoder" / "dinov2"
     encoder = load_encoder(str(encoder_dir), image_size=d["image_size"])

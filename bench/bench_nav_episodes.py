@@ -14,9 +14,10 @@ random walk and goal-greedy in the demo's policy order; the others run CEM alone
 demo's CEM does); ``--batches K`` pools K runs of ``--episodes`` layouts each (each run's layouts
 follow the last one's). With ``--episodes`` equal to the demo's, the random walk and goal-greedy must
 drive as in the demo's navigation JSON (checked), and how many of CEM's episodes follow the demo's
-track is printed (the views' token distances differ at ~1e-3 from the demo process's). Every comparison is paired over episodes with each episode averaged over
-the seeds (``demo.claims.paired``, 95 % t-interval): each CEM against the random walk (the demo's
-"CEM above random on SR") and against goal-greedy. Prints tables and one ``BENCH_NAV_EPISODES {json}``
+track is printed (the views' token distances differ at ~1e-3 from the demo process's). Every
+comparison is paired over episodes with each episode averaged over the seeds (``demo.claims.paired``,
+95 % t-interval): each CEM against the random walk (the demo's "CEM above random on SR") and against
+goal-greedy. Prints tables and one ``BENCH_NAV_EPISODES {json}``
 line; reruns reuse finished runs under ``--out``.
 """
 
@@ -46,7 +47,7 @@ def main():
                     help="CEM settings SAMPLES:ELITES:ITERATIONS ('demo': the demo's navigation CEM)")
     args = ap.parse_args()
 
-    m, *_ = common.start_demo_bench(args.demo)
+    m, _, _, seeds0 = common.start_demo_bench(args.demo)
     from rae_nwm_jax.demo import training_stage
     from rae_nwm_jax.demo.claims import fmt, paired
     from rae_nwm_jax.demo.evaluation import navigation_settings
@@ -54,8 +55,7 @@ def main():
 
     CEM, RANDOM, GREEDY = (POLICY_LABELS[k] for k in ("cem", "random", "greedy"))
     demo, out = Path(args.demo), Path(args.out)
-    d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
-    seeds0 = json.loads((demo / "metrics.json").read_text())["seeds"]
+    d = common.demo_settings(demo)
     seeds = args.seeds or seeds0
     nav_cfg, nav_cem = navigation_settings(d)
     nav_cfg = dataclasses.replace(nav_cfg, episodes=args.episodes)
@@ -78,11 +78,11 @@ def main():
                               steps=d["nav_sampler_steps"], draw_seed=s,
                               policies=("cem", "random", "greedy") if is_demo else ("cem",))
             t0 = time.perf_counter()
-            if (sub / "navigation.json").exists():
+            if (sub / "navigation.json").exists():  # a finished run under --out
                 report = json.loads((sub / "navigation.json").read_text())
             else:
                 report = run_navigate(job).results
-            seconds[f"seed {s}, {label}, layouts from {first}"] = time.perf_counter() - t0
+                seconds[f"seed {s}, {label}, layouts from {first}"] = time.perf_counter() - t0
             for name, res in report["results"].items():
                 results.setdefault(s, {}).setdefault(f"CEM {label}" if name == CEM else name, []).extend(res)
             print(f"seed {s}, {label}, layouts from {first}: {time.perf_counter() - t0:.0f} s; "

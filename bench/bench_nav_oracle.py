@@ -57,7 +57,7 @@ def main():
     demo = Path(args.demo)
     m = common.machine({"demo": str(demo)})
     common.print_machine(m)
-    d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
+    d = common.demo_settings(demo)
     seeds0 = json.loads((demo / "metrics.json").read_text())["seeds"]
     seeds = args.seeds or seeds0
     nav_cfg, nav_cem = navigation_settings(d)

@@ -43,7 +43,7 @@ def main():
     from rae_nwm_jax.planning.scores import dino_distance
 
     demo = Path(args.demo)
-    d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
+    d = common.demo_settings(demo)
     cfg, _ = navigation_settings(d)
     cfg = dataclasses.replace(cfg, episodes=args.episodes, seed=args.first_layout)
     encoder = load_encoder(str(demo / "encoder" / "dinov2"), image_size=cfg.image_size)

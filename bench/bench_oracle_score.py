@@ -54,7 +54,7 @@ def main():
 
     demo = Path(args.demo)
     m, ev, pj, seeds0 = common.start_demo_bench(demo, single_thread=False)
-    d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
+    d = common.demo_settings(demo)
     trajs = load_trajectories(pj.data, pj.dataset, pj.split, cache=pj.cache)
     prior = get_prior(pj.prior)
     encoder = load_encoder(str(demo / "encoder" / "dinov2"), image_size=d["image_size"])

@@ -142,7 +142,7 @@ def main():
         from rae_nwm_jax.eval import navigation as nav
         from rae_nwm_jax.demo.evaluation import navigation_settings
 
-        d = json.loads((demo / "eval" / "stage.json").read_text())["inputs"]["demo"]
+        d = common.demo_settings(demo)
         nav_cfg = nav.NavConfig(**json.loads((demo / "eval" / "navigation" / "navigation.json").read_text())["config"])
         nav_cem = navigation_settings(d)[1]  # the demo's navigation CEM
         encoder = load_encoder(demo / "encoder" / "dinov2", image_size=nav_cfg.image_size)

@@ -114,6 +114,13 @@ def start_demo_bench(demo, single_thread: bool = True):
     return (m, *demo_jobs(demo))
 
 
+def demo_settings(demo) -> dict:
+    """A finished demo's ``demo`` config section, as its evaluation ran (``eval/stage.json``)."""
+    import json
+
+    return json.loads((Path(demo) / "eval" / "stage.json").read_text())["inputs"]["demo"]
+
+
 def demo_jobs(demo):
     """A finished demo's recorded open-loop and planning jobs (``eval/jobs.json``) and its seeds."""
     import json
