@@ -16,8 +16,8 @@ from rae_nwm_jax.demo.claims import claims_of, navigation_claims
 from rae_nwm_jax.demo.stages import CEM, FLOW, ORACLE, REG, Stage, _log
 
 # Part of the eval stage's inputs: a finished evaluation is redone when what it measures changes
-# (2: navigation with every seed's model and draws).
-EVAL_VERSION = 2
+# (2: navigation with every seed's model and draws; 3: the planning-score diagnosis after the navigation).
+EVAL_VERSION = 3
 
 
 def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dict, key) -> Path:
@@ -153,8 +153,6 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     (ev.dir / "jobs.json").write_text(json.dumps(jobs, indent=1))
     shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
     figures["plans"] = "plans.png"
-    diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, encoder_dir, prior, cem, first,
-                       seeds[0]) if d["diagnosis_samples"] else {})
     nav_cfg, nav_cem = navigation_settings(d)
     nav = {}  # seed s: the same episodes, seed s's flow model, the policies' draws from seed s
     for s in seeds:
@@ -165,6 +163,11 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
             prior=prior_file, cem=nav_cem, steps=d["nav_sampler_steps"], draw_seed=s)).results
     shutil.copy(ev.dir / "navigation" / "navigation_strip.png", ev.dir / "navigation_strip.png")
     figures["navigation"] = "navigation_strip.png"
+    # After the navigation: the diagnosis' oracle renders MiniWorld on a worker thread, and the first
+    # navigation run after it saw views up to 3e-3 off in token distance from the same job run alone
+    # (`rae-nwm navigate`, bench/RESULTS.md section 16); run here, every navigation matches its runner.
+    diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, encoder_dir, prior, cem, first,
+                       seeds[0]) if d["diagnosis_samples"] else {})
     table = open_loop_rows(ol)
     rows = plans[FLOW][seeds[0]]["metrics"]
     metrics = {
