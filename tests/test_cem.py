@@ -101,6 +101,49 @@ def test_priors_and_errors():
         CEMConfig(horizon=8, rollout_stride=3)
 
 
+def test_fit_prior_recovers_the_control_points_of_logged_windows():
+    # Two logged 8-step windows whose poses are exactly two curve candidates' paths (start-frame
+    # cumsum of the steps, headings along them, b * pi more at the end), placed at arbitrary world
+    # poses: the fit must give back their control points' mean and spread per point.
+    from types import SimpleNamespace
+
+    from rae_nwm_jax.geometry import rotate
+
+    h, spacing = 8, 0.25
+    ctrls = np.array([[[0.012, 0.0, 0.0], [0.010, 0.004, 0.0], [0.008, 0.009, 0.06]],
+                      [[0.014, 0.001, 0.0], [0.012, -0.004, 0.0], [0.009, -0.007, -0.02]]], np.float32)
+    trajs = []
+    for ctrl, (x0, y0, yaw0) in zip(ctrls, ((1.0, -2.0, 0.7), (-3.0, 0.5, -2.9))):
+        acts = np.asarray(ts.candidate_actions(jnp.asarray(ctrl), h), np.float64)
+        pts = np.concatenate([[[0.0, 0.0]], np.asarray(ts.predicted_trajectory(jnp.asarray(acts)))]) * spacing
+        yaws = np.concatenate([[0.0], np.cumsum(acts[:, 2])])
+        trajs.append(SimpleNamespace(positions=rotate(pts, yaw0) + (x0, y0), yaws=yaws + yaw0))
+    prior = ts.fit_prior(trajs, spacing, horizon=h)
+    mu, sigma = prior.arrays(3)
+    np.testing.assert_allclose(mu[:, :2], ctrls[:, :, :2].mean(0), atol=2e-6)
+    np.testing.assert_allclose(sigma[:, :2], np.maximum(ctrls[:, :, :2].std(0), 1e-4), atol=2e-6)
+    np.testing.assert_allclose(mu[:, 2], ctrls[:, -1, 2].mean(), atol=2e-6)  # b: the last point's, shared
+    np.testing.assert_allclose(sigma[:, 2], ctrls[:, -1, 2].std(), atol=2e-6)
+    assert prior.per_point
+    with pytest.raises(ValueError, match="2 windows"):
+        ts.fit_prior(trajs[:1], spacing, horizon=h)
+
+
+def test_per_point_prior_file_round_trip_and_errors(tmp_path):
+    prior = ts.Prior(((0.01, 0.0, 0.0), (0.009, 0.001, 0.0), (0.008, 0.0, 0.1)),
+                     ((0.004, 0.002, 0.1), (0.004, 0.006, 0.1), (0.005, 0.009, 0.1)))
+    back = ts.get_prior(str(prior.save(tmp_path / "p.json")))
+    assert back == prior
+    np.testing.assert_allclose(back.arrays(3)[1][2], (0.005, 0.009, 0.1), rtol=1e-6)
+    with pytest.raises(ValueError, match="3 control points but the sampler uses 1"):
+        prior.arrays(1)  # a 3-point prior under the line sampler
+    one = ts.get_prior(str(ts.Prior((0.01, 0.0, 0.0), (0.01, 0.01, 0.1)).save(tmp_path / "one.json")))
+    assert not one.per_point and one.arrays(1)[0].shape == (1, 3)
+    (tmp_path / "bad.json").write_text('{"mu": [[0.01, 0.0, 0.0]], "sigma": [0.01, 0.01, 0.1]}')
+    with pytest.raises(ValueError, match="bad.json: mu and sigma"):
+        ts.get_prior(str(tmp_path / "bad.json"))
+
+
 # --- scores -----------------------------------------------------------------------------------
 
 

@@ -89,7 +89,8 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
         runner_nav = json.loads((ev / sub / "navigation.json").read_text())
         assert runner_nav["summary"] == nav_seeds[s] and runner_nav["draw_seed"] == int(s)
     assert json.loads((ev / "prior.json").read_text()) == saved["prior"]
-    assert saved["prior"]["mu"][0] > 0  # the collection drives forward
+    # Fitted per control point of the curve sampler (planning.fit_prior): every point drives forward.
+    assert len(saved["prior"]["mu"]) == 3 and all(row[0] > 0 for row in saved["prior"]["mu"])
     # The random encoder has no RAE statistics: the demo caches raw tokens, said so in the cache, and
     # training records it, so eval/plan/navigate accept the pair.
     from rae_nwm_jax.data.token_cache import TokenCache

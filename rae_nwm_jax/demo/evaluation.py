@@ -16,8 +16,9 @@ from rae_nwm_jax.demo.claims import claims_of, navigation_claims
 from rae_nwm_jax.demo.stages import CEM, FLOW, ORACLE, REG, Stage, _log
 
 # Part of the eval stage's inputs: a finished evaluation is redone when what it measures changes
-# (2: navigation with every seed's model and draws; 3: the planning-score diagnosis after the navigation).
-EVAL_VERSION = 3
+# (2: navigation with every seed's model and draws; 3: the planning-score diagnosis after the navigation;
+# 4: the CEM prior fitted per control point).
+EVAL_VERSION = 4
 
 
 def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dict, key) -> Path:
@@ -111,8 +112,11 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         timings[name] = time.perf_counter() - t0
         return res
 
-    # The CEM prior of both planning evaluations, fitted to the training split's motion.
-    prior = fit_prior(nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET))
+    # The CEM prior of both planning evaluations and the navigation, fitted per control point to the training
+    # split's 8-step windows (one spread at every point left a candidate's heading independent of its path, so
+    # CEM's heading gain never reached the ATE: bench/RESULTS.md section 17).
+    prior = fit_prior(nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET),
+                      horizon=d["plan_horizon"])
     prior_file = str(prior.save(ev.dir / "prior.json"))
     split = {"data": str(data.dir), "dataset": DATASET, "cache": str(tokens.dir / "cache")}
     seeds = tuple(d["seeds"])

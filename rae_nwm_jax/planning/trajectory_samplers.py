@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
-from rae_nwm_jax.data.actions import unnormalize_xy
+from rae_nwm_jax.data.actions import normalize_xy, unnormalize_xy
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError, UnknownKeyError
 from rae_nwm_jax.planning.motion_prior import MotionPrior, apply_motion_prior
 
@@ -24,35 +25,85 @@ SAMPLER_CONTROL_POINTS = {"curve": 3, "line": 1}
 
 @dataclasses.dataclass(frozen=True)
 class Prior:
-    """Initial CEM Gaussian over one control point ``(dx, dy, b)``, normalized units."""
+    """Initial CEM Gaussian over the control points ``(dx, dy, b)``, normalized units.
 
-    mu: tuple[float, float, float]
-    sigma: tuple[float, float, float]
+    ``mu`` and ``sigma`` are either one control point (3 numbers, the same at every point: the
+    authors' per-dataset priors) or one row of 3 per control point (``[P][3]``, e.g. a
+    :func:`fit_prior` of logged motion). The authors' CEM fills its ``[P, 3]`` state from the prior
+    by broadcasting, so both are the same planner from its first update on.
+    """
+
+    mu: tuple
+    sigma: tuple
+
+    @property
+    def per_point(self) -> bool:
+        return np.ndim(self.mu) == 2
 
     def arrays(self, num_control_points: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(mu, sigma)``, each ``[P, 3]`` float32, the same prior at every control point."""
-        mu = np.tile(np.asarray(self.mu, np.float32), (num_control_points, 1))
-        sigma = np.tile(np.asarray(self.sigma, np.float32), (num_control_points, 1))
+        """``(mu, sigma)``, each ``[P, 3]`` float32: a one-point prior repeated at every control point,
+        a per-point prior as it is (an error if it has another number of points)."""
+        mu, sigma = np.asarray(self.mu, np.float32), np.asarray(self.sigma, np.float32)
+        if mu.ndim == 1:
+            return np.tile(mu, (num_control_points, 1)), np.tile(sigma, (num_control_points, 1))
+        if mu.shape[0] != num_control_points:
+            raise InvalidInputError(f"the CEM prior has {mu.shape[0]} control points but the sampler uses "
+                                    f"{num_control_points} (a per-point prior is fitted for one sampler: "
+                                    "fit_prior(..., num_control_points=...))")
         return mu, sigma
 
     def save(self, path) -> Path:
-        """Write ``{"mu": [3], "sigma": [3]}`` as JSON (read back by :func:`get_prior`)."""
-        Path(path).write_text(json.dumps(dataclasses.asdict(self)))
+        """Write ``{"mu": ..., "sigma": ...}`` as JSON (read back by :func:`get_prior`)."""
+        Path(path).write_text(json.dumps({"mu": np.asarray(self.mu).tolist(), "sigma": np.asarray(self.sigma).tolist()}))
         return Path(path)
 
 
-def fit_prior(trajectories, spacing: float) -> Prior:
-    """A prior fitted to logged motion: the forward mean and spread of one step, a lateral spread as
-    large as the forward step (turns up to ~45 degrees per control point) and the default turn spread.
+def control_point_matrix(steps: int, num_control_points: int) -> np.ndarray:
+    """``[steps, P]``: row j holds the weights :func:`interpolate_align_corners` gives each control point."""
+    return np.asarray(interpolate_align_corners(jnp.eye(num_control_points, dtype=jnp.float32), steps))
+
+
+def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_points: int = 3,
+              every: int = 1) -> Prior:
+    """A per-control-point prior fitted to logged motion, in the convention the planner scores.
+
+    A candidate's path is ``cumsum`` of its interpolated steps in the **start** frame
+    (:func:`predicted_trajectory`, the authors' ATE), so each logged window of ``horizon`` steps
+    (one starting every ``every`` frames) is turned into its increments in its start frame and fitted
+    by least squares with ``num_control_points`` control points (the curve sampler's interpolation);
+    ``b`` is what the final yaw needs beyond the fitted steps' heading, over pi. The prior is the mean
+    and standard deviation of those fits per control point.
+
+    Logged motion that curves (MiniWorld's explorer turns 0.9 rad in 2 s) bends a path sideways
+    more and more along it: a fit gives the first control point a narrow lateral spread and the last
+    one a wide one, which ties a candidate's final heading to where it ends. One spread at every
+    point (the authors' priors, and this function before) leaves the two independent, so a score
+    that tells the heading says little about the path (bench/RESULTS.md section 17).
 
     ``trajectories``: objects with ``positions [T, 2]`` (m) and ``yaws [T]`` (rad).
     """
-    from rae_nwm_jax.data.actions import step_deltas
+    from rae_nwm_jax import geometry
 
-    steps = np.concatenate([np.asarray(step_deltas(tr.positions, tr.yaws, spacing)) for tr in trajectories
-                            if len(tr.yaws) > 1])
-    fwd, spread = float(steps[:, 0].mean()), float(steps[:, 0].std())
-    return Prior((fwd, 0.0, 0.0), (max(spread, 1e-3), fwd, 0.1))
+    a = control_point_matrix(horizon, num_control_points)
+    ctrl, bias = [], []
+    for tr in trajectories:
+        pos, yaw = np.asarray(tr.positions, np.float64), np.asarray(tr.yaws, np.float64)
+        for t in range(0, len(yaw) - horizon, every):
+            rel = np.asarray(geometry.relative_pose(pos[t], yaw[t], pos[t:t + horizon + 1], yaw[t:t + horizon + 1]))
+            inc = np.asarray(normalize_xy(np.diff(rel[:, :2], axis=0) / spacing))
+            c = np.linalg.lstsq(a, inc, rcond=None)[0]
+            last = a[-1] @ c
+            heading = math.atan2(last[1], last[0]) if np.any(last) else 0.0
+            ctrl.append(c)
+            bias.append(float(geometry.wrap_angle(rel[-1, 2] - heading)) / math.pi)
+    if len(ctrl) < 2:
+        raise InvalidInputError(f"fit_prior: need at least 2 windows of {horizon + 1} poses; got {len(ctrl)} "
+                                f"from {len(trajectories)} trajectories")
+    ctrl, bias = np.stack(ctrl), np.asarray(bias)
+    mu = np.concatenate([ctrl.mean(0), np.full((num_control_points, 1), bias.mean())], axis=1)
+    sigma = np.concatenate([ctrl.std(0), np.full((num_control_points, 1), bias.std())], axis=1)
+    sigma = np.maximum(sigma, 1e-4)
+    return Prior(tuple(map(tuple, mu.tolist())), tuple(map(tuple, sigma.tolist())))
 
 
 # Reference planning priors (authors' data_hyperparams_plan.yaml). "default" is this project's
@@ -78,13 +129,16 @@ def get_prior(name: str) -> Prior:
         raise InputFileNotFoundError(f"CEM prior file {path} does not exist")
     try:
         rec = json.loads(path.read_text())
-        prior = Prior(tuple(map(float, rec["mu"])), tuple(map(float, rec["sigma"])))
+        mu, sigma = np.asarray(rec["mu"], np.float64), np.asarray(rec["sigma"], np.float64)
     except (ValueError, KeyError, TypeError) as e:
         raise InvalidInputError(f"{path}: not a CEM prior ({type(e).__name__}: {e}); expected "
-                                '{"mu": [dx, dy, b], "sigma": [dx, dy, b]}') from None
-    if len(prior.mu) != 3 or len(prior.sigma) != 3 or not np.isfinite(prior.mu + prior.sigma).all() \
-            or min(prior.sigma) < 0:
-        raise InvalidInputError(f"{path}: mu and sigma must be 3 finite numbers each, sigma >= 0; got {prior}")
+                                '{"mu": [dx, dy, b], "sigma": [dx, dy, b]} (or one row per control point)') from None
+    if mu.shape != sigma.shape or mu.ndim not in (1, 2) or mu.shape[-1] != 3 or mu.size == 0 \
+            or not np.isfinite(mu).all() or not np.isfinite(sigma).all() or (sigma < 0).any():
+        raise InvalidInputError(f"{path}: mu and sigma must be 3 finite numbers each (or the same number of "
+                                f"rows of 3), sigma >= 0; got mu {rec['mu']}, sigma {rec['sigma']}")
+    to_tuple = (lambda a: tuple(a.tolist())) if mu.ndim == 1 else (lambda a: tuple(map(tuple, a.tolist())))
+    prior = Prior(to_tuple(mu), to_tuple(sigma))
     return prior
 
 
