@@ -8,9 +8,10 @@ Command (from the repository root), on a finished demo::
 Two priors over the curve sampler's 3 control points ``(dx, dy, b)``, both fitted to the demo's
 training split (normalized units):
 
-- ``uniform``: this project's rule before: the forward mean and spread of one logged step at every
-  control point, a lateral spread as large as the forward step, ``b`` spread 0.1 (the shape of the
-  authors' per-dataset priors);
+- ``uniform``: ``fit_prior(per_point=False)`` (the demo's planning prior before, and still its
+  navigation prior): the forward mean and spread of one logged step at every control point, a
+  lateral spread as large as the forward step, ``b`` spread 0.1 (the shape of the authors'
+  per-dataset priors);
 - ``per-point fit``: ``planning.fit_prior``: each logged 8-step window's increments in its start
   frame (the frame the authors' ATE sums a candidate's steps in) fitted by the 3 control points,
   mean and spread per point.
@@ -40,17 +41,6 @@ from pathlib import Path
 import numpy as np
 
 import common
-
-
-def uniform_prior(trajectories, spacing):
-    """The rule ``fit_prior`` had before the per-point fit (kept here as the bench's baseline)."""
-    from rae_nwm_jax.data.actions import step_deltas
-    from rae_nwm_jax.planning import Prior
-
-    steps = np.concatenate([np.asarray(step_deltas(tr.positions, tr.yaws, spacing)) for tr in trajectories
-                            if len(tr.yaws) > 1])
-    fwd, spread = float(steps[:, 0].mean()), float(steps[:, 0].std())
-    return Prior((fwd, 0.0, 0.0), (max(spread, 1e-3), fwd, 0.1))
 
 
 def heading_oracle(trajectories, prior, cem, seeds, every):
@@ -147,7 +137,7 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     train = nwm_format.load_split(pj.data, pj.dataset, "train")
     spacing = nwm_format.spacing_for(pj.dataset)
-    priors = {"uniform": uniform_prior(train, spacing),
+    priors = {"uniform": fit_prior(train, spacing, per_point=False),
               "per-point fit": fit_prior(train, spacing, horizon=pj.cem.horizon,
                                          num_control_points=pj.cem.num_control_points)}
     test = load_trajectories(pj.data, pj.dataset, "test", cache=pj.cache, dtype=None)

@@ -91,6 +91,12 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     assert json.loads((ev / "prior.json").read_text()) == saved["prior"]
     # Fitted per control point of the curve sampler (planning.fit_prior): every point drives forward.
     assert len(saved["prior"]["mu"]) == 3 and all(row[0] > 0 for row in saved["prior"]["mu"])
+    # The navigation's prior: one spread at every point (its first step must be free to turn), recorded
+    # by the runner.
+    nav_prior = json.loads((ev / "nav_prior.json").read_text())
+    assert len(nav_prior["mu"]) == 3 and nav_prior["mu"][0] > 0
+    recorded = json.loads((ev / "navigation" / "navigation.json").read_text())["prior"]
+    assert recorded["source"] == str(ev / "nav_prior.json") and list(recorded["mu"]) == nav_prior["mu"]
     # The random encoder has no RAE statistics: the demo caches raw tokens, said so in the cache, and
     # training records it, so eval/plan/navigate accept the pair.
     from rae_nwm_jax.data.token_cache import TokenCache

@@ -17,8 +17,8 @@ from rae_nwm_jax.demo.stages import CEM, FLOW, ORACLE, REG, Stage, _log
 
 # Part of the eval stage's inputs: a finished evaluation is redone when what it measures changes
 # (2: navigation with every seed's model and draws; 3: the planning-score diagnosis after the navigation;
-# 4: the CEM prior fitted per control point).
-EVAL_VERSION = 4
+# 4, 5: the planning prior fitted per control point, the navigation's not).
+EVAL_VERSION = 5
 
 
 def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dict, key) -> Path:
@@ -112,12 +112,15 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         timings[name] = time.perf_counter() - t0
         return res
 
-    # The CEM prior of both planning evaluations and the navigation, fitted per control point to the training
-    # split's 8-step windows (one spread at every point left a candidate's heading independent of its path, so
-    # CEM's heading gain never reached the ATE: bench/RESULTS.md section 17).
-    prior = fit_prior(nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET),
-                      horizon=d["plan_horizon"])
+    # The CEM prior of both planning evaluations, fitted per control point to the training split's 8-step
+    # windows (one spread at every point left a candidate's heading independent of its path, so CEM's heading
+    # gain never reached the ATE); the navigation's, one spread at every point (its closed loop executes a
+    # plan's first step, which the fitted prior's narrow first point cannot turn). bench/RESULTS.md section 17.
+    train = nwm_format.load_split(data.dir, DATASET, "train")
+    prior = fit_prior(train, nwm_format.spacing_for(DATASET), horizon=d["plan_horizon"])
     prior_file = str(prior.save(ev.dir / "prior.json"))
+    nav_prior_file = str(fit_prior(train, nwm_format.spacing_for(DATASET), per_point=False).save(
+        ev.dir / "nav_prior.json"))
     split = {"data": str(data.dir), "dataset": DATASET, "cache": str(tokens.dir / "cache")}
     seeds = tuple(d["seeds"])
     horizons = tuple(d["eval_horizons"])
@@ -164,7 +167,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         sub = "navigation" if s == seeds[0] else f"navigation_{flows[s].name}"
         nav[s] = timed(f"navigation (seed {s})", run_navigate, NavigateJob(
             checkpoint=str(flows[s].dir), encoder=str(encoder_dir), out=str(ev.dir / sub), nav=nav_cfg,
-            prior=prior_file, cem=nav_cem, steps=d["nav_sampler_steps"], draw_seed=s)).results
+            prior=nav_prior_file, cem=nav_cem, steps=d["nav_sampler_steps"], draw_seed=s)).results
     shutil.copy(ev.dir / "navigation" / "navigation_strip.png", ev.dir / "navigation_strip.png")
     figures["navigation"] = "navigation_strip.png"
     # After the navigation: the diagnosis' oracle renders MiniWorld on a worker thread, and the first

@@ -64,7 +64,7 @@ def control_point_matrix(steps: int, num_control_points: int) -> np.ndarray:
 
 
 def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_points: int = 3,
-              every: int = 1) -> Prior:
+              every: int = 1, per_point: bool = True) -> Prior:
     """A per-control-point prior fitted to logged motion, in the convention the planner scores.
 
     A candidate's path is ``cumsum`` of its interpolated steps in the **start** frame
@@ -80,10 +80,23 @@ def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_poi
     point (the authors' priors, and this function before) leaves the two independent, so a score
     that tells the heading says little about the path (bench/RESULTS.md section 17).
 
+    ``per_point=False``: one control point for every point instead: the forward mean and spread of
+    one logged step, a lateral spread as large as the forward step (turns up to ~45 degrees per point)
+    and the default turn spread. A closed loop that executes only a plan's first step needs that
+    first step free to turn: with the fitted prior's narrow first point the demo's navigation CEM
+    ended farther from the goal than the random walk (bench/RESULTS.md section 17).
+
     ``trajectories``: objects with ``positions [T, 2]`` (m) and ``yaws [T]`` (rad).
     """
     from rae_nwm_jax import geometry
 
+    if not per_point:
+        from rae_nwm_jax.data.actions import step_deltas
+
+        steps = np.concatenate([np.asarray(step_deltas(tr.positions, tr.yaws, spacing)) for tr in trajectories
+                                if len(tr.yaws) > 1])
+        fwd, spread = float(steps[:, 0].mean()), float(steps[:, 0].std())
+        return Prior((fwd, 0.0, 0.0), (max(spread, 1e-3), fwd, 0.1))
     a = control_point_matrix(horizon, num_control_points)
     ctrl, bias = [], []
     for tr in trajectories:

@@ -81,5 +81,6 @@ def run_navigate(job: NavigateJob) -> RunResult:
     draw_seed = cfg.seed if job.draw_seed is None else job.draw_seed
     report = nav.navigate(encoder.encode, cfg, jax.random.key(draw_seed), policies=policies)
     report["draw_seed"] = draw_seed
+    report["prior"] = {"source": job.prior, **dataclasses.asdict(prior)}  # what CEM and the random walk drew from
     paths = nav.write_report(report, job.out)
     return RunResult(report, list(paths.values()), _text(paths))
