@@ -52,8 +52,9 @@ def get_config():
         "plan_stride": 4,  # frames per world-model step inside CEM (2 predictions per candidate)
         "plan_samples": 48,
         "plan_iterations": 2,
-        # 12 of 48: with the demo's weakly position-informative score, 3 elites (the authors') follow
-        # the score's noise (ATE 2.33 vs the prior mean's 1.68 on 66 problems) and 12 do not (1.68).
+        # 12 of 48: with the demo's weakly position-informative score, 3 elites (the authors') follow the
+        # score's noise (CEM - prior mean on ATE +0.062 [-0.157, +0.282]) and 12 do not (-0.197 [-0.377,
+        # -0.017]); 96 candidates and 24 elites: -0.262 at twice the cost (bench/RESULTS.md section 17).
         "plan_elites": 12,
         "diagnosis_samples": 32,  # prior samples per problem scored for the planning-score diagnosis
         # ... and scored by MiniWorld itself, a perfect world model (eval.oracle): how informative the

@@ -77,7 +77,7 @@ def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_poi
     Logged motion that curves (MiniWorld's explorer turns 0.9 rad in 2 s) bends a path sideways
     more and more along it: a fit gives the first control point a narrow lateral spread and the last
     one a wide one, which ties a candidate's final heading to where it ends. One spread at every
-    point (the authors' priors, and this function before) leaves the two independent, so a score
+    point (the authors' priors, ``per_point=False``) leaves the two independent, so a score
     that tells the heading says little about the path (bench/RESULTS.md section 17).
 
     ``per_point=False``: one control point for every point instead: the forward mean and spread of
