@@ -12,7 +12,8 @@ token cache; N equal to the demo's own count reuses the demo's checkpoint. Each 
 demo's open-loop job and its CEM planning job (``eval/jobs.json``: the same held-out windows,
 33 problems, CEM settings, prior and sampler; seed s's evaluation key). ``--max-windows N`` keeps N of
 the test split's windows under the same rule instead of the demo's (0: all of them);
-``--no-planning`` skips the planning jobs.
+``--no-planning`` skips the planning jobs. ``--set train.lr=4e-3 ...`` changes the training config of
+every model further (then the demo's own step count is retrained too).
 
 Reported per N, paired over windows or problems with each unit's difference averaged over the
 seeds (``demo.claims.paired``, 95 % t-interval): the flow model - copy-last at every reported
@@ -44,7 +45,18 @@ def main():
     ap.add_argument("--max-windows", type=int, default=None,
                     help="held-out open-loop windows (0: every window of the test split; default: the demo's)")
     ap.add_argument("--no-planning", action="store_true", help="open loop only (skip the CEM planning jobs)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE",
+                    help="more training-config changes for every retrained model (e.g. train.lr=4e-3; "
+                         "the demo's own checkpoints are then retrained too)")
     args = ap.parse_args()
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        try:
+            overrides[section, name] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[section, name] = value
 
     m, ev, pj, seeds0 = common.start_demo_bench(args.demo)
     from rae_nwm_jax.demo import training_stage
@@ -58,6 +70,7 @@ def main():
         ev = dataclasses.replace(ev, prediction=dataclasses.replace(ev.prediction,
                                                                     max_windows=args.max_windows or None))
     wtag = "" if args.max_windows is None else f"_w{args.max_windows or 'all'}"
+    stag = "".join(f"_{section}.{name}={value}" for (section, name), value in overrides.items())
 
     rows, train_s = {}, {}
     for n in args.steps:
@@ -65,11 +78,15 @@ def main():
         for s in args.seeds:
             run = demo / training_stage("flow", s, seeds0)
             cfg = copy.deepcopy(trained_config(run))
-            if n == int(cfg["train"]["num_steps"]):
+            if n == int(cfg["train"]["num_steps"]) and not overrides:
                 work = run
             else:
-                work = out / f"flow_{n}_seed{s}"
+                work = out / f"flow_{n}{stag}_seed{s}"
                 cfg["train"].update(num_steps=n, progress=True, tensorboard=False)
+                for (section, name), value in overrides.items():
+                    if name not in cfg.get(section, {}):
+                        raise SystemExit(f"--set {section}.{name}: {run}'s training config has no such key")
+                    cfg[section][name] = value
                 cfg.pop("sampler", None)
                 t0 = time.perf_counter()
                 res = run_train(TrainJob(config=cfg, workdir=str(work)))
@@ -77,7 +94,7 @@ def main():
                     raise RuntimeError(f"{work}: training stopped ({res.results['status']}) at {res.results['step']}")
                 if res.results["losses"]:  # trained now (a finished run under --out resumes at its end)
                     train_s[f"{n} seed {s}"] = time.perf_counter() - t0
-            tag = f"{n}_seed{s}"
+            tag = f"{n}{stag}_seed{s}"
             ol[s] = run_eval(dataclasses.replace(ev, checkpoint=str(work), out=str(out / f"open_loop_{tag}{wtag}"),
                                                  seed=s)).results
             if args.no_planning:

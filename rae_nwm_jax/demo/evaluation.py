@@ -116,11 +116,10 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     # windows (one spread at every point left a candidate's heading independent of its path, so CEM's heading
     # gain never reached the ATE); the navigation's, one spread at every point (its closed loop executes a
     # plan's first step, which the fitted prior's narrow first point cannot turn). bench/RESULTS.md section 17.
-    train = nwm_format.load_split(data.dir, DATASET, "train")
-    prior = fit_prior(train, nwm_format.spacing_for(DATASET), horizon=d["plan_horizon"])
+    train, spacing = nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET)
+    prior = fit_prior(train, spacing, horizon=d["plan_horizon"])
     prior_file = str(prior.save(ev.dir / "prior.json"))
-    nav_prior_file = str(fit_prior(train, nwm_format.spacing_for(DATASET), per_point=False).save(
-        ev.dir / "nav_prior.json"))
+    nav_prior_file = str(fit_prior(train, spacing, per_point=False).save(ev.dir / "nav_prior.json"))
     split = {"data": str(data.dir), "dataset": DATASET, "cache": str(tokens.dir / "cache")}
     seeds = tuple(d["seeds"])
     horizons = tuple(d["eval_horizons"])
