@@ -94,7 +94,7 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     # The navigation's prior: one spread at every point (its first step must be free to turn), recorded
     # by the runner.
     nav_prior = json.loads((ev / "nav_prior.json").read_text())
-    assert len(nav_prior["mu"]) == 3 and nav_prior["mu"][0] > 0
+    assert len(nav_prior["mu"]) == 3 and all(isinstance(x, float) for x in nav_prior["mu"]) and nav_prior["mu"][0] > 0
     recorded = json.loads((ev / "navigation" / "navigation.json").read_text())["prior"]
     assert recorded["source"] == str(ev / "nav_prior.json") and list(recorded["mu"]) == nav_prior["mu"]
     # The random encoder has no RAE statistics: the demo caches raw tokens, said so in the cache, and
