@@ -66,7 +66,7 @@ def main():
     nav_json = Path(args.nav_json or demo / "eval" / "navigation" / "navigation.json")
     d = json.loads(nav_json.read_text())["config"]
     cfg = dataclasses.replace(nav.NavConfig(**d), episodes=args.episodes)
-    prior = get_prior(str(demo / "eval" / "prior.json"))
+    prior = get_prior(common.demo_nav_prior(demo))
     enc = load_encoder(demo / "encoder" / "dinov2", image_size=cfg.image_size)
     encoders = {"random DINOv2": enc.encode, "pixel patches": pixel_patches}
     policies = {"goal-greedy": nav.greedy_policy(cfg.greedy_step, cfg.greedy_turn),

@@ -73,7 +73,7 @@ def main():
         for label, (is_demo, cem) in settings.items():
             sub = out / (f"seed{s}_{label.split()[0].replace(':', '-')}_{args.episodes}" + (f"_from{first}" if b else ""))
             job = NavigateJob(checkpoint=str(flow), encoder=str(demo / "encoder" / "dinov2"), out=str(sub),
-                              nav=dataclasses.replace(nav_cfg, seed=first), prior=str(demo / "eval" / "prior.json"),
+                              nav=dataclasses.replace(nav_cfg, seed=first), prior=common.demo_nav_prior(demo),
                               cem=cem,
                               steps=d["nav_sampler_steps"], draw_seed=s,
                               policies=("cem", "random", "greedy") if is_demo else ("cem",))

@@ -62,7 +62,7 @@ def main():
     seeds = args.seeds or seeds0
     nav_cfg, nav_cem = navigation_settings(d)
     encoder = load_encoder(str(demo / "encoder" / "dinov2"), image_size=d["image_size"])
-    prior = get_prior(str(demo / "eval" / "prior.json"))
+    prior = get_prior(common.demo_nav_prior(demo))
     settings = {}
     for spec in args.cem:
         if spec == "demo":

@@ -146,11 +146,12 @@ def main():
         nav_cfg = nav.NavConfig(**json.loads((demo / "eval" / "navigation" / "navigation.json").read_text())["config"])
         nav_cem = navigation_settings(d)[1]  # the demo's navigation CEM
         encoder = load_encoder(demo / "encoder" / "dinov2", image_size=nav_cfg.image_size)
-        nav_setup = (nav, nav_cfg, nav_cem, encoder)
+        nav_setup = (nav, nav_cfg, nav_cem, encoder, get_prior(common.demo_nav_prior(demo)))
 
     def navigation(sampler, wm, seed):
-        nav, nav_cfg, nav_cem, encoder = nav_setup
-        policy = nav.cem_policy(WorldModelRollout(wm.apply_fn, sampler), wm.variables, nav_cem, prior, nav_cfg.spacing)
+        nav, nav_cfg, nav_cem, encoder, nav_prior = nav_setup
+        policy = nav.cem_policy(WorldModelRollout(wm.apply_fn, sampler), wm.variables, nav_cem, nav_prior,
+                                nav_cfg.spacing)
         key = jax.random.key(nav_cfg.seed) if seed == seeds[0] else jax.random.fold_in(jax.random.key(nav_cfg.seed), seed)
         rep = nav.navigate(encoder.encode, nav_cfg, key, policies={"cem": policy})
         return [r["success"] for r in rep["results"]["cem"]], [r["final_distance"] for r in rep["results"]["cem"]]

@@ -121,6 +121,14 @@ def demo_settings(demo) -> dict:
     return json.loads((Path(demo) / "eval" / "stage.json").read_text())["inputs"]["demo"]
 
 
+def demo_nav_prior(demo) -> str:
+    """The CEM prior file a finished demo's navigation drew from: ``eval/nav_prior.json`` (since ea30dcf
+    navigation keeps the one-spread prior while planning uses the per-point fit, ``eval/prior.json``);
+    a demo from before has only the one, shared file."""
+    ev = Path(demo) / "eval"
+    return str(ev / "nav_prior.json" if (ev / "nav_prior.json").is_file() else ev / "prior.json")
+
+
 def demo_jobs(demo):
     """A finished demo's recorded open-loop and planning jobs (``eval/jobs.json``) and its seeds."""
     import json
