@@ -43,9 +43,10 @@ import numpy as np
 import common
 
 
-def heading_oracle(trajectories, prior, cem, seeds, every):
+def heading_oracle(trajectories, prior, cem, seeds, every, context):
     """Per-problem ATE and final yaw error ``[S, M]`` of CEM scored by the exact final-yaw error, and of
-    the prior mean ``[M]``, on the planning problems of ``trajectories`` (start every ``every`` frames)."""
+    the prior mean ``[M]``, on the planning problems of ``trajectories`` (start every ``every`` frames,
+    after ``context`` frames, as the planning job poses them for a model with that context)."""
     import jax
     import jax.numpy as jnp
 
@@ -53,8 +54,8 @@ def heading_oracle(trajectories, prior, cem, seeds, every):
     from rae_nwm_jax.eval.trajectory_metrics import trajectory_metrics
     from rae_nwm_jax.planning import trajectory_samplers as ts
 
-    starts = planning_starts([len(tr) for tr in trajectories], cem.horizon, context=1, every=every)
-    _, _, gt, gt_yaw = planning_batch(trajectories, starts, cem.horizon, 1)
+    starts = planning_starts([len(tr) for tr in trajectories], cem.horizon, context=context, every=every)
+    _, _, gt, gt_yaw = planning_batch(trajectories, starts, cem.horizon, context)
     expand = jax.jit(jax.vmap(jax.vmap(lambda c: ts.candidate_actions(c, cem.horizon))))
     mu0, sigma0 = prior.arrays(cem.num_control_points)
     m = len(starts)
@@ -131,7 +132,9 @@ def main():
     from rae_nwm_jax.data import nwm_format
     from rae_nwm_jax.demo.claims import fmt, paired
     from rae_nwm_jax.eval.trajectories import load_trajectories
+    from rae_nwm_jax.demo import training_stage
     from rae_nwm_jax.planning import fit_prior
+    from rae_nwm_jax.train.checkpoint import trained_config
 
     demo, out = Path(args.demo), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -141,11 +144,12 @@ def main():
               "per-point fit": fit_prior(train, spacing, horizon=pj.cem.horizon,
                                          num_control_points=pj.cem.num_control_points)}
     test = load_trajectories(pj.data, pj.dataset, "test", cache=pj.cache, dtype=None)
+    context = trained_config(demo / training_stage("flow", seeds0[0], seeds0))["model"]["context"]
 
     rows, oracle = {}, {}
     for name, prior in priors.items():
         path = prior.save(out / f"prior_{name.replace(' ', '_')}.json")
-        cem_o, base = heading_oracle(test, prior, pj.cem, args.seeds, pj.every)
+        cem_o, base = heading_oracle(test, prior, pj.cem, args.seeds, pj.every, context)
         oracle[name] = {f"heading oracle - prior mean ({k})": paired(cem_o[k], np.broadcast_to(base[k], cem_o[k].shape))
                         for k in cem_o}
         oracle[name]["prior mean ATE"] = float(base["ate"].mean())
