@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any, Callable
 
@@ -42,10 +43,19 @@ def count(text: str) -> int:
 
 
 def positive(text: str) -> float:
-    """argparse type for a real quantity that must be > 0 (e.g. a time-grid shift)."""
+    """argparse type for a real quantity that must be finite and > 0 (a time-grid shift, a spacing,
+    a rate); ``nan`` and ``inf`` are refused."""
     value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def finite(text: str) -> float:
+    """argparse type for a real quantity of any sign that must be finite (``nan`` / ``inf`` refused)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
     return value
 
 
@@ -86,7 +96,7 @@ def _converter(value, meta) -> Callable | None:
     if isinstance(value, int):
         return int if meta.get("any_int") else count
     if isinstance(value, float):
-        return float
+        return finite
     return str
 
 

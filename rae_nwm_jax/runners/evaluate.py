@@ -53,7 +53,7 @@ class PlanJob:
     ignore_normalization: bool = option(False, NORM_HELP)
     split: str = option("test", "split to plan on")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
-    spacing: float | None = option(None, "metric_waypoint_spacing (m) override", type=float)
+    spacing: float | None = option(None, "metric_waypoint_spacing (m) override", type=positive)
     prior: str | None = option(None, "CEM prior: a name (recon, scand, sacson, default) or a prior .json "
                                                 "(default: the dataset's, else 'default')")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
@@ -178,7 +178,7 @@ class EvalJob:
     split: str = option("test", "split to evaluate")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
     spacing: float | None = option(None, "metric_waypoint_spacing (m) override (required for a dataset of your own)",
-                                   type=float)
+                                   type=positive)
     seed: int = option(0, "random seed", any_int=True)
 
 
