@@ -73,6 +73,19 @@ def test_spacing_table():
         nf.spacing_for("new_robot")
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), 0.0, -0.25, "0.3", True])
+def test_spacing_for_refuses_nan_inf_zero_negative_and_non_numbers_naming_value_and_dataset(bad):
+    # A negative spacing flips dx, dy of every action; nan makes them NaN; 0 divides by zero.
+    from rae_nwm_jax.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError) as info:
+        nf.spacing_for("scand", bad)
+    assert "'scand'" in str(info.value) and repr(bad) in str(info.value)
+    assert "finite number of metres > 0" in str(info.value)
+    with pytest.raises(InvalidInputError, match=r"data.spacings\['mybot'\]"):
+        nf.spacing_for("mybot", bad, what="data.spacings['mybot']")
+
+
 def test_roundtrip_and_split_roots(tmp_path):
     names = nf.write_synthetic_dataset(tmp_path / "data", "toy", 3, 10)
     trajs = nf.load_split(tmp_path / "data", "toy", "train")

@@ -27,6 +27,7 @@ runs; measured against it on 160x120..640x480 inputs this resize differs by at m
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import pickle
 from pathlib import Path
@@ -34,8 +35,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from rae_nwm_jax.data import frames
 from rae_nwm_jax.data.errors import BadInputLog, DataError
-from rae_nwm_jax.errors import InputFileNotFoundError, UnknownKeyError
+from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError, UnknownKeyError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,9 +66,18 @@ TRAJ_DATA = "traj_data.pkl"
 SPLITS_DIR = "data_splits"
 
 
-def spacing_for(dataset: str, spacing: float | None = None) -> float:
-    """The dataset's ``metric_waypoint_spacing`` (m); ``spacing`` overrides / serves unknown datasets."""
+def spacing_for(dataset: str, spacing: float | None = None, *, what: str = "spacing") -> float:
+    """The dataset's ``metric_waypoint_spacing`` (m); ``spacing`` overrides / serves unknown datasets.
+
+    Every command takes its metres per action unit from here, so ``spacing`` must be a finite number
+    > 0 (a negative one flips dx, dy; nan makes every action NaN): else ``InvalidInputError`` naming
+    ``what`` (the flag or config key it came from), the value and the dataset.
+    """
     if spacing is not None:
+        number = isinstance(spacing, (int, float, np.integer, np.floating)) and not isinstance(spacing, bool)
+        if not (number and math.isfinite(spacing) and spacing > 0):
+            raise InvalidInputError(f"{what}={spacing!r} for dataset {dataset!r}: a metric_waypoint_spacing must "
+                                    "be a finite number of metres > 0 (the mean distance between 4 Hz frames)")
         return float(spacing)
     if dataset not in DATASETS:
         raise UnknownKeyError(
@@ -80,22 +91,19 @@ def spacing_for(dataset: str, spacing: float | None = None) -> float:
 
 
 def center_crop_aspect(img: Image.Image, ar: float = IMAGE_ASPECT_RATIO) -> Image.Image:
-    """NWM's ``CenterCropAR``: center-crop a PIL image to aspect ``ar`` (w/h), torchvision rounding."""
+    """NWM's ``CenterCropAR``: center-crop a PIL image to aspect ``ar`` (w/h), torchvision rounding,
+    zero columns where the window is wider than the image (``frames.crop_window``; PIL's ``crop``
+    fills outside the image with zeros)."""
     w, h = img.size
-    th, tw = (h, int(h * ar)) if w > h else (int(w / ar), w)
-    if tw > w or th > h:  # torchvision pads with zeros, split left/top = floor, right/bottom = ceil
-        pad_l, pad_t = max(tw - w, 0) // 2, max(th - h, 0) // 2
-        padded = Image.new(img.mode, (max(tw, w), max(th, h)))
-        padded.paste(img, (pad_l, pad_t))
-        img, (w, h) = padded, padded.size
-    top, left = int(round((h - th) / 2.0)), int(round((w - tw) / 2.0))
+    top, left, th, tw = frames.crop_window(h, w, ar)
     return img.crop((left, top, left + tw, top + th))
 
 
 def preprocess_pil(img: Image.Image, size: int = IMAGE_SIZE) -> np.ndarray:
-    """4:3 center crop, then bilinear (PIL, antialiased) resize to ``size x size``: uint8 ``[size, size, 3]``."""
-    img = center_crop_aspect(img.convert("RGB"))
-    return np.asarray(img.resize((size, size), Image.BILINEAR))
+    """4:3 center crop, then PIL's bilinear (antialiased) resize to ``size x size``: uint8 ``[size, size, 3]``,
+    computed by :func:`rae_nwm_jax.data.frames.prepare_frames` (bit for bit PIL's ``Image.resize(BILINEAR)``
+    of :func:`center_crop_aspect`)."""
+    return frames.prepare_frames(np.asarray(img.convert("RGB")), size)
 
 
 def load_frame(path, size: int = IMAGE_SIZE) -> np.ndarray:

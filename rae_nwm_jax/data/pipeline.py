@@ -116,11 +116,15 @@ def open_source(
     ``split_root``: where ``<dataset>/<split>/traj_names.txt`` live (default
     ``nwm_format.default_split_root``). ``token_cache``: a ``token_cache.TokenCache`` (or its
     directory); trajectories missing from it are bad input (kind ``missing_tokens``).
-    ``spacings``: ``metric_waypoint_spacing`` overrides per dataset. ``policy``: "error" or "skip"
+    ``spacings``: ``metric_waypoint_spacing`` overrides per dataset (metres, finite and > 0). ``policy``: "error" or "skip"
     (``errors``); skips while indexing and while reading frames are counted in ``source.log``.
     """
     spacings = spacings or {}
-    spacing_list = [nwm_format.spacing_for(n, spacings.get(n)) for n in datasets]  # fail before indexing
+    if not isinstance(spacings, dict):
+        raise InvalidInputError(f"data.spacings must map dataset names to metres, e.g. {{'mybot': 0.25}}; "
+                                f"got {spacings!r}")
+    spacing_list = [nwm_format.spacing_for(n, spacings.get(n), what=f"data.spacings[{n!r}]")
+                    for n in datasets]  # fail before indexing
     log = BadInputLog(policy)
     store: FrameStore
     if token_cache is None:

@@ -12,7 +12,7 @@ from rae_nwm_jax.eval.probe import (
     ProbeConfig,
 )
 from rae_nwm_jax.eval.probe_features import AUTHORS_DATASETS, ENCODERS
-from rae_nwm_jax.options import option
+from rae_nwm_jax.options import option, positive
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.runners.evaluate import _text
 
@@ -34,7 +34,7 @@ class ProbeJob:
     ks: tuple[int, ...] = option((2,), "horizons k in frames (the authors: 2)")
     controls: tuple[str, ...] = option(CONTROLS, "controls to score", choices=CONTROLS)
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
-    spacing: float | None = option(None, "metric_waypoint_spacing (m) override (one dataset only)", type=float)
+    spacing: float | None = option(None, "metric_waypoint_spacing (m) override (one dataset only)", type=positive)
     probe: ProbeConfig = option(ProbeConfig(), flags={
         "epochs": ("--epochs", "training epochs"),
         "batch_size": ("--batch", "probe batch size"),
