@@ -58,6 +58,7 @@ class Summary:
         self.written: list[str] = []
         self.present: list[str] = []
         self.too_short: list[str] = []
+        self.hidden: list[str] = []  # hidden files found in a folder (macOS ._ files), never read
         self.frames_written = 0
         self.frames_stopped = 0  # frames with no forward step on either side (stops, backing up)
         self.sources = collections.Counter()  # processed / already_done / skipped
@@ -78,13 +79,17 @@ class Summary:
             "written": len(self.written), "frames_written": self.frames_written, "already_present": len(self.present),
             "dropped_too_short": len(self.too_short), "frames_stopped_or_reversing": self.frames_stopped,
             "defects": dict(self.log.counts), "defect_examples": dict(self.log.examples),
-            "sources": dict(self.sources), "mean_step_m": self.mean_step, "trajectories": self.written,
+            "sources": dict(self.sources), "hidden_files_skipped": self.hidden, "mean_step_m": self.mean_step,
+            "trajectories": self.written,
         }  # fmt: skip
 
     def report(self, out) -> str:
         lines = [f"{out}: wrote {len(self.written)} trajectories ({self.frames_written} frames); "
                  f"{len(self.present)} already present (skipped, not rewritten)",
                  "sources: " + ", ".join(f"{n} {k}" for k, n in sorted(self.sources.items()))]  # fmt: skip
+        if self.hidden:
+            lines.append(f"skipped {len(self.hidden)} hidden files (names starting with '.', e.g. macOS ._ copies), "
+                         "e.g. " + ", ".join(self.hidden[:5]))
         if self.too_short:
             lines.append(f"dropped {len(self.too_short)} pieces shorter than --min-length, e.g. "
                          + ", ".join(self.too_short[:5]))
@@ -234,6 +239,12 @@ def require(module: str):
     except ImportError:
         raise InputError(f"rae-nwm prepare needs {module!r}: pip install 'rae-nwm-jax[prepare]' "
                          "(h5py and rosbags)") from None
+
+
+def is_hidden(path) -> bool:
+    """A hidden file or folder (name starting with "."): macOS AppleDouble ``._x`` copies, ``.Trash``;
+    a folder search passes over them (counted in ``Summary.hidden``) instead of reading them as data."""
+    return Path(path).name.startswith(".")
 
 
 def check_names(sources: list[tuple[str, Path]]) -> None:
