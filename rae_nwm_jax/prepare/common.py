@@ -58,7 +58,7 @@ class Summary:
         self.written: list[str] = []
         self.present: list[str] = []
         self.too_short: list[str] = []
-        self.hidden: list[str] = []  # hidden files found in a folder (macOS ._ files), never read
+        self.hidden: list[str] = []  # hidden files and folders met in a folder search (macOS ._ files), never read
         self.frames_written = 0
         self.frames_stopped = 0  # frames with no forward step on either side (stops, backing up)
         self.sources = collections.Counter()  # processed / already_done / skipped
@@ -88,8 +88,8 @@ class Summary:
                  f"{len(self.present)} already present (skipped, not rewritten)",
                  "sources: " + ", ".join(f"{n} {k}" for k, n in sorted(self.sources.items()))]  # fmt: skip
         if self.hidden:
-            lines.append(f"skipped {len(self.hidden)} hidden files (names starting with '.', e.g. macOS ._ copies), "
-                         "e.g. " + ", ".join(self.hidden[:5]))
+            lines.append(f"skipped {len(self.hidden)} hidden files or folders (names starting with '.': macOS ._ "
+                         "copies, .Trash), e.g. " + ", ".join(self.hidden[:5]))
         if self.too_short:
             lines.append(f"dropped {len(self.too_short)} pieces shorter than --min-length, e.g. "
                          + ", ".join(self.too_short[:5]))

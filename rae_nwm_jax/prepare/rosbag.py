@@ -17,7 +17,8 @@ Never bridged, each counted (or, with policy "error", the first one raised namin
 topic and the time): a sample whose image or odometry is older than ``max_gap`` (a gap in that
 topic; the samples in the gap are dropped), samples more than ``max_gap`` apart (the log went
 silent), a message that does not deserialize, an image that does not decode, a non-finite pose.
-A bag that does not open or lacks a topic is skipped and counted.
+A bag that does not open or lacks a topic is skipped and counted; hidden files and folders met while
+searching a folder (macOS ``._x.bag`` copies, ``.Trash``) are not read and are listed in the summary.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from tqdm import tqdm
 
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError, UnknownKeyError
 from rae_nwm_jax.prepare import images
-from rae_nwm_jax.prepare.common import Cutter, Frame, Output, Summary, check_names, require
+from rae_nwm_jax.prepare.common import Cutter, Frame, Output, Summary, check_names, is_hidden, require
 
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 ODOM_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/PoseStamped")
@@ -75,9 +76,14 @@ def profile_for(dataset: str, image_topics=None, odom_topics=None, ang_offset=No
         ang_offset=p.ang_offset if ang_offset is None else float(ang_offset))  # fmt: skip
 
 
-def find_bags(paths) -> list[Path]:
-    """Bags named or found (recursively) under ``paths``: ``.bag``, ``.mcap``, ``.db3`` and ROS2 bag folders."""
+def find_bags(paths) -> tuple[list[Path], list[Path]]:
+    """Bags named or found (recursively) under ``paths``: ``.bag``, ``.mcap``, ``.db3`` and ROS2 bag folders.
+
+    Returns ``(bags, hidden)``: a folder search passes over hidden files and folders (``common.is_hidden``)
+    and returns them apart; a hidden path named in ``paths`` is read like any other.
+    """
     found: list[Path] = []
+    hidden: list[Path] = []
     for p in map(Path, paths):
         if not p.exists():
             raise InputFileNotFoundError(f"bag {p} does not exist")
@@ -89,15 +95,20 @@ def find_bags(paths) -> list[Path]:
             found.append(p)
         else:
             for root, dirs, files in os.walk(p):
-                dirs.sort()
                 if "metadata.yaml" in files:
                     found.append(Path(root))
                     dirs.clear()
                     continue
-                found.extend(Path(root) / f for f in sorted(files) if f.endswith((".bag", ".mcap")))
+                hidden.extend(Path(root) / d for d in sorted(dirs) if is_hidden(d))
+                dirs[:] = sorted(d for d in dirs if not is_hidden(d))
+                bags = [Path(root) / f for f in sorted(files) if f.endswith((".bag", ".mcap"))]
+                found.extend(b for b in bags if not is_hidden(b))
+                hidden.extend(b for b in bags if is_hidden(b))
     if not found:
-        raise InputFileNotFoundError(f"no bags (.bag, .mcap, ROS2 bag folders) under {', '.join(map(str, paths))}")
-    return list(dict.fromkeys(found))
+        also = f" ({len(hidden)} hidden files or folders passed over, e.g. {hidden[0]})" if hidden else ""
+        raise InputFileNotFoundError(f"no bags (.bag, .mcap, ROS2 bag folders) under {', '.join(map(str, paths))}"
+                                     + also)
+    return list(dict.fromkeys(found)), sorted(set(hidden))
 
 
 def bag_name(path: Path) -> str:
@@ -246,20 +257,25 @@ def prepare_bags(bags, out, dataset: str, *, image_topics=None, odom_topics=None
     """Write every bag in ``bags`` (files, ROS2 bag folders, or folders searched recursively) into
     ``out/<traj>/`` with ``dataset``'s profile (resumable); returns the summary.
 
-    ``max_gap`` (s): the longest a topic may be silent before the trajectory is cut (default two
-    sample periods, 0.5 s at 4 Hz).
+    ``rate`` (Hz) and ``max_gap`` (s, the longest a topic may be silent before the trajectory is cut;
+    default two sample periods, 0.5 s at 4 Hz) must be finite and > 0, ``max_gap`` above one sample
+    period; ``ang_offset`` (radians, default the dataset's) finite.
     """
-    profile = profile_for(dataset, image_topics, odom_topics, ang_offset)
-    if rate <= 0:
-        raise InvalidInputError(f"--rate must be > 0 Hz, got {rate}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise InvalidInputError(f"--rate must be a finite number of Hz > 0, got {rate}")
     max_gap = 2.0 / rate if max_gap is None else float(max_gap)
-    if max_gap <= 1.0 / rate:
-        raise InvalidInputError(f"--max-gap {max_gap} s must exceed one sample period (1/{rate} Hz)")
-    sources = [(bag_name(p), p) for p in find_bags(bags)]
+    if not (math.isfinite(max_gap) and max_gap > 1.0 / rate):
+        raise InvalidInputError(f"--max-gap {max_gap} s must be finite and exceed one sample period (1/{rate} Hz)")
+    if ang_offset is not None and not math.isfinite(ang_offset):
+        raise InvalidInputError(f"--ang-offset must be a finite number of radians, got {ang_offset}")
+    profile = profile_for(dataset, image_topics, odom_topics, ang_offset)
+    found, hidden = find_bags(bags)
+    sources = [(bag_name(p), p) for p in found]
     check_names(sources)
     settings = {"source": "rosbag", "dataset": dataset, **dataclasses.asdict(profile), "rate": rate,
                 "max_gap": max_gap, "min_length": min_length}
     output, summary = Output(out, settings), Summary(policy)
+    summary.hidden = [str(p) for p in hidden]
     for base, path in tqdm(sources, desc=f"prepare {dataset}", unit="bag", disable=not progress):
         done = output.source_done(base)
         if done is not None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from rae_nwm_jax.options import option
+from rae_nwm_jax.options import finite, option, positive
 from rae_nwm_jax.runners import RunResult
 
 MIN_LENGTH_HELP = ("trajectories with fewer frames are dropped and counted (8 = 2 s at 4 Hz; training also needs "
@@ -52,16 +52,18 @@ class PrepareRosbagJob:
                       "kept)", positional=True, path="dir")
     dataset: str = option(help="topics, image processing and yaw offset of: scand, sacson, tartan_drive, go_stanford, "
                           "or custom (your own robot)")
-    image_topic: tuple[str, ...] | None = option(None, "image topics to try in order, replacing the dataset's "
-                                                 "(sensor_msgs/CompressedImage or Image)", nargs="+")
-    odom_topic: tuple[str, ...] | None = option(None, "odometry topics to try in order, replacing the dataset's "
-                                                "(nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped)",
-                                                nargs="+")
+    # One topic per flag, repeatable: a flag taking several values would swallow BAGS OUT after it.
+    image_topic: tuple[str, ...] = option((), "image topic, replacing the dataset's (sensor_msgs/CompressedImage or "
+                                          "Image); repeat the flag to list several, tried in order", nargs="append",
+                                          metavar="TOPIC")
+    odom_topic: tuple[str, ...] = option((), "odometry topic, replacing the dataset's (nav_msgs/Odometry, PoseStamped, "
+                                         "PoseWithCovarianceStamped); repeat the flag to list several, tried in order",
+                                         nargs="append", metavar="TOPIC")
     ang_offset: float | None = option(None, "radians added to every yaw (default: the dataset's; tartan_drive pi/2)",
-                                      type=float)
-    rate: float = option(4.0, "sampling rate in Hz (the NWM format is 4 Hz)")
+                                      type=finite)
+    rate: float = option(4.0, "sampling rate in Hz (the NWM format is 4 Hz)", type=positive)
     max_gap: float | None = option(None, "seconds a topic may be silent before the trajectory is cut (default: two "
-                                   "sample periods, 0.5 s at 4 Hz)", type=float)
+                                   "sample periods, 0.5 s at 4 Hz)", type=positive)
     min_length: int = option(8, MIN_LENGTH_HELP)
     on_bad_input: str = option("skip", POLICY_HELP, choices=("skip", "error"))
 
