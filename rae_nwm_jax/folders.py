@@ -121,9 +121,16 @@ def restore_arrays(folder, kind: str, target=None):
     and dtypes the restore follows (None: as saved)."""
     import orbax.checkpoint as ocp
 
-    sub = Path(folder) / KINDS[kind][0]
-    with ocp.StandardCheckpointer() as ckptr:
-        return ckptr.restore(sub, target) if target is not None else ckptr.restore(sub)
+    from rae_nwm_jax.orbax_reads import orbax_read
+
+    sub, name, command = Path(folder) / KINDS[kind][0], KINDS[kind][1], KINDS[kind][2]
+    try:
+        with orbax_read(), ocp.StandardCheckpointer() as ckptr:
+            return ckptr.restore(sub, target) if target is not None else ckptr.restore(sub)
+    except (ValueError, OSError, KeyError) as e:  # what orbax / TensorStore raise for damaged files
+        first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+        raise InvalidInputError(f"{name} folder {Path(folder)}: its {KINDS[kind][0]}/ checkpoint is unreadable "
+                                f"(truncated, damaged or not matching config.json: {first}); create it again with `{command}`") from e
 
 
 def read_folder(path, kind: str) -> tuple[dict, dict]:

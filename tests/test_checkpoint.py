@@ -112,20 +112,86 @@ def test_corrupted_latest_is_reported_and_the_previous_one_used(tmp_path, caplog
                for r in caplog.records)
     assert os.path.isdir(tmp_path / "2.corrupt") and not os.path.exists(tmp_path / "2")  # kept, set aside
     _assert_same(restored.params, state.params)
-    # The failed read's late "Event loop is closed" reports (hundreds of tracebacks on stderr after a
-    # real corrupt step) are dropped; any other unraisable exception still reaches the previous hook.
+    # The failed read's late "Event loop is closed" reports are dropped; any other unraisable
+    # exception still reaches the previous hook.
     import sys
     import types
 
     hook, seen = sys.unraisablehook, []
-    assert type(hook).__name__ == "_QuietClosedLoops"
+    assert type(hook).__name__ == "_QuietFailedReads"
     previous, hook.previous = hook.previous, seen.append
     try:
-        hook(types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed")))
-        hook(types.SimpleNamespace(exc_value=ValueError("something else")))
+        hook(types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed"), object=None))
+        hook(types.SimpleNamespace(exc_value=ValueError("something else"), object=None))
     finally:
         hook.previous = previous
     assert [type(u.exc_value) for u in seen] == [ValueError]
+
+
+def _world_model_workdir(root, steps, depth=8):
+    """A training workdir of the tiny world model (``depth`` blocks: a few hundred arrays, as a real
+    model has) with checkpoints at ``steps``, written the way the training loop lays them out."""
+    import json
+
+    import orbax.checkpoint as ocp
+
+    from helpers import random_variables
+    from rae_nwm_jax.configs import load_config
+    from rae_nwm_jax.model.world_model import config_from_dict
+
+    config = load_config("tiny_cpu")
+    config["model"].update(depth=depth, hidden=64)
+    variables = random_variables(config_from_dict(config))
+    for step in steps:
+        d = root / "checkpoints" / str(step)
+        with ocp.StandardCheckpointer() as ckptr:
+            params = variables["params"]
+            state = {"params": params, "ema_params": params, "constants": variables["constants"],
+                     "opt_state": {"mu": params, "nu": params}, "step": np.int32(step)}
+            ckptr.save(d / "state", jax.device_put(state))  # device arrays, as the loop saves them
+        (d / "config").mkdir()
+        (d / "config" / "metadata").write_text(json.dumps(config))
+    return root
+
+
+def test_an_unreadable_step_gives_one_warning_not_thousands_of_orbax_tracebacks(tmp_path):
+    """Loading a run past a step with one truncated array file (what eval, plan and serve do): one
+    warning naming the step it skipped, not the 10,000-40,000 lines of "Exception ignored in:
+    <coroutine object _read_array_index_and_device_put>" that the read's other coroutines report.
+    In a subprocess, as a user runs it: pytest's own unraisable-exception hook would hide them."""
+    import subprocess
+    import sys
+
+    work = _world_model_workdir(tmp_path / "run", [1, 2])
+    files = sorted((work / "checkpoints" / "2" / "state").rglob("d/*"), key=lambda p: -p.stat().st_size)
+    with open(files[0], "r+b") as fh:
+        fh.truncate(100)
+    script = ("import gc; from rae_nwm_jax.train.checkpoint import load_trained_world_model; "
+              f"print(load_trained_world_model({str(work)!r})[2].name); gc.collect()")
+    env = {**os.environ, "XLA_FLAGS": os.environ["TESTS_ONE_DEVICE_XLA_FLAGS"]}
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0 and res.stdout.split() == ["1"], res.stderr[-3000:]
+    assert "checkpoints/2 is unreadable" in res.stderr and "using checkpoint" in res.stderr
+    assert "Exception ignored" not in res.stderr and "never retrieved" not in res.stderr, res.stderr[:2000]
+    assert len(res.stderr.splitlines()) < 20, res.stderr[:2000]
+
+
+def test_a_damaged_converted_folder_is_an_input_error_naming_it(tmp_path):
+    """A converted world-model folder whose variables/ checkpoint is truncated: an error that names
+    the folder and says to re-create it, not an orbax traceback."""
+    from helpers import random_variables
+    from rae_nwm_jax.configs import load_config
+    from rae_nwm_jax.errors import InvalidInputError
+    from rae_nwm_jax.model.store import load_world_model, save_world_model
+    from rae_nwm_jax.model.world_model import config_from_dict
+
+    cfg = config_from_dict(load_config("tiny_cpu"))
+    save_world_model(tmp_path / "wm", cfg, random_variables(cfg))
+    for f in (tmp_path / "wm" / "variables").rglob("d/*"):
+        with open(f, "r+b") as fh:
+            fh.truncate(3)
+    with pytest.raises(InvalidInputError, match=r"world-model folder .*wm: its variables/ checkpoint is unreadable"):
+        load_world_model(tmp_path / "wm")
 
 
 def test_no_readable_checkpoint_is_an_error_not_a_fresh_start(tmp_path):

@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ import jax
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from rae_nwm_jax import orbax_reads
 from rae_nwm_jax.errors import InputError, InputFileNotFoundError, InvalidInputError
 
 log = logging.getLogger(__name__)
@@ -104,7 +104,7 @@ class Checkpointer:
                 raise CheckpointError(f"no checkpoint for step {step} in {self.directory}; available: {steps}")
             steps = [step]
         failures = []
-        _quiet_closed_event_loops()
+        orbax_reads.install()
         for s in reversed(steps):
             if data_iterator is not None:
                 self._check_data_topology(s)
@@ -127,7 +127,7 @@ class Checkpointer:
                         data=grain.checkpoint.CheckpointRestore(data_iterator)))
                 return s, state
             except Exception as e:  # noqa: BLE001 - any read failure means this step is unusable
-                _after_failed_read()
+                orbax_reads.failed()
                 path = os.path.join(self.directory, str(s))
                 msg = f"checkpoint {path} is unreadable ({type(e).__name__}: {str(e)[:300]})"
                 log.warning("%s; moving it to %s.corrupt and trying the previous step", msg, path)
@@ -169,40 +169,6 @@ class Checkpointer:
 
     def __exit__(self, *exc):
         self.close()
-
-
-class _QuietClosedLoops:
-    """``sys.unraisablehook`` that drops "RuntimeError: Event loop is closed" and passes anything else
-    to ``previous``. When a restore fails, tensorstore's pending reads of that step call back into
-    the asyncio loop orbax has already closed, each reported this way: hundreds of tracebacks that
-    would bury the warning that matters."""
-
-    def __init__(self, previous):
-        self.previous = previous
-
-    def __call__(self, u):
-        if isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed":
-            return
-        self.previous(u)
-
-
-def _quiet_closed_event_loops() -> None:
-    if not isinstance(sys.unraisablehook, _QuietClosedLoops):
-        sys.unraisablehook = _QuietClosedLoops(sys.unraisablehook)
-
-
-class _DropOrphanedReads(logging.Filter):
-    """After a failed read, asyncio also logs each of its other reads that failed unawaited ("...
-    exception was never retrieved"): the same error, already reported once as the step's warning."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "exception was never retrieved" not in record.getMessage()
-
-
-def _after_failed_read() -> None:
-    asyncio_log = logging.getLogger("asyncio")
-    if not any(isinstance(f, _DropOrphanedReads) for f in asyncio_log.filters):
-        asyncio_log.addFilter(_DropOrphanedReads())
 
 
 def _saved_config(step_dir: Path) -> dict | None:
@@ -280,7 +246,7 @@ def load_trained_world_model(workdir, weights: str = "ema"):
         raise InputFileNotFoundError(f"{d} is neither a world-model folder (config.json + variables/) nor a training "
                                 "workdir (checkpoints/<step>/state + config)")
     failures = []
-    _quiet_closed_event_loops()
+    orbax_reads.install()
     for step in steps:
         try:
             saved = _saved_config(step)
@@ -293,7 +259,7 @@ def load_trained_world_model(workdir, weights: str = "ema"):
             constants = {k: v for k, v in state["constants"].items() if k != "teacher"}
             leaves = {"params": state["ema_params" if weights == "ema" else "params"], "constants": constants}
         except Exception as e:  # noqa: BLE001 - any read failure means this step is unusable; try the previous
-            _after_failed_read()
+            orbax_reads.failed()
             failures.append(f"{step} is unreadable ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})")
             continue
         if failures:
