@@ -296,7 +296,9 @@ def test_split_cli_and_the_authors_split_folders(prepared, tmp_path, capsys):
     (root / "data_splits" / "recon" / "train").mkdir(parents=True)
     (root / "data_splits" / "recon" / "train" / "traj_names.txt").write_text("\n".join(authors))
     assert [t.name for t in nf.load_split(root / "data", "recon", "train")] == authors
-    argv = ["split", str(root / "data"), "--dataset", "scand", "--train-fraction", "0.67", "--seed", "3"]
+    # One bag's pieces: split by trajectory (whole recordings cannot be split; test_data_hardening.py).
+    argv = ["split", str(root / "data"), "--dataset", "scand", "--train-fraction", "0.67", "--seed", "3", "--unit",
+            "trajectory"]
     assert cli.main(argv) == 0
     splits = {s: nf.read_split(root / "data_splits", "scand", s) for s in ("train", "test")}  # the found root
     assert len(splits["train"]) == 2 and sorted(splits["train"] + splits["test"]) == [f"drive1_run_{k}" for k in PIECES]
@@ -340,8 +342,9 @@ def test_prepared_data_flows_through_cache_train_eval_plan(prepared, tmp_path):
     shutil.copytree(prepared / "mybot", data / "mybot")  # `prepare rosbag --dataset custom` above
     run = lambda *argv: cli.main([str(a) for a in argv])  # noqa: E731
     assert run("prepare", "recon", raw, data / "recon") == 0
-    for name in ("recon", "mybot"):
-        assert run("split", data, "--dataset", name, "--train-fraction", "0.67") == 0
+    assert run("split", data, "--dataset", "recon", "--train-fraction", "0.67") == 0  # 3 files: 2 train, 1 test
+    # One bag cut into 3 pieces: split by piece (whole recordings cannot be split).
+    assert run("split", data, "--dataset", "mybot", "--train-fraction", "0.67", "--unit", "trajectory") == 0
     _random_encoder(tmp_path / "enc")
     assert run("cache-tokens", "--data", data, "--encoder", tmp_path / "enc", "--out", tmp_path / "cache",
                "--image-size", "28", "--unnormalized", "--batch", "8") == 0

@@ -8,7 +8,8 @@ least ``FORWARD_EPS``); a frame with no forward step on either side belongs to n
 
 Writing is resumable: a trajectory is written into ``<out>/.prepare/tmp/<name>/`` and renamed to
 ``<out>/<name>/`` once complete, so ``<out>/<name>/`` existing means finished; a finished source
-(a file or a bag) leaves ``<out>/.prepare/sources/<name>.json`` and is not read again.
+(a file or a bag) leaves ``<out>/.prepare/sources/<name>.json`` listing its trajectories and is not
+read again; ``split`` reads these records (:func:`source_records`) to keep one source's pieces together.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from rae_nwm_jax.errors import InputError, InvalidInputError
 
 FORWARD_EPS = 1e-5  # metres along the heading; NoMaD's is_backwards threshold
 WORK_DIR = ".prepare"
+SOURCES = "sources"  # <out>/.prepare/sources/<source>.json: {"source": path, "trajectories": [names]}
 SUMMARY = "prepare_summary.json"
 
 
@@ -111,7 +113,7 @@ class Output:
         """``settings``: what decides the trajectories (topics, rate, ...); resuming with others is refused."""
         self.root = Path(out)
         self.tmp = self.root / WORK_DIR / "tmp"
-        self.records = self.root / WORK_DIR / "sources"
+        self.records = self.root / WORK_DIR / SOURCES
         saved = self.root / WORK_DIR / "settings.json"
         settings = json.loads(json.dumps(settings))  # tuples -> lists, as read back
         if saved.is_file() and json.loads(saved.read_text()) != settings:
@@ -150,6 +152,22 @@ class Output:
 
     def close(self) -> None:
         shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def source_records(dataset_dir) -> dict[str, str]:
+    """``{trajectory: source}`` from the records of finished sources under ``<dataset_dir>/.prepare/sources/``
+    (the source is the record's name: ``<folder>_<bag>`` or the RECON file's); ``{}`` for a folder
+    that ``rae-nwm prepare`` did not write. A record that does not parse raises ``InvalidInputError``."""
+    folder = Path(dataset_dir) / WORK_DIR / SOURCES
+    found: dict[str, str] = {}
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            names = json.loads(path.read_text())["trajectories"]
+            found.update((str(n), path.stem) for n in names)
+        except (ValueError, KeyError, TypeError) as e:
+            raise InvalidInputError(f"{path}: not a prepare record ({type(e).__name__}: {e}); delete it (the "
+                                    "source is then read again by the next prepare run)") from None
+    return found
 
 
 class _Piece:

@@ -79,11 +79,17 @@ def run_prepare_rosbag(job: PrepareRosbagJob) -> RunResult:
 
 @dataclasses.dataclass(frozen=True)
 class SplitJob:
-    """``rae-nwm split``: ``data_splits/<dataset>/{train,test}/traj_names.txt`` (NoMaD's data_split.py)."""
+    """``rae-nwm split``: ``data_splits/<dataset>/{train,test}/traj_names.txt`` (NoMaD's data_split.py),
+    keeping each recording's pieces in one split."""
 
     data: str = option(help="data root holding <dataset>/<traj>/", positional=True)
     dataset: str = option(help="dataset folder under DATA, e.g. scand")
-    train_fraction: float = option(0.8, "fraction of trajectories in train (the first int(f * n) after shuffling)")
+    train_fraction: float = option(0.8, "fraction of trajectories in train (--unit recording: whole recordings, the "
+                                   "count closest to f * n; trajectory: the first int(f * n) after shuffling)")
+    unit: str = option("recording", "what is shuffled and kept whole: recording (the pieces prepare cut one bag or "
+                       "file into, from its records in DATA/DATASET/.prepare/, else the names <stem>_<k> grouped by "
+                       "stem) or trajectory (each piece alone, as data_split.py: pieces of one drive can land in "
+                       "train and test)", choices=("recording", "trajectory"))
     seed: int = option(0, "shuffle seed", any_int=True)
     split_root: str | None = option(None, "data_splits folder to write (default: the one the readers find beside "
                                     "DATA, else DATA/data_splits)", path="dir")
@@ -93,9 +99,12 @@ class SplitJob:
 def run_split(job: SplitJob) -> RunResult:
     from rae_nwm_jax.prepare.split import write_dataset_split
 
-    root, splits = write_dataset_split(job.data, job.dataset, train_fraction=job.train_fraction, seed=job.seed,
-                                       split_root=job.split_root, force=job.force)
+    root, splits, recordings = write_dataset_split(job.data, job.dataset, train_fraction=job.train_fraction,
+                                                   seed=job.seed, split_root=job.split_root, force=job.force,
+                                                   unit=job.unit)  # fmt: skip
     paths = [root / job.dataset / s / "traj_names.txt" for s in splits]
     counts = {s: len(n) for s, n in splits.items()}
-    return RunResult(counts, paths, f"{root / job.dataset}: {counts['train']} train, {counts['test']} test "
-                     f"trajectories (seed {job.seed})")
+    whole = (f"whole recordings: {recordings['train']} train, {recordings['test']} test" if recordings
+             else "split by trajectory")
+    return RunResult({**counts, "recordings": recordings}, paths, f"{root / job.dataset}: {counts['train']} train, "
+                     f"{counts['test']} test trajectories ({whole}; seed {job.seed})")
