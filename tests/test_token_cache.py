@@ -1,6 +1,7 @@
 """Token cache: exact storage, resumable caching, and the pipeline reading tokens instead of JPEGs."""
 
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +12,7 @@ import pytest
 from rae_nwm_jax.data import nwm_format as nf
 from rae_nwm_jax.data import pipeline, token_cache
 from rae_nwm_jax.data.errors import DataError
+from rae_nwm_jax.errors import InvalidInputError
 
 SIZE = 16
 SPACINGS = {"toy": 0.3}
@@ -186,3 +188,73 @@ def test_cache_inputs_are_checked_and_damaged_entries_repaired(root, tmp_path):
     with pytest.raises(DataError, match="traj_1.npy") as info:
         token_cache.TokenCache(tmp_path / "c").frames(traj, [2, 3])
     assert info.value.kind == "nonfinite_tokens"
+
+
+def test_nan_filled_cached_tokens_behind_a_done_marker_are_reencoded_on_resume(root, tmp_path):
+    """A finished trajectory whose .npy holds NaN (or another shape) is re-encoded by the next run,
+    which says how many it redid and why; the others are trusted and not encoded again."""
+    _cache(root, tmp_path / "c")
+    npy = tmp_path / "c" / "toy" / "traj_1.npy"
+    good = np.load(npy).copy()
+    np.save(npy, np.full_like(good, np.nan))
+    np.save(tmp_path / "c" / "toy" / "traj_2.npy", good[:, :4])  # the wrong token shape
+    again = Counting()
+    log = _cache(root, tmp_path / "c", again)
+    assert again.calls == 6  # traj_1 and traj_2 (3 calls each), not traj_0
+    np.testing.assert_array_equal(np.load(npy), good)
+    assert np.load(tmp_path / "c" / "toy" / "traj_2.npy").shape == good.shape
+    assert log.redone == {"nonfinite_tokens": 1, "wrong_shape": 1} and log.total == 0
+    report = log.redone_report()
+    assert "re-encoded 2 finished trajectories" in report and "traj_1.npy" in report and "NaN" in report
+
+
+def test_bfloat16_cache_with_nan_tokens_is_reencoded_on_resume(root, tmp_path):
+    _cache(root, tmp_path / "c", dtype="bfloat16")
+    npy = tmp_path / "c" / "toy" / "traj_0.npy"
+    stored = np.load(npy)
+    stored[4, 2, 1] = np.array(np.nan, ml_dtypes.bfloat16).view(np.uint16)
+    np.save(npy, stored)
+    again = Counting()
+    log = _cache(root, tmp_path / "c", again, dtype="bfloat16")
+    assert again.calls == 3 and log.redone == {"nonfinite_tokens": 1}
+    assert np.isfinite(token_cache.TokenCache(tmp_path / "c").tokens("toy", "traj_0").astype(np.float32)).all()
+
+
+def _encoder_folder(folder, weights=b"weights"):
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text('{"hidden_size": 8}')
+    (folder / "params.msgpack").write_bytes(weights)
+    return folder
+
+
+def test_identical_encoder_at_another_path_resumes_the_cache(root, tmp_path):
+    a = _encoder_folder(tmp_path / "enc_a")
+    _cache_with = lambda folder, fn: token_cache.cache_tokens(  # noqa: E731
+        root, tmp_path / "c", fn, encoder_id=token_cache.encoder_identity(folder), image_size=SIZE, batch_size=4,
+        progress=False)
+    _cache_with(a, Counting())
+    b = tmp_path / "elsewhere" / "enc_copy"
+    shutil.copytree(a, b)
+    again = Counting()
+    _cache_with(b, again)  # the same config, weights and stats: the same encoder
+    assert again.calls == 0
+
+
+def test_cache_of_another_encoder_is_refused_naming_the_field_that_differs(root, tmp_path):
+    a = _encoder_folder(tmp_path / "enc_a")
+    token_cache.cache_tokens(root, tmp_path / "c", Counting(), encoder_id=token_cache.encoder_identity(a),
+                             image_size=SIZE, batch_size=4, progress=False)
+    b = _encoder_folder(tmp_path / "enc_b", weights=b"other weights")
+    with pytest.raises(InvalidInputError) as info:
+        token_cache.cache_tokens(root, tmp_path / "c", Counting(), encoder_id=token_cache.encoder_identity(b),
+                                 image_size=SIZE, batch_size=4, progress=False)
+    msg = str(info.value)
+    assert "weights_sha256 differs" in msg and str(a.resolve()) in msg and str(b.resolve()) in msg
+    assert "config_sha256" not in msg and "{" not in msg  # one field named, no dicts dumped
+    # A cache indexed before the weights digest existed keeps the folder path as its identity.
+    index = json.loads((tmp_path / "c" / "index.json").read_text())
+    del index["encoder"]["weights_sha256"]
+    (tmp_path / "c" / "index.json").write_text(json.dumps(index))
+    with pytest.raises(InvalidInputError, match="path differs"):
+        token_cache.cache_tokens(root, tmp_path / "c", Counting(), encoder_id=token_cache.encoder_identity(b),
+                                 image_size=SIZE, batch_size=4, progress=False)

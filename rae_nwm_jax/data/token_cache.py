@@ -8,15 +8,20 @@ Layout::
     <cache>/<dataset>/<traj>.done       completion marker, written after the .npy is complete
 
 Dtypes: ``bfloat16`` (stored as its uint16 bit pattern, since ``.npy`` cannot name it; read back
-as ``ml_dtypes.bfloat16``), ``float16`` or ``float32``. Caching is resumable: a trajectory with a
-marker is not encoded again, one without is redone from scratch. Frames reach ``encode_fn`` exactly
-as in the image pipeline (``nwm_format.load_frame`` -> ``[-1, 1]`` -> ``x * 0.5 + 0.5``).
+as ``ml_dtypes.bfloat16``), ``float16`` or ``float32``. Caching is resumable: a trajectory without
+a marker is redone from scratch; one with a marker is checked (its ``.npy`` opens, holds the indexed
+frames of the cache's token shape and dtype, and every token is finite: one full read of the cache
+per run) and re-encoded if not, counted in ``CacheLog.redone``. The encoder is known by content (the
+digests of its config, weights and statistics), not by its folder. Frames reach ``encode_fn``
+exactly as in the image pipeline (``nwm_format.load_frame`` -> ``[-1, 1]`` -> ``x * 0.5 + 0.5``).
 """
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Callable, Sequence
@@ -31,11 +36,18 @@ from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 INDEX = "index.json"
 DTYPES = {"bfloat16": np.uint16, "float16": np.float16, "float32": np.float32}
+_CHECK_BYTES = 1 << 26  # tokens read per finiteness check of a cached file
+# What each digest of encoder_identity covers, for the message refusing another encoder's cache.
+_IDENTITY_FIELDS = {"config_sha256": "its config.json", "weights_sha256": "its weights",
+                    "stats_sha256": "its latent statistics"}
+
+_log = logging.getLogger(__name__)
 
 
 def encoder_identity(encoder_dir, stats=None) -> dict:
-    """Identity of an encoder for the index: folder path and sha256 digests of its config.json, of
-    its weights (every other file under the folder, by relative path) and of its stats.
+    """Identity of an encoder for the index: sha256 digests of its config.json, of its weights (every
+    other file under the folder, by relative path) and of its stats, and the folder path, which is
+    recorded to name it but not compared (:func:`encoder_difference`).
 
     ``stats``: the RAE latent statistics file used (default: the folder's ``stats.npz``, if any).
     """
@@ -55,11 +67,55 @@ def encoder_identity(encoder_dir, stats=None) -> dict:
             "stats_sha256": digest(stats)}
 
 
-def _same_encoder(saved, want) -> bool:
-    # Caches indexed before the weights digest existed carry no "weights_sha256"; the rest must agree.
+def encoder_difference(saved, want) -> str | None:
+    """Why the encoder identity ``want`` is not the cache's ``saved`` one (the first field that differs,
+    with both folders), or None when they are the same encoder.
+
+    Identity is by content: every field but ``path`` must agree, so the same encoder copied or moved
+    elsewhere resumes the cache. A cache indexed before the weights digest existed carries no
+    ``weights_sha256``; there the folder path stands in for the weights, as it did then.
+    """
     if not isinstance(saved, dict) or not isinstance(want, dict):
-        return saved == want
-    return all(saved.get(k) == v for k, v in want.items() if k in saved or k != "weights_sha256")
+        return None if saved == want else f"the encoder differs: cache built with {saved!r}, this one {want!r}"
+    keys = [k for k in want if k != "path" and (k in saved or k != "weights_sha256")]
+    if "weights_sha256" not in saved and "weights_sha256" in want:
+        keys.append("path")
+    for key in keys:
+        if saved.get(key) != want.get(key):
+            what = f" ({_IDENTITY_FIELDS[key]})" if key in _IDENTITY_FIELDS else ""
+            if not (saved.get("path") or want.get("path")):
+                where = f"cache: {saved.get(key)!r}, now: {want.get(key)!r}"
+            elif saved.get("path") == want.get("path"):
+                where = f"the encoder folder {want['path']} has changed since the cache was built"
+            else:
+                where = f"cache built from {saved.get('path')}, this encoder {want.get('path')}"
+            return f"{key} differs{what}: {where}"
+    return None
+
+
+class CacheLog(BadInputLog):
+    """The ``BadInputLog`` of a ``cache_tokens`` run, plus the finished trajectories it re-encoded because
+    their cached tokens were unusable: ``redone`` counts them by reason (``unreadable_tokens``,
+    ``wrong_shape``, ``nonfinite_tokens``), ``redone_examples`` names up to 5 files per reason."""
+
+    def __init__(self, policy="error"):
+        super().__init__(policy)
+        self.redone: collections.Counter[str] = collections.Counter()
+        self.redone_examples: dict[str, list[str]] = collections.defaultdict(list)
+
+    def redo(self, reason: str, message: str) -> None:
+        self.redone[reason] += 1
+        if len(self.redone_examples[reason]) < 5:
+            self.redone_examples[reason].append(message)
+        _log.warning("re-encoding (%s): %s", reason, message)
+
+    def redone_report(self) -> str:
+        """One line: how many finished trajectories were re-encoded and why; "" when none was."""
+        if not self.redone:
+            return ""
+        return (f"re-encoded {sum(self.redone.values())} finished trajectories whose cached tokens were unusable: "
+                + "; ".join(f"{n} x {why}, e.g. {', '.join(self.redone_examples[why])}"
+                            for why, n in sorted(self.redone.items())))
 
 
 def _write_json(path: Path, obj) -> None:
@@ -95,7 +151,7 @@ def cache_tokens(
     batch_size: int = 32,
     policy: str = "error",
     progress: bool = True,
-) -> BadInputLog:
+) -> CacheLog:
     """Encode every frame of every trajectory under ``data_root`` into the cache at ``out``.
 
     The index records whether the tokens are RAE-normalized: ``encoder_id["stats_sha256"]`` (as
@@ -105,17 +161,17 @@ def cache_tokens(
       encode_fn: ``images float32 [B, S, S, 3] in [0, 1] -> tokens [B, L, D]``; always called
         with ``B = batch_size`` (the last batch is padded) so a jitted encoder compiles once.
       encoder_id: JSON-able identity of the encoder (``encoder_identity``); resuming into a cache
-        built with another encoder, image size or dtype is refused.
+        built with another encoder (:func:`encoder_difference`), image size or dtype is refused.
       datasets: dataset folders to cache (default: every folder holding trajectories).
       policy: "error" or "skip" for defective trajectories (``errors``); skipped ones are left out
         of the cache and counted in the returned log.
-    Returns: the ``BadInputLog`` of what was skipped.
+    Returns: the ``CacheLog`` of what was skipped and what was re-encoded.
     """
     if dtype not in DTYPES:
         raise InvalidInputError(f"token dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     data_root, out = Path(data_root), Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    log = BadInputLog(policy)
+    log = CacheLog(policy)
     meta = {"encoder": encoder_id, "image_size": image_size, "dtype": dtype}
     if "stats_sha256" in encoder_id:
         meta["normalized"] = encoder_id["stats_sha256"] is not None
@@ -123,7 +179,12 @@ def cache_tokens(
     index = json.loads(index_path.read_text()) if index_path.is_file() else {**meta, "datasets": {}}
     index.setdefault("normalized", meta.get("normalized"))  # caches from before the field: the stats digest decides
     for key, want in meta.items():
-        if not (_same_encoder(index.get(key), want) if key == "encoder" else index.get(key) == want):
+        if key == "encoder":
+            why = encoder_difference(index.get(key), want)
+            if why is not None:
+                raise InvalidInputError(f"{index_path} was built by another encoder: {why}; use a new --out "
+                                        "directory or delete this cache")
+        elif index.get(key) != want:
             raise InvalidInputError(
                 f"{index_path} was built with {key}={index.get(key)!r}, not {want!r}; "
                 "use a new --out directory or delete this cache"
@@ -137,8 +198,12 @@ def cache_tokens(
                     log.handle(DataError("missing_traj_data", folder / nwm_format.TRAJ_DATA, "traj_data.pkl is missing"))
                 continue
             name = folder.name
-            if (out / ds / f"{name}.done").is_file() and _complete(out / ds / f"{name}.npy", index, ds, name, dtype):
-                continue
+            if (out / ds / f"{name}.done").is_file():
+                npy = out / ds / f"{name}.npy"
+                why = _unusable(npy, index, ds, name, dtype)
+                if why is None:
+                    continue
+                log.redo(why[0], f"{npy}: {why[1]}")
             try:
                 todo.append(nwm_format.load_trajectory(data_root, ds, name))
             except DataError as e:
@@ -157,15 +222,25 @@ def cache_tokens(
     return log
 
 
-def _complete(path: Path, index: dict, dataset: str, name: str, dtype: str) -> bool:
-    """Whether a marked trajectory's ``.npy`` is really whole: it opens, and holds the indexed number
-    of frames of the cache's token shape and dtype. A truncated or damaged file is redone."""
+def _unusable(path: Path, index: dict, dataset: str, name: str, dtype: str) -> tuple[str, str] | None:
+    """Why a marked trajectory's ``.npy`` must be re-encoded, as ``(reason, message)`` (``CacheLog``), or
+    None when it is whole: it opens, holds the indexed number of frames of the cache's token shape and
+    dtype, and every token is finite (read in chunks of about ``_CHECK_BYTES``)."""
     try:
         arr = np.load(path, mmap_mode="r")
-    except (ValueError, OSError):
-        return False
+    except (ValueError, OSError) as e:
+        return "unreadable_tokens", f"does not open ({type(e).__name__}: {e})"
     n = index.get("datasets", {}).get(dataset, {}).get(name)
-    return arr.shape == (n, *index.get("token_shape", arr.shape[1:])) and arr.dtype == DTYPES[dtype]
+    want = (n, *index.get("token_shape", arr.shape[1:]))
+    if arr.shape != want or arr.dtype != DTYPES[dtype]:
+        return "wrong_shape", f"holds {arr.dtype} {list(arr.shape)}, the cache's index says {dtype} {list(want)}"
+    step = max(1, _CHECK_BYTES // max(1, arr[:1].nbytes))
+    for start in range(0, len(arr), step):
+        chunk = np.asarray(_from_storage(arr[start:start + step], dtype), np.float32)
+        bad = ~np.isfinite(chunk).all(axis=tuple(range(1, chunk.ndim)))
+        if bad.any():
+            return "nonfinite_tokens", f"NaN/inf tokens from frame {start + int(np.argmax(bad))}"
+    return None
 
 
 def _cache_trajectory(traj, out, encode_fn, index, image_size, dtype, batch_size, bar) -> int:
@@ -268,5 +343,5 @@ class TokenCache:
         # One conversion per read: the check looks at the returned array (float32 by default).
         if not np.isfinite(out if self.out_dtype is not None else out.astype(np.float32)).all():
             raise DataError("nonfinite_tokens", self.root / traj.dataset / f"{traj.name}.npy",
-                            f"frames {list(np.asarray(times).ravel())} hold NaN/inf tokens; re-encode the trajectory")
+                            f"frames {list(np.asarray(times).ravel())} hold NaN/inf tokens; run cache-tokens again, which re-encodes it")
         return out

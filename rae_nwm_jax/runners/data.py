@@ -124,5 +124,6 @@ def run_cache_tokens(job: CacheTokensJob) -> RunResult:
         datasets=job.datasets, image_size=job.image_size, dtype=job.dtype, batch_size=job.batch,
         policy=job.on_bad_input,
     )
-    text = (log.report() + "\n" if log.total else "") + f"{job.out}: token cache complete ({log.total} trajectories skipped)"
-    return RunResult({"skipped": dict(log.counts)}, [Path(job.out)], text)
+    lines = [log.redone_report(), log.report(), f"{job.out}: token cache complete ({log.total} trajectories skipped)"]
+    return RunResult({"skipped": dict(log.counts), "redone": dict(log.redone)}, [Path(job.out)],
+                     "\n".join(line for line in lines if line))
