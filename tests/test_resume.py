@@ -163,3 +163,28 @@ def test_metrics_reach_the_host_only_when_needed(tmp_path, monkeypatch):
     out = _run(tmp_path, **{"train.log_every": 4, "train.checkpoint_every": 1000})
     assert calls == [[1, 2, 3, 4], [5, 6, 7, 8]] and len(out["losses"]) == STEPS
     assert _records(tmp_path) == [4, 8]
+
+
+def test_a_second_training_in_the_same_workdir_is_refused_naming_the_first(tmp_path):
+    """Two trainings in one workdir would write every metric step twice and delete each other's
+    checkpoints: while one holds the workdir, a second is refused before it writes anything, with
+    the holder's pid; once the holder is gone (even by kill -9) the workdir trains normally."""
+    import subprocess
+    import sys
+
+    from rae_nwm_jax.locks import FolderLockedError
+
+    holder = subprocess.Popen([sys.executable, "-c", "import sys; from rae_nwm_jax.locks import folder_lock\n"
+                               f"with folder_lock({str(tmp_path)!r}, 'training'):\n"
+                               "    print('held', flush=True); sys.stdin.read()"],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(FolderLockedError, match=rf"another training holds .*pid {holder.pid} on "):
+            _run(tmp_path, **{"train.num_steps": 2})
+        assert sorted(os.listdir(tmp_path)) == [".rae-nwm.lock"]  # no metrics, no checkpoints
+    finally:
+        holder.kill()
+        holder.wait()
+    out = _run(tmp_path, **{"train.num_steps": 2})
+    assert out["step"] == 2 and _records(tmp_path) == [1, 2]

@@ -17,6 +17,7 @@ Config sections (see ``configs/tiny_cpu.py``): ``model`` (WorldModelConfig field
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -31,6 +32,7 @@ from tqdm import tqdm
 
 from rae_nwm_jax.configs import check_train_config
 from rae_nwm_jax.errors import InvalidInputError
+from rae_nwm_jax.locks import FolderLockedError, folder_lock
 from rae_nwm_jax.train import sharding as shd
 from rae_nwm_jax.train.checkpoint import Checkpointer
 from rae_nwm_jax.train.metrics import MetricWriter
@@ -258,8 +260,37 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Ca
     each step on every process. ``eval_fn(state) -> dict`` overrides the default EMA eval.
     Returns ``{"status": "done"|"preempted"|"nonfinite", "step": int, "losses": [float, ...] (this call's
     steps), "state": TrainState, "skipped": [non-finite steps skipped]}``.
+
+    One training per workdir at a time: the run holds ``<workdir>/.rae-nwm.lock`` (``locks``) and a
+    second one is refused before anything is read, built or written, naming the process that holds it.
     """
     check_train_config(config)
+    with _workdir_lock(workdir):
+        return _train(config, workdir, model=model, data_fn=data_fn, devices=devices, hooks=hooks, eval_fn=eval_fn)
+
+
+@contextlib.contextmanager
+def _workdir_lock(workdir: str):
+    """Process 0 holds the workdir's lock; every process learns whether it got it (so a refused
+    multi-process run stops on every process, not only on process 0)."""
+    with contextlib.ExitStack() as stack:
+        refused = None
+        if jax.process_index() == 0:
+            try:
+                stack.enter_context(folder_lock(workdir, "training"))
+            except FolderLockedError as e:
+                refused = e
+        if jax.process_count() > 1:
+            held = bool(multihost_utils.broadcast_one_to_all(np.int32(refused is None)))
+            if not held:
+                raise refused or FolderLockedError(f"{workdir} is in use by another training (process 0 of this run "
+                                                   "could not take its lock)")  # fmt: skip
+        elif refused is not None:
+            raise refused
+        yield
+
+
+def _train(config: dict, workdir: str, *, model, data_fn, devices, hooks, eval_fn) -> dict:
     config = resolve_epochs(config)
     if config["data"].get("source") == "nwm" and config["data"].get("token_cache"):
         from rae_nwm_jax.data.token_cache import TokenCache
