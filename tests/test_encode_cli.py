@@ -130,3 +130,15 @@ def test_bad_input_gives_clear_errors(tmp_path, model_dir, capsys):
     mixed = write_images(tmp_path / "mixed", [(56, 56), (84, 84)])
     _run_expecting_error(capsys, ["encode", enc, *map(str, mixed), "--out", out, "--unnormalized", "--no-resize"],
                          "tokens of different shapes")
+
+
+def test_stats_pickle_needing_the_full_unpickler_gets_the_projects_message(tmp_path, model_dir, capsys):
+    # numpy arrays inside torch.save: torch's weights-only loader refuses them and advises weights_only=False.
+    torch = pytest.importorskip("torch")
+    stats = tmp_path / "stat.pt"
+    torch.save({"mean": np.zeros((32, 4, 4)), "var": np.ones((32, 4, 4))}, stats)
+    good = write_images(tmp_path, [(56, 56)])[0]
+    assert cli.main(["encode", str(model_dir), str(good), "--out", str(tmp_path / "t.npy"), "--stats", str(stats)]) == 2
+    err = capsys.readouterr().err
+    assert str(stats) in err and "beyond tensors and plain containers" in err and ".npz" in err, err
+    assert "weights_only" not in err and "Traceback" not in err

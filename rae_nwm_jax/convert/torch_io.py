@@ -25,7 +25,9 @@ SAFE_GLOBALS = (argparse.Namespace,)
 
 
 class UntrustedCheckpointError(InvalidInputError):
-    """The file needs a Python class outside the safe set to be unpickled."""
+    """The file needs a Python class outside the safe set to be unpickled; ``reason``: torch's line naming it."""
+
+    reason = ""
 
 
 def load_torch_file(path: str | Path, what: str, *, trust: bool = False):
@@ -52,11 +54,13 @@ def load_torch_file(path: str | Path, what: str, *, trust: bool = False):
         if "Weights only load failed" in str(e):
             detail = str(e).split("\n")
             reason = next((line.strip() for line in detail if "GLOBAL" in line or "Unsupported" in line), detail[0])
-            raise UntrustedCheckpointError(
+            err = UntrustedCheckpointError(
                 f"{what}: refused to open {p}: it needs Python objects beyond tensors and plain "
                 f"containers to be unpickled ({reason}). Unpickling such a file can run code. If you "
                 "trust where it came from, pass --trust-checkpoint (Python: trust=True)"
-            ) from None
+            )
+            err.reason = reason
+            raise err from None
         raise _unreadable(what, p, e) from e
     except Exception as e:  # torch raises RuntimeError/EOFError for truncated or foreign files
         raise _unreadable(what, p, e) from e

@@ -8,6 +8,7 @@ per-channel statistic, so it broadcasts against tokens ``[B, L, D]``.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import einops
@@ -103,16 +104,27 @@ def _squeeze_leading(a: np.ndarray) -> np.ndarray:
 
 
 def _load_torch_stats(path: Path) -> dict:
+    """A ``stat.pt`` read with torch's weights-only unpickler (tensors and plain containers): a file that
+    needs more (numpy arrays, other classes) is refused, as unpickling it could run code."""
     try:
-        import torch
+        import torch  # noqa: F401
     except ImportError as e:
         raise InvalidInputError(
             f"reading {path} needs torch (pip install torch), or save the statistics as .npz with keys mean, var"
         ) from e
+    from rae_nwm_jax.convert.torch_io import UntrustedCheckpointError, load_torch_file
+
     try:
-        stats = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for a corrupt or non-torch file
-        raise InvalidInputError(f"could not read latent statistics {path} as a torch file: {e}") from e
+        stats = load_torch_file(path, "latent statistics")
+    except UntrustedCheckpointError as e:
+        needs = re.search(r"GLOBAL ([\w.]+)", e.reason)
+        raise InvalidInputError(
+            f"latent statistics {path}: refused to open it: it holds Python objects beyond tensors and plain "
+            f"containers{f' ({needs.group(1)})' if needs else ''}, and unpickling those can run code. The statistics "
+            "must be a stat.pt of tensors ({'mean': tensor, 'var': tensor}, as the authors ship it) or an .npz with "
+            "arrays mean and var: re-save this file as one of those from Python you trust, e.g. with "
+            "rae_nwm_jax.encoders.latent_stats.save_stats"
+        ) from None
     if not isinstance(stats, dict):
         raise InvalidInputError(f"latent statistics {path} hold a {type(stats).__name__}, expected a dict with mean, var")
     return {k: v.float().numpy() for k, v in stats.items() if v is not None and hasattr(v, "numpy")}
