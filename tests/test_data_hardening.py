@@ -133,6 +133,13 @@ def test_recon_folder_of_only_hidden_files_is_an_error_that_says_so(tmp_path, ca
     assert "1 hidden" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("bad", ["0", "-1"])
+def test_recon_max_files_zero_or_negative_is_refused_not_dropping_files(tmp_path, capsys, bad):
+    _recon_folder(tmp_path)  # --max-files -1 used to drop the last file, 0 every file, with exit 0
+    assert _exit_code(["prepare", "recon", tmp_path / "raw", tmp_path / "out", "--max-files", bad]) == 2
+    assert "--max-files" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
 def test_prepare_recon_help_names_the_hdf5_keys_and_the_rate(capsys):
     with pytest.raises(SystemExit):
         cli.main(["prepare", "recon", "--help"])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from rae_nwm_jax.options import finite, option, positive
+from rae_nwm_jax.options import count, finite, option, positive
 from rae_nwm_jax.runners import RunResult
 
 MIN_LENGTH_HELP = ("trajectories with fewer frames are dropped and counted (8 = 2 s at 4 Hz; training also needs "
@@ -26,7 +26,7 @@ class PrepareReconJob:
     out: str = option(help="dataset folder to write, e.g. data/recon (resumes: finished trajectories are kept)",
                       positional=True, path="dir")
     min_length: int = option(8, MIN_LENGTH_HELP)
-    max_files: int | None = option(None, "process only the first N files (sorted by name)", type=int)
+    max_files: int | None = option(None, "process only the first N files (sorted by name)", type=count)
     on_bad_input: str = option("skip", POLICY_HELP, choices=("skip", "error"))
 
 
