@@ -343,5 +343,6 @@ class TokenCache:
         # One conversion per read: the check looks at the returned array (float32 by default).
         if not np.isfinite(out if self.out_dtype is not None else out.astype(np.float32)).all():
             raise DataError("nonfinite_tokens", self.root / traj.dataset / f"{traj.name}.npy",
-                            f"frames {list(np.asarray(times).ravel())} hold NaN/inf tokens; run cache-tokens again, which re-encodes it")
+                            f"frames {list(np.asarray(times).ravel())} hold NaN/inf tokens; run cache-tokens again, "
+                            "which re-encodes it")
         return out

@@ -21,8 +21,8 @@ class PrepareReconJob:
     raw: str = option(help="RECON download: a folder holding recon_release/*.hdf5 (or the .hdf5 files). Each file "
                       "is one trajectory read from jackal/position (T, 3) or (T, 2) metres, jackal/yaw (T,) or (T, 1) "
                       "radians and images/rgb_left (T JPEGs); frames are taken as recorded, not resampled, so they "
-                      "must be at the NWM format's 4 Hz (NoMaD's process_recon.py resamples nothing either). Hidden files (macOS ._*.hdf5) are skipped "
-                      "and counted", positional=True)
+                      "must be at the NWM format's 4 Hz (NoMaD's process_recon.py resamples nothing either). Hidden "
+                      "files (macOS ._*.hdf5) are skipped and counted", positional=True)
     out: str = option(help="dataset folder to write, e.g. data/recon (resumes: finished trajectories are kept)",
                       positional=True, path="dir")
     min_length: int = option(8, MIN_LENGTH_HELP)
