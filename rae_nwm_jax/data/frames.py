@@ -91,12 +91,14 @@ def resize_taps(in_size: int, out_size: int, offset: int = 0, valid: int | None 
 
 
 def _resample(x, index, weight, axis: int, xp):
-    """One Pillow pass along ``axis`` of int32 ``x``: ``clip((sum(x[index] * weight) + 2**21) >> 22, 0, 255)``."""
+    """One Pillow pass along ``axis`` of ``x`` (uint8 or int32 in 0..255):
+    ``clip((sum(x[index] * weight) + 2**21) >> 22, 0, 255)`` in int32 (no overflow: the weights are
+    >= 0 and sum to about ``2**22``). Only the gathered taps are widened to int32, never the frame."""
     shape = [1] * x.ndim
     shape[axis] = index.shape[0]
     acc = None
     for k in range(index.shape[1]):
-        term = xp.take(x, index[:, k], axis=axis) * weight[:, k].reshape(shape)
+        term = xp.take(x, index[:, k], axis=axis).astype(xp.int32) * weight[:, k].reshape(shape)
         acc = term if acc is None else acc + term
     return xp.clip(xp.right_shift(acc + (1 << (PRECISION_BITS - 1)), PRECISION_BITS), 0, 255)
 
@@ -117,7 +119,6 @@ def prepare_frames(frames, size: int, xp=np):
     if crop_h < 1 or crop_w < 1:
         raise InvalidInputError(f"a {height}x{width} camera frame is too small for the 4:3 centre crop "
                                 f"(it would keep {crop_h}x{crop_w} pixels)")
-    x = frames.astype(xp.int32)
-    x = _resample(x, *resize_taps(crop_w, size, left, width), axis=x.ndim - 2, xp=xp)
-    x = _resample(x, *resize_taps(crop_h, size, top, height), axis=x.ndim - 3, xp=xp)
+    x = _resample(frames, *resize_taps(crop_w, size, left, width), axis=frames.ndim - 2, xp=xp)
+    x = _resample(x, *resize_taps(crop_h, size, top, height), axis=frames.ndim - 3, xp=xp)
     return x.astype(xp.uint8)
