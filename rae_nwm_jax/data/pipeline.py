@@ -116,8 +116,8 @@ def open_source(
     ``split_root``: where ``<dataset>/<split>/traj_names.txt`` live (default
     ``nwm_format.default_split_root``). ``token_cache``: a ``token_cache.TokenCache`` (or its
     directory); trajectories missing from it are bad input (kind ``missing_tokens``).
-    ``spacings``: ``metric_waypoint_spacing`` overrides per dataset (metres, finite and > 0). ``policy``: "error" or "skip"
-    (``errors``); skips while indexing and while reading frames are counted in ``source.log``.
+    ``spacings``: ``metric_waypoint_spacing`` overrides per dataset (metres, finite and > 0). ``policy``:
+    "error" or "skip" (``errors``); skips while indexing and while reading frames are counted in ``source.log``.
     """
     spacings = spacings or {}
     if not isinstance(spacings, dict):
