@@ -58,6 +58,7 @@ class WorldModel:
     normalized_tokens: bool | None = None  # trained on RAE-normalized tokens (None: not recorded)
     source: str = ""  # what was loaded: the folder, or the training step and which weights
     sampler: SamplerConfig | None = None  # the sampler the model was made for (a distilled student's), if recorded
+    encoder: dict | None = None  # the identity of the encoder its training tokens came from (None: not recorded)
 
     @property
     def apply_fn(self):
@@ -131,13 +132,14 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
                           source=f"PyTorch checkpoint {p} ({kind} weights)")
     if store.is_world_model_dir(p):
         return WorldModel(*store.load_world_model(p), normalized_tokens=store.token_normalization(p),
-                          source=f"world-model folder {p}")
-    from rae_nwm_jax.train.checkpoint import load_trained_world_model, trained_sampler, trained_token_normalization
+                          source=f"world-model folder {p}", encoder=store.token_encoder(p))
+    from rae_nwm_jax.train.checkpoint import (load_trained_world_model, trained_encoder, trained_sampler,
+                                              trained_token_normalization)
 
     kind = "ema" if weights == "ema" else "params"
     cfg, variables, step = load_trained_world_model(p, weights=kind)
     recorded = trained_sampler(p)
-    return WorldModel(cfg, variables, normalized_tokens=trained_token_normalization(p),
+    return WorldModel(cfg, variables, normalized_tokens=trained_token_normalization(p), encoder=trained_encoder(p),
                       sampler=SamplerConfig(recorded["method"], int(recorded["num_steps"])) if recorded else None,
                       source=f"training checkpoint {step} (step {step.name}, {'EMA' if kind == 'ema' else 'raw'} weights)")
 
@@ -156,6 +158,26 @@ def check_token_normalization(wm: WorldModel, tokens_normalized: bool | None, so
         f"{source} gives {kind[tokens_normalized]} tokens but the world model was trained on "
         f"{kind[wm.normalized_tokens]} ones: use the encoder statistics the model was trained with "
         f"(--stats), or pass {flag} to evaluate anyway")
+
+
+class EncoderMismatch(InvalidInputError):
+    """Tokens from another encoder than the one the world model was trained on."""
+
+
+def check_encoder(wm: WorldModel, identity: dict | None, source: str, flag: str = "--ignore-encoder") -> None:
+    """Refuse tokens of an encoder other than the one the model's training tokens came from, when
+    both are known (``data.token_cache.encoder_identity``: the config, weights and statistics
+    digests; the folder path is not compared, so a copied encoder passes)."""
+    if wm.encoder is None or identity is None:
+        return
+    from rae_nwm_jax.data.token_cache import encoder_difference
+
+    why = encoder_difference(wm.encoder, identity)
+    if why is not None:
+        why = why.replace("cache built from", "the model was trained on tokens of").replace("cache: ", "model: ")
+        raise EncoderMismatch(f"{source} comes from another encoder than the world model's training tokens "
+                              f"({wm.source}): {why}. Use that encoder (or a cache built with it), or pass {flag} "
+                              "to go on anyway")
 
 
 def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: int | None = RAE_IMAGE_SIZE,

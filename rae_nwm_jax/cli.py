@@ -3,8 +3,9 @@
 Every command is a job dataclass and a runner in ``rae_nwm_jax.runners``; its flags, defaults and
 help come from the dataclass fields (``rae_nwm_jax.options``), so nothing here restates a default.
 Only the chosen command's module is imported, so ``rae-nwm --help`` stays fast. Exit code 2 is for
-the project's own input errors (``rae_nwm_jax.errors.InputError``, and argparse's usage errors);
-anything else is a bug and shows its traceback.
+what the user must change: the project's own input errors (``rae_nwm_jax.errors.InputError``,
+argparse's usage errors), a folder another job holds, a full disk; anything else is a bug and shows
+its traceback.
 """
 
 from __future__ import annotations
@@ -127,6 +128,15 @@ def main(argv: list[str] | None = None) -> int:
             result = run(job)
     except InputError as e:
         print(f"rae-nwm {args.chosen}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        from rae_nwm_jax.orbax_io import is_disk_full
+
+        if not is_disk_full(e):
+            raise
+        where = f" writing {e.filename}" if getattr(e, "filename", None) else ""
+        print(f"rae-nwm {args.chosen}: error: the disk is full{where} ({e.strerror or e}); free space (or choose "
+              "another output folder) and run the same command again: what was finished is kept", file=sys.stderr)
         return 2
     if result.text:
         print(result.text)

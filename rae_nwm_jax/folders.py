@@ -121,7 +121,7 @@ def restore_arrays(folder, kind: str, target=None):
     and dtypes the restore follows (None: as saved)."""
     import orbax.checkpoint as ocp
 
-    from rae_nwm_jax.orbax_reads import orbax_read
+    from rae_nwm_jax.orbax_io import orbax_read
 
     sub, name, command = Path(folder) / KINDS[kind][0], KINDS[kind][1], KINDS[kind][2]
     try:

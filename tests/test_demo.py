@@ -100,10 +100,13 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
     # The random encoder has no RAE statistics: the demo caches raw tokens, said so in the cache, and
     # training records it, so eval/plan/navigate accept the pair.
     from rae_nwm_jax.data.token_cache import TokenCache
-    from rae_nwm_jax.train.checkpoint import trained_token_normalization
+    from rae_nwm_jax.train.checkpoint import trained_encoder, trained_token_normalization
 
     assert TokenCache(out / "tokens" / "cache").normalized is False
     assert trained_token_normalization(out / "train_flow") is False
+    # ... and the encoder the tokens came from (by content digests), which eval/plan/serve check.
+    assert trained_encoder(out / "train_flow") == TokenCache(out / "tokens" / "cache").encoder
+    assert set(trained_encoder(out / "train_flow")) >= {"config_sha256", "weights_sha256", "stats_sha256"}
     assert '"num_steps": 4' in report  # the exact configs are in the report
     # Every claim row (paired difference, interval, verdict) is metrics.json's, over both seeds.
 

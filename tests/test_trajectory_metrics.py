@@ -194,3 +194,36 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
         loaded = load_world_model(tmp_path / "work")
     assert loaded.cfg == wm
     jax.tree.map(np.testing.assert_array_equal, loaded.variables, variables)
+
+
+def test_plan_refuses_a_cache_from_another_encoder_than_the_models_training_tokens(tmp_path, capsys):
+    """A checkpoint records the encoder its training tokens came from; a cache of another encoder of
+    the same width (which would plan on meaningless tokens, silently) is refused naming what differs,
+    the same encoder copied elsewhere is accepted, and --ignore-encoder is the explicit opt-out."""
+    import jax
+
+    from rae_nwm_jax.cli import main
+    from rae_nwm_jax.configs import load_config
+    from rae_nwm_jax.data import nwm_format, token_cache
+    from rae_nwm_jax.model.store import save_world_model
+    from rae_nwm_jax.model.world_model import abstract_variables, config_from_dict
+
+    wm = config_from_dict(load_config("tiny_cpu"), "tiny_cpu")
+    rng = np.random.default_rng(0)
+    variables = jax.tree.map(lambda s: 0.1 * rng.normal(size=s.shape).astype(np.float32), abstract_variables(wm))
+    trained_on = {"path": "/enc/a", "config_sha256": "c", "weights_sha256": "w-a", "stats_sha256": None}
+    save_world_model(tmp_path / "wm", wm, variables, tokens={"normalized": False, "encoder": trained_on})
+    data = tmp_path / "data"
+    nwm_format.write_synthetic_dataset(data, "recon", 2, 10, image_hw=(12, 16), num_test=1)
+    args = ["--data", str(data), "--dataset", "recon", "--traj-sampler", "line", "--samples", "4", "--elites", "2",
+            "--horizon", "2", "--sampler-steps", "1", "--every", "2", "--batch", "2", "--max-problems", "1"]
+    for name, ident in (("other", {**trained_on, "weights_sha256": "w-b"}), ("copy", {**trained_on, "path": "/b"})):
+        token_cache.cache_tokens(data, tmp_path / name, lambda x: np.ones((len(x), 16, 32), np.float32),
+                                 encoder_id=ident, image_size=8, batch_size=5, progress=False)
+    plan = ["plan", "--checkpoint", str(tmp_path / "wm"), *args]
+    assert main([*plan, "--cache", str(tmp_path / "other"), "--out", str(tmp_path / "p1")]) == 2
+    err = capsys.readouterr().err
+    assert "weights_sha256 differs" in err and "/enc/a" in err and "--ignore-encoder" in err, err
+    assert not (tmp_path / "p1").exists()
+    assert main([*plan, "--cache", str(tmp_path / "copy"), "--out", str(tmp_path / "p2")]) == 0
+    assert main([*plan, "--cache", str(tmp_path / "other"), "--out", str(tmp_path / "p3"), "--ignore-encoder"]) == 0

@@ -310,6 +310,11 @@ class TokenCache:
         return None if stats is ... else stats is not None
 
     @property
+    def encoder(self) -> dict | None:
+        """The identity of the encoder the tokens came from (:func:`encoder_identity`), as indexed."""
+        return self.index.get("encoder")
+
+    @property
     def token_shape(self) -> tuple[int, int]:
         return tuple(self.index["token_shape"])
 

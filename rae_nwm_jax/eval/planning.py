@@ -22,6 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval import plots
@@ -138,33 +139,43 @@ def load_problem_trajectories(data_root, dataset: str, problems, *, cache, spaci
 
 def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, context: int = 4,
                       every: int = 8, batch_size: int = 8, max_problems: int | None = None, mesh=None,
-                      starts=None, score: PlanningScore | None = None) -> PlanningRun:
+                      starts=None, score: PlanningScore | None = None, journal=None,
+                      progress: bool = True) -> PlanningRun:
     """CEM-plan every problem of ``trajectories`` (or the problems ``starts [M, 2]`` of (trajectory, t))
     toward the frame ``cfg.horizon`` ahead.
 
     Problems go through ``planning.cem.plan_sharded`` in batches of ``batch_size`` (the last batch
     padded, so the planner compiles once); batch ``i`` uses ``fold_in(key, i)``. ``score``: a CEM
-    score other than the DINO distance (e.g. :func:`lpips_planning_score`).
+    score other than the DINO distance (e.g. :func:`lpips_planning_score`). ``journal``: an
+    ``eval.journal.Journal`` that keeps each finished batch on disk (and gives back the batches a
+    stopped run with the same settings finished).
     """
     from rae_nwm_jax.planning.cem import plan_sharded
 
     starts = _starts(trajectories, cfg, context, every, max_problems, starts)
     mu0, sigma0 = prior.arrays(cfg.num_control_points)
     out: dict[str, list] = {}
-    for i, b in enumerate(range(0, len(starts), batch_size)):
+    batches = list(enumerate(range(0, len(starts), batch_size)))
+    for i, b in tqdm(batches, desc="plan", unit="batch", disable=not progress or len(batches) < 2,
+                     dynamic_ncols=True):
         idx = starts[b:b + batch_size]
         m = len(idx)
-        padded = np.concatenate([idx, np.repeat(idx[-1:], batch_size - m, axis=0)])
-        ctx, goal, gt, gt_yaw = planning_batch(trajectories, padded, cfg.horizon, context)
-        scoring = {} if score is None else {
-            "score_fn": score.fn, "score_variables": score.variables,
-            "score_inputs": None if score.inputs is None else score.inputs(trajectories, padded, cfg.horizon)}
-        res = plan_sharded(variables, ctx, goal, mu0, sigma0, jax.random.fold_in(key, i),
-                           rollout_fn=rollout_fn, cfg=cfg, mesh=mesh, **scoring)
-        metrics = trajectory_metrics(res.trajectory, gt, res.final_yaw, gt_yaw)
-        metrics |= {"score": np.asarray(res.score), "trajectory": np.asarray(res.trajectory), "truth": gt}
+        metrics = journal.get(f"batch {i}") if journal is not None else None
+        if metrics is None:
+            padded = np.concatenate([idx, np.repeat(idx[-1:], batch_size - m, axis=0)])
+            ctx, goal, gt, gt_yaw = planning_batch(trajectories, padded, cfg.horizon, context)
+            scoring = {} if score is None else {
+                "score_fn": score.fn, "score_variables": score.variables,
+                "score_inputs": None if score.inputs is None else score.inputs(trajectories, padded, cfg.horizon)}
+            res = plan_sharded(variables, ctx, goal, mu0, sigma0, jax.random.fold_in(key, i),
+                               rollout_fn=rollout_fn, cfg=cfg, mesh=mesh, **scoring)
+            metrics = trajectory_metrics(res.trajectory, gt, res.final_yaw, gt_yaw)
+            metrics |= {"score": np.asarray(res.score), "trajectory": np.asarray(res.trajectory), "truth": gt}
+            metrics = {name: np.asarray(v)[:m] for name, v in metrics.items()}
+            if journal is not None:
+                journal.put(f"batch {i}", metrics)
         for name, v in metrics.items():
-            out.setdefault(name, []).append(v[:m])
+            out.setdefault(name, []).append(v)
     out = {name: np.concatenate(v) for name, v in out.items()}
     return PlanningRun(out, out.pop("trajectory"), out.pop("truth"), starts)
 
@@ -206,14 +217,14 @@ def baseline_metrics(baseline: dict) -> dict[str, np.ndarray]:
 
 def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, label: str = "CEM + world model",
                      context: int = 4, every: int = 8, batch_size: int = 8, max_problems: int | None = None,
-                     mesh=None, starts=None, score: PlanningScore | None = None
+                     mesh=None, starts=None, score: PlanningScore | None = None, journal=None
                      ) -> tuple[dict[str, dict[str, float]], PlanningRun]:
     """CEM with the world model (key ``fold_in(key, 0)``) and both baselines (``fold_in(key, 1)``) on
     the same problems: table rows ``{planner: mean metrics}`` (baselines have no score: NaN) and the
-    world model's :class:`PlanningRun`."""
+    world model's :class:`PlanningRun`. ``journal``: as :func:`evaluate_planning`'s."""
     run = evaluate_planning(variables, trajectories, rollout_fn=rollout_fn, cfg=cfg, prior=prior,
                             key=jax.random.fold_in(key, 0), context=context, every=every, batch_size=batch_size,
-                            max_problems=max_problems, mesh=mesh, starts=starts, score=score)
+                            max_problems=max_problems, mesh=mesh, starts=starts, score=score, journal=journal)
     rows = {label: summarize(run.metrics)}
     base = planning_baselines(trajectories, cfg, prior, jax.random.fold_in(key, 1), context=context, every=every,
                               max_problems=max_problems, starts=starts)

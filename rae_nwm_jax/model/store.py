@@ -28,6 +28,12 @@ def token_normalization(path) -> bool | None:
     return None if value is None else bool(value)
 
 
+def token_encoder(path) -> dict | None:
+    """``config.json``'s ``tokens.encoder``: the identity of the encoder the training tokens came from."""
+    value = read_config(path).get("tokens", {}).get("encoder")
+    return value if isinstance(value, dict) else None
+
+
 def save_world_model(out_dir: str | Path, cfg: WorldModelConfig, variables: dict,
                      provenance: Provenance | None = None, **meta) -> Path:
     """Write ``out_dir``; ``meta`` entries go into ``config.json`` beside ``model`` (e.g.

@@ -12,6 +12,7 @@ parses flags into the job and prints ``result.text``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 
@@ -25,3 +26,18 @@ class RunResult:
     paths: list[Path] = dataclasses.field(default_factory=list)
     text: str = ""
     objects: dict = dataclasses.field(default_factory=dict)  # what is not JSON (e.g. the planning run), for notebooks
+
+
+def runner(fn):
+    """Mark a ``run_*(job)`` function: the job's output folders and files (fields declared with
+    ``option(path=...)``) are checked before any work (``rae_nwm_jax.outputs``), from the command
+    line and from Python alike."""
+
+    @functools.wraps(fn)
+    def run(job):
+        from rae_nwm_jax.outputs import check_job_outputs
+
+        check_job_outputs(job)
+        return fn(job)
+
+    return run

@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from rae_nwm_jax.options import count, option
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 from rae_nwm_jax.runners.evaluate import TRUST_HELP
 
 LICENSE_HELP = ("license field of the model card (a Hugging Face identifier, e.g. apache-2.0, mit); default: the "
@@ -21,6 +21,7 @@ class ParamsJob:
     config: str = option("rae_nwm_b", "config name (rae_nwm_jax/configs) or a path to a .py file")
 
 
+@runner
 def run_params(job: ParamsJob) -> RunResult:
     import contextlib
     import io
@@ -50,6 +51,7 @@ class ConvertDinov2Job:
     license: str | None = option(None, LICENSE_HELP)
 
 
+@runner
 def run_convert_dinov2(job: ConvertDinov2Job) -> RunResult:
     from rae_nwm_jax.convert.hf_dinov2 import convert_dinov2
 
@@ -69,6 +71,7 @@ class ConvertDecoderJob:
     trust_checkpoint: bool = option(False, TRUST_HELP)
 
 
+@runner
 def run_convert_decoder(job: ConvertDecoderJob) -> RunResult:
     from rae_nwm_jax.convert.torch_rae_decoder import convert_rae_decoder_to_dir
 
@@ -91,6 +94,7 @@ class ConvertRaenwmJob:
     trust_checkpoint: bool = option(False, TRUST_HELP)
 
 
+@runner
 def run_convert_raenwm(job: ConvertRaenwmJob) -> RunResult:
     from rae_nwm_jax.convert.torch_raenwm import convert_raenwm_to_dir
 
@@ -111,6 +115,7 @@ class ExportRaenwmJob:
     trust_checkpoint: bool = option(False, TRUST_HELP)
 
 
+@runner
 def run_export_raenwm(job: ExportRaenwmJob) -> RunResult:
     from rae_nwm_jax.api import load_world_model
     from rae_nwm_jax.convert.torch_raenwm import export_raenwm

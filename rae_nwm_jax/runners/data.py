@@ -7,7 +7,7 @@ from pathlib import Path
 
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.options import option
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 
 
 def require_statistics(encoder, unnormalized: bool, how: str, where: str = "") -> None:
@@ -34,6 +34,7 @@ class CollectMiniworldJob:
     height: int = option(240, "render height")
 
 
+@runner
 def run_collect_miniworld(job: CollectMiniworldJob) -> RunResult:
     from rae_nwm_jax.data.miniworld import collect
 
@@ -56,6 +57,7 @@ class EncodeJob:
     batch_size: int = option(16, "images per encoder call")
 
 
+@runner
 def run_encode(job: EncodeJob) -> RunResult:
     import numpy as np
 
@@ -86,6 +88,7 @@ class DecodeJob:
     batch_size: int = option(8, "token frames per decoder call")
 
 
+@runner
 def run_decode(job: DecodeJob) -> RunResult:
     from rae_nwm_jax.encoders.rae_decoder import decode_token_file
 
@@ -112,6 +115,7 @@ class CacheTokensJob:
                                 "expect normalized ones; by default missing statistics are an error)")
 
 
+@runner
 def run_cache_tokens(job: CacheTokensJob) -> RunResult:
     from rae_nwm_jax.data import token_cache
     from rae_nwm_jax.api import load_encoder

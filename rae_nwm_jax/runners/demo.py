@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 from rae_nwm_jax.options import option
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 
 
 @dataclasses.dataclass(frozen=True)
@@ -21,6 +21,7 @@ class DemoJob:
                                         flag="--set", nargs="append")
 
 
+@runner
 def run_demo_job(job: DemoJob) -> RunResult:
     from rae_nwm_jax.demo import run_demo
 

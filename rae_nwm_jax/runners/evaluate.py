@@ -11,7 +11,7 @@ from rae_nwm_jax.eval.open_loop import PredictionConfig
 from rae_nwm_jax.flow.samplers import METHODS
 from rae_nwm_jax.options import count, option, positive
 from rae_nwm_jax.planning.cem import CEMConfig
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 
 RECORDED = "(default: the model's recorded sampler, e.g. a DINO-Reg model's dino_reg, else euler)"
 SAMPLER_HELP = "sampler of each prediction " + RECORDED
@@ -19,6 +19,8 @@ STEPS_HELP = "sampler steps per prediction (default: the model's recorded sample
 SHIFT_HELP = ("time-grid shift of the sampler (default: the model's recorded one, else sqrt(tokens x channels / "
               "4096)); bench/RESULTS.md section 7 has a measured search, e.g. dpm2m 8 steps at shift 3")
 CHECKPOINT_HELP = "converted world-model folder, training workdir, or the authors' .pth.tar"
+ENCODER_HELP = ("go on when the tokens come from another encoder (config, weights or statistics) than the one the "
+                "world model's training tokens came from (by default an error when both are recorded)")
 NORM_HELP = ("go on when the tokens' RAE normalization differs from the one the world model was trained on "
              "(by default an error)")
 TRUST_HELP = ("open a PyTorch checkpoint with the full unpickler, which runs any code the file carries; "
@@ -51,6 +53,7 @@ class PlanJob:
     weights: str = option("ema", "ema | params (workdir) | model (PyTorch checkpoint)")
     trust_checkpoint: bool = option(False, TRUST_HELP)
     ignore_normalization: bool = option(False, NORM_HELP)
+    ignore_encoder: bool = option(False, ENCODER_HELP)
     split: str = option("test", "split to plan on")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
     spacing: float | None = option(None, "metric_waypoint_spacing (m) override", type=positive)
@@ -76,6 +79,7 @@ class PlanJob:
     seed: int = option(0, "random seed", any_int=True)
 
 
+@runner
 def run_plan(job: PlanJob) -> RunResult:
     if job.score == "lpips" and not (job.decoder and job.pixel_weights):
         raise InputError("--score lpips needs --decoder (to decode predictions) and --pixel-weights (the LPIPS files)")
@@ -83,7 +87,7 @@ def run_plan(job: PlanJob) -> RunResult:
         raise InputError("--decoder / --pixel-weights are only used by --score lpips")
     import jax
 
-    from rae_nwm_jax.api import check_token_normalization, load_world_model
+    from rae_nwm_jax.api import check_encoder, check_token_normalization, load_world_model
     from rae_nwm_jax.data import nwm_format
     from rae_nwm_jax.data.token_cache import TokenCache
     from rae_nwm_jax.eval.planning import (compare_planners, load_problem_trajectories, lpips_planning_score,
@@ -104,8 +108,11 @@ def run_plan(job: PlanJob) -> RunResult:
             outside = len(set(problems.names) - set(nwm_format.read_split(split_root, job.dataset, job.split)))
     score = lpips_planning_score(job.decoder, job.pixel_weights) if job.score == "lpips" else None
     wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
+    cache = TokenCache(job.cache)
     if not job.ignore_normalization:
-        check_token_normalization(wm, TokenCache(job.cache).normalized, f"token cache {job.cache}")
+        check_token_normalization(wm, cache.normalized, f"token cache {job.cache}")
+    if not job.ignore_encoder:
+        check_encoder(wm, cache.encoder, f"token cache {job.cache}")
     prior = get_prior(job.prior or (job.dataset if job.dataset in PRIORS else "default"))
     if problems is None:
         starts = None
@@ -150,6 +157,7 @@ class EvalJob:
     out: str = option(help="output directory: open_loop.{json,md} and PNG curves", path="dir")
     trust_checkpoint: bool = option(False, TRUST_HELP)
     ignore_normalization: bool = option(False, NORM_HELP)
+    ignore_encoder: bool = option(False, ENCODER_HELP)
     cache: str | None = option(None, "token cache (`rae-nwm cache-tokens`); else frames are encoded with --encoder")
     encoder: str | None = option(None, "encoder folder: tokens without --cache, and re-encoding with --decoder")
     stats: str | None = option(None, "RAE latent statistics for --encoder")
@@ -182,6 +190,7 @@ class EvalJob:
     seed: int = option(0, "random seed", any_int=True)
 
 
+@runner
 def run_eval(job: EvalJob) -> RunResult:
     import jax
 
@@ -211,14 +220,22 @@ def run_eval(job: EvalJob) -> RunResult:
         from rae_nwm_jax.eval.pixel_metrics import load_metrics
 
         image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics)
-    if not job.ignore_normalization:
-        from rae_nwm_jax.api import check_token_normalization
-        from rae_nwm_jax.data.token_cache import TokenCache
+    from rae_nwm_jax.api import check_encoder, check_token_normalization
+    from rae_nwm_jax.data.token_cache import TokenCache, encoder_identity
 
-        if job.cache is not None:
-            check_token_normalization(wm, TokenCache(job.cache).normalized, f"token cache {job.cache}")
-        else:
+    if job.cache is not None:
+        cache = TokenCache(job.cache)
+        if not job.ignore_normalization:
+            check_token_normalization(wm, cache.normalized, f"token cache {job.cache}")
+        if not job.ignore_encoder:
+            check_encoder(wm, cache.encoder, f"token cache {job.cache}")
+    else:
+        if not job.ignore_normalization:
             check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
+        if not job.ignore_encoder:
+            from rae_nwm_jax.hub import resolve
+
+            check_encoder(wm, encoder_identity(resolve(job.encoder, "encoder"), job.stats), f"encoder {job.encoder}")
     encode_fn = encoder.encode if encoder else None
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
                               split_root=job.split_root, spacing=job.spacing)

@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 
 from rae_nwm_jax.options import option
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +28,7 @@ class PlanMemoryJob:
     json: str | None = option(None, "also write the figures to this .json file", path="file")
 
 
+@runner
 def run_plan_memory(job: PlanMemoryJob) -> RunResult:
     import os
 

@@ -8,11 +8,11 @@ import dataclasses
 from rae_nwm_jax.eval.navigation import NavConfig
 from rae_nwm_jax.options import count, option
 from rae_nwm_jax.planning.cem import CEMConfig
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 from rae_nwm_jax.errors import UnknownKeyError
 from rae_nwm_jax.flow.samplers import METHODS
 from rae_nwm_jax.options import positive
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRUST_HELP, _text
+from rae_nwm_jax.runners.evaluate import CEM_FLAGS, ENCODER_HELP, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRUST_HELP, _text
 
 POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
@@ -25,6 +25,7 @@ class NavigateJob:
     out: str = option(help="output directory: navigation.{json,md}", path="dir")
     trust_checkpoint: bool = option(False, TRUST_HELP)
     ignore_normalization: bool = option(False, NORM_HELP)
+    ignore_encoder: bool = option(False, ENCODER_HELP)
     stats: str | None = option(None, "RAE latent statistics for --encoder")
     nav: NavConfig = option(NavConfig(), flags={
         "env": ("--env", "MiniWorld environment"),
@@ -54,10 +55,11 @@ class NavigateJob:
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
 
 
+@runner
 def run_navigate(job: NavigateJob) -> RunResult:
     import jax
 
-    from rae_nwm_jax.api import check_token_normalization, load_encoder, load_world_model
+    from rae_nwm_jax.api import check_encoder, check_token_normalization, load_encoder, load_world_model
     from rae_nwm_jax.eval import navigation as nav
     from rae_nwm_jax.planning.cem import WorldModelRollout
     from rae_nwm_jax.planning.trajectory_samplers import get_prior
@@ -74,6 +76,11 @@ def run_navigate(job: NavigateJob) -> RunResult:
         wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
         if not job.ignore_normalization:
             check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
+        if not job.ignore_encoder:
+            from rae_nwm_jax.data.token_cache import encoder_identity
+            from rae_nwm_jax.hub import resolve
+
+            check_encoder(wm, encoder_identity(resolve(job.encoder, "encoder"), job.stats), f"encoder {job.encoder}")
         cfg = dataclasses.replace(cfg, context=wm.cfg.context)
         rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(job.sampler, job.steps, job.sampler_shift))
         make["cem"] = lambda: nav.cem_policy(rollout_fn, wm.variables, cem, prior, cfg.spacing)

@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 
 from rae_nwm_jax.options import count, finite, option, positive
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 
 MIN_LENGTH_HELP = ("trajectories with fewer frames are dropped and counted (8 = 2 s at 4 Hz; training also needs "
                    "context + horizon frames, which the loader checks; NoMaD keeps every piece: 2)")
@@ -34,6 +34,7 @@ def _result(summary, out: str) -> RunResult:
     return RunResult(summary.results(), [Path(out), summary.path], summary.report(out) + f"\nsummary: {summary.path}")
 
 
+@runner
 def run_prepare_recon(job: PrepareReconJob) -> RunResult:
     from rae_nwm_jax.prepare.recon import prepare_recon
 
@@ -68,6 +69,7 @@ class PrepareRosbagJob:
     on_bad_input: str = option("skip", POLICY_HELP, choices=("skip", "error"))
 
 
+@runner
 def run_prepare_rosbag(job: PrepareRosbagJob) -> RunResult:
     from rae_nwm_jax.prepare.rosbag import prepare_bags
 
@@ -96,6 +98,7 @@ class SplitJob:
     force: bool = option(False, "replace existing split files of this dataset")
 
 
+@runner
 def run_split(job: SplitJob) -> RunResult:
     from rae_nwm_jax.prepare.split import write_dataset_split
 

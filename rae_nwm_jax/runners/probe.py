@@ -13,7 +13,7 @@ from rae_nwm_jax.eval.probe import (
 )
 from rae_nwm_jax.eval.probe_features import AUTHORS_DATASETS, ENCODERS
 from rae_nwm_jax.options import option, positive
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 from rae_nwm_jax.runners.evaluate import _text
 
 
@@ -57,6 +57,7 @@ class ProbeJob:
     seed: int = option(0, "random seed", any_int=True)
 
 
+@runner
 def run_probe(job: ProbeJob) -> RunResult:
     from rae_nwm_jax.eval.probe_run import run_probe as probe
 

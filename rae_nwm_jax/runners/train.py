@@ -11,7 +11,7 @@ from pathlib import Path
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.flow.samplers import ODE_METHODS
 from rae_nwm_jax.options import option
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 
 
 class NonFiniteTraining(InputError):
@@ -28,6 +28,7 @@ class TrainJob:
                                         flag="--set", nargs="append")
 
 
+@runner
 def run_train(job: TrainJob) -> RunResult:
     from rae_nwm_jax.train.distributed import maybe_initialize_distributed
 
@@ -43,6 +44,10 @@ def run_train(job: TrainJob) -> RunResult:
     else:
         config = apply_overrides(load_config(job.config), job.overrides)
         workdir = job.workdir or os.path.join("runs", os.path.splitext(os.path.basename(job.config))[0])
+    if job.workdir is None:
+        from rae_nwm_jax.outputs import check_output_dir
+
+        check_output_dir(workdir, "workdir")
     logging.getLogger("rae_nwm_jax").info("distributed: %s; workdir %s", dist, workdir)
     out = train(config, workdir)
     if out["status"] == "nonfinite":
@@ -97,6 +102,7 @@ def distill_config(job: DistillJob) -> dict:
     return apply_overrides(config, job.overrides)
 
 
+@runner
 def run_distill(job: DistillJob) -> RunResult:
     if job.steps < 1 or job.teacher_steps < 1:
         raise InputError("--steps and --teacher-steps must be >= 1")

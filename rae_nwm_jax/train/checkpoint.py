@@ -14,6 +14,7 @@ listed as a step in the first place.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -26,7 +27,7 @@ import jax
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
-from rae_nwm_jax import orbax_reads
+from rae_nwm_jax import orbax_io
 from rae_nwm_jax.errors import InputError, InputFileNotFoundError, InvalidInputError
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,7 @@ class Checkpointer:
 
     def __init__(self, directory: str, keep: int = 3, async_save: bool = True):
         self.directory = os.path.abspath(directory)
+        self._write_failed = False
         self._options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, enable_async_checkpointing=async_save, create=True)
         self._open()
@@ -74,17 +76,36 @@ class Checkpointer:
         return sorted(self.manager.all_steps())
 
     def save(self, step: int, state, data_iterator, config: dict, force: bool = False) -> bool:
-        """Start an async save of ``state`` (a TrainState), ``data_iterator`` (a grain iterator) and ``config``."""
+        """Start an async save of ``state`` (a TrainState), ``data_iterator`` (a grain iterator) and ``config``.
+
+        A full disk (here, or from the previous async save) raises ``orbax_io.DiskFullError`` naming
+        the folder and the checkpoints still intact; the loop stops there and a rerun resumes."""
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(state),
             data=grain.checkpoint.CheckpointSave(data_iterator),
             config=ocp.args.JsonSave(config),
         )
-        return self.manager.save(step, args=args, force=force)
+        with self._writing(f"a checkpoint (noticed at the save of step {step})"):
+            return self.manager.save(step, args=args, force=force)
 
     def wait(self):
         """Block until pending async saves are on disk (before exiting or inspecting files)."""
-        self.manager.wait_until_finished()
+        with self._writing("a checkpoint"):
+            self.manager.wait_until_finished()
+
+    @contextlib.contextmanager
+    def _writing(self, what: str):
+        def kept():
+            steps = self.all_steps()
+            return (f"the checkpoints of steps {steps} are intact and a rerun resumes from step {steps[-1]}" if steps
+                    else "no checkpoint was written yet")  # fmt: skip
+
+        try:
+            with orbax_io.orbax_write(self.directory, what, kept):
+                yield
+        except orbax_io.DiskFullError:
+            self._write_failed = True
+            raise
 
     def restore(self, abstract_state, data_iterator=None, step: int | None = None,
                 config: dict | None = None) -> tuple[int, Any] | None:
@@ -104,7 +125,7 @@ class Checkpointer:
                 raise CheckpointError(f"no checkpoint for step {step} in {self.directory}; available: {steps}")
             steps = [step]
         failures = []
-        orbax_reads.install()
+        orbax_io.install()
         for s in reversed(steps):
             if data_iterator is not None:
                 self._check_data_topology(s)
@@ -127,7 +148,7 @@ class Checkpointer:
                         data=grain.checkpoint.CheckpointRestore(data_iterator)))
                 return s, state
             except Exception as e:  # noqa: BLE001 - any read failure means this step is unusable
-                orbax_reads.failed()
+                orbax_io.failed()
                 path = os.path.join(self.directory, str(s))
                 msg = f"checkpoint {path} is unreadable ({type(e).__name__}: {str(e)[:300]})"
                 log.warning("%s; moving it to %s.corrupt and trying the previous step", msg, path)
@@ -161,8 +182,16 @@ class Checkpointer:
         self._open()
 
     def close(self):
-        self.manager.wait_until_finished()
-        self.manager.close()
+        """Wait for pending saves, then close. After a failed write (already raised) the pending
+        save's same failure is not raised a second time."""
+        failed_before = self._write_failed
+        try:
+            self.wait()
+        except orbax_io.DiskFullError:
+            if not failed_before:
+                raise
+        finally:
+            self.manager.close()
 
     def __enter__(self):
         return self
@@ -218,6 +247,14 @@ def trained_token_normalization(workdir) -> bool | None:
     return None if value is None else bool(value)
 
 
+def trained_encoder(workdir) -> dict | None:
+    """The identity of the encoder whose tokens the run trained on (its config's ``data.encoder``,
+    the token cache's ``data.token_cache.encoder_identity``, recorded at the start of training);
+    None when not recorded (synthetic data, or a run from before it was recorded)."""
+    value = (trained_config(workdir) or {}).get("data", {}).get("encoder")
+    return value if isinstance(value, dict) else None
+
+
 def trained_sampler(workdir) -> dict | None:
     """The sampler a run recorded for its model (``config["sampler"]``, e.g. a distilled student's
     ``{"method": "euler", "num_steps": 4}``; a DINO-Reg run's one-evaluation ``dino_reg``); None when
@@ -246,7 +283,7 @@ def load_trained_world_model(workdir, weights: str = "ema"):
         raise InputFileNotFoundError(f"{d} is neither a world-model folder (config.json + variables/) nor a training "
                                 "workdir (checkpoints/<step>/state + config)")
     failures = []
-    orbax_reads.install()
+    orbax_io.install()
     for step in steps:
         try:
             saved = _saved_config(step)
@@ -259,7 +296,7 @@ def load_trained_world_model(workdir, weights: str = "ema"):
             constants = {k: v for k, v in state["constants"].items() if k != "teacher"}
             leaves = {"params": state["ema_params" if weights == "ema" else "params"], "constants": constants}
         except Exception as e:  # noqa: BLE001 - any read failure means this step is unusable; try the previous
-            orbax_reads.failed()
+            orbax_io.failed()
             failures.append(f"{step} is unreadable ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})")
             continue
         if failures:

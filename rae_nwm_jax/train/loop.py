@@ -21,6 +21,7 @@ import contextlib
 import logging
 import os
 import signal
+import sys
 import time
 from typing import Callable, Iterable
 
@@ -33,6 +34,7 @@ from tqdm import tqdm
 from rae_nwm_jax.configs import check_train_config
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.locks import FolderLockedError, folder_lock
+from rae_nwm_jax.outputs import check_free
 from rae_nwm_jax.train import sharding as shd
 from rae_nwm_jax.train.checkpoint import Checkpointer
 from rae_nwm_jax.train.metrics import MetricWriter
@@ -204,6 +206,22 @@ class _Preemption:
         signal.signal(signal.SIGTERM, self._previous)
 
 
+def _close_all(closers, quiet: bool) -> None:
+    """Call every closer; the first error is raised after all were tried, or, with ``quiet`` (an
+    exception is already on its way out), logged instead."""
+    first = None
+    for close in closers:
+        try:
+            close()
+        except Exception as e:  # noqa: BLE001 -- re-raised below, or logged beside the error in flight
+            if quiet:
+                log.warning("while stopping after an error: %s: %s", type(e).__name__, e)
+            elif first is None:
+                first = e
+    if first is not None:
+        raise first
+
+
 def _say(message: str) -> None:
     """A line the user should always see (process 0), whatever the logging configuration."""
     if jax.process_index() == 0:
@@ -295,9 +313,10 @@ def _train(config: dict, workdir: str, *, model, data_fn, devices, hooks, eval_f
     if config["data"].get("source") == "nwm" and config["data"].get("token_cache"):
         from rae_nwm_jax.data.token_cache import TokenCache
 
-        # Recorded in every checkpoint's config: eval/plan/navigate check their tokens against it.
-        normalized = TokenCache(config["data"]["token_cache"]).normalized
-        config = {**config, "data": {**config["data"], "normalized_tokens": normalized}}
+        # Recorded in every checkpoint's config: eval/plan/navigate/serve check their tokens against
+        # both (the RAE normalization, and the encoder the tokens came from).
+        cache = TokenCache(config["data"]["token_cache"])
+        config = {**config, "data": {**config["data"], "normalized_tokens": cache.normalized, "encoder": cache.encoder}}
     tcfg, mcfg = config["train"], config["mesh"]
     mesh = shd.make_mesh(mcfg, devices)
     _check_grad_accum(tcfg, mesh)
@@ -311,6 +330,11 @@ def _train(config: dict, workdir: str, *, model, data_fn, devices, hooks, eval_f
         return create_train_state(init_fn(key), optimizer)
 
     abstract = jax.eval_shape(init_state, init_key)
+    if jax.process_index() == 0:
+        # One checkpoint must fit beside the ones kept (orbax writes the new one, then deletes the oldest).
+        state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(abstract))
+        check_free(workdir, int(1.2 * state_bytes) + (1 << 20), f"workdir (a checkpoint of this run is "
+                   f"{state_bytes / (1 << 20):.1f} MiB)")
     state_sh = shd.train_state_shardings(abstract, mesh, mcfg, optimizer)
     data_fn = data_fn or make_data_iterator
     data_iter = data_fn(config, "train")
@@ -417,10 +441,10 @@ def _train(config: dict, workdir: str, *, model, data_fn, devices, hooks, eval_f
                     status = "preempted"
                     break
     finally:
-        # Also on an exception: a pending async save is a good state, let it land.
+        # Also on an exception: a pending async save is a good state, let it land. On an exception,
+        # a failure to close (the same full disk, say) must not hide the error that stopped the run.
         progress.close()
-        ckpt.close()
-        writer.close()
+        _close_all((ckpt.close, writer.close), quiet=sys.exc_info()[1] is not None)
     if skipped:
         _say(f"{len(skipped)} non-finite steps were skipped (no update; train.on_nonfinite='skip'): {skipped[:10]}"
              + (" ..." if len(skipped) > 10 else ""))
