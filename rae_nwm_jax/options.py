@@ -21,12 +21,14 @@ _REQUIRED = dataclasses.MISSING
 
 def option(default: Any = _REQUIRED, help: str = "", *, flag: str | None = None, choices=None, type=None,
            positional: bool = False, any_int: bool = False, path: str | None = None, flags: dict | None = None,
-           nargs: str | None = None, **sub_options: dict):
+           nargs: str | None = None, min_free: int | None = None, **sub_options: dict):
     """A job field with its command-line spelling. ``path``: ``"dir"`` or ``"file"`` for outputs that
-    are checked before any work (a file in place of a folder, a missing parent folder).
+    are checked before any work (``rae_nwm_jax.outputs``: writable, and ``min_free`` bytes free on
+    their disk, default ``outputs.MIN_FREE``).
     ``sub_options``: for a config field, per sub-field extras, e.g. ``sampler={"choices": (...)}``."""
     meta = {"help": help, "flag": flag, "choices": choices, "type": type, "positional": positional,
-            "any_int": any_int, "path": path, "flags": flags, "nargs": nargs, **sub_options}  # fmt: skip
+            "any_int": any_int, "path": path, "flags": flags, "nargs": nargs, "min_free": min_free,
+            **sub_options}  # fmt: skip
     if default is _REQUIRED:
         return dataclasses.field(metadata=meta)
     if dataclasses.is_dataclass(default) or isinstance(default, (list, dict)):

@@ -107,7 +107,8 @@ def check_job_outputs(job) -> None:
         if kind is None or value is None:
             continue
         what = f"--{f.name.replace('_', '-')}" if not f.metadata.get("positional") else f.name.upper()
+        need = MIN_FREE if f.metadata.get("min_free") is None else f.metadata["min_free"]
         if kind == "dir":
-            check_output_dir(value, what)
+            check_output_dir(value, what, need)
         elif kind == "file":
-            check_output_file(value, what)
+            check_output_file(value, what, need)

@@ -50,3 +50,22 @@ def count_compilations():
         yield events
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+
+
+@contextlib.contextmanager
+def mounted_tmpfs(path, size: str = "1m", readonly: bool = False):
+    """A tmpfs of ``size`` mounted at ``path`` (created) while the block runs: a real read-only or
+    full disk for the output and disk-full tests. Needs root (CI and this project's machines run as
+    root); elsewhere the test is skipped with the reason."""
+    import os
+    import subprocess
+
+    os.makedirs(path, exist_ok=True)
+    opts = f"size={size}" + (",ro" if readonly else "")
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {res.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)

@@ -8,7 +8,8 @@ key, e.g. ``fold_in(key, batch)``, so a resumed run gives the same numbers as an
 other settings start the journal over. The finished report replaces the journal
 (:meth:`Journal.finish`).
 
-Float32 values survive the round trip exactly (a float32 is a float64, and JSON keeps float64).
+Values survive the round trip exactly: float32 and float64 (JSON keeps a float64's digits), numpy
+arrays (with their dtype) and dicts with integer keys (e.g. frames ahead).
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ log = logging.getLogger(__name__)
 
 def _plain(x):
     if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
+        if all(isinstance(k, str) for k in x):
+            return {k: _plain(v) for k, v in x.items()}
+        return {"__items__": [[_plain(k), _plain(v)] for k, v in x.items()]}  # int keys stay ints
     if isinstance(x, (list, tuple)):
         return [_plain(v) for v in x]
     if isinstance(x, np.ndarray):
@@ -39,10 +42,26 @@ def _restore(x):
     if isinstance(x, dict):
         if "__array__" in x:
             return np.asarray(x["__array__"], dtype=x["dtype"])
+        if "__items__" in x:
+            return {_restore(k): _restore(v) for k, v in x["__items__"]}
         return {k: _restore(v) for k, v in x.items()}
     if isinstance(x, list):
         return [_restore(v) for v in x]
     return x
+
+
+def variables_digest(tree) -> str:
+    """sha256 of a pytree's leaf paths, shapes, dtypes and bytes: which weights a journal was made with."""
+    import hashlib
+
+    import jax
+
+    h = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}:{a.shape}:{a.dtype}".encode())
+        h.update(a.reshape(-1).view(np.uint8))
+    return h.hexdigest()
 
 
 class Journal:

@@ -183,7 +183,7 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
                         cfg: PredictionConfig = PredictionConfig(), *,
                         decode_fn: DecodeFn | None = None, encode_fn: EncodeFn | None = None,
                         image_metrics: Mapping[str, Callable] | None = None,
-                        feature_fns: Mapping[str, Callable] | None = None) -> dict:
+                        feature_fns: Mapping[str, Callable] | None = None, journal=None) -> dict:
     """Direct prediction and sequential rollouts on ``trajs`` (section 6).
 
     Direct: for each horizon ``h`` the logged per-step actions are composed in SE(2) into one
@@ -203,7 +203,8 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
 
     Returns a JSON-able dict ``{"direct": {frames: metrics}, "rollout_<fps>fps": {frames ahead: metrics,
     per-step curves}, "windows": {mode: count}, "skipped": [...]}`` (``rollout_<R>_<fps>fps`` with
-    several rollout lengths).
+    several rollout lengths). ``journal``: an ``eval.journal.Journal`` that keeps each finished
+    horizon and rollout on disk (and gives back those a stopped run with the same settings finished).
     """
     if decode_fn is not None and encode_fn is None:
         raise InvalidInputError("evaluate_prediction: decode_fn needs encode_fn to re-encode the decoded frames")
@@ -232,6 +233,10 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
             results["skipped"].append(f"direct {h} frames: no trajectory has {c + need} frames")
             continue
         results["windows"][f"direct {h}"] = len(wins)
+        done = journal.get(f"direct {h}") if journal is not None else None
+        if done is not None:
+            results["direct"][h] = done
+            continue
         ctx, fut, acts = _gather(trajs, wins, c, h)
         direct = np.asarray(actions_lib.compose_deltas(acts), np.float32)
         gt = fut[:, -1]
@@ -247,6 +252,8 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
         results["direct"][h] = {"seconds": h / FPS, "dino": _mean_std(dists, cfg.per_window),
                                 "copy_last": _mean_std(dino_distance(ctx[:, -1], gt), cfg.per_window),
                                 **(dec.summary() if dec is not None else {})}
+        if journal is not None:
+            journal.put(f"direct {h}", results["direct"][h])
     for ri, r in enumerate(cfg.rollout_lengths):
         wins, need = windows_for(r)
         for fi, fps in enumerate(cfg.rollout_fps):
@@ -255,8 +262,11 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
                 results["skipped"].append(f"{name} ({r} frames): no trajectory has {c + need} frames")
                 continue
             results["windows"][name] = len(wins)
-            results[name] = _evaluate_rollout(apply_fn, variables, trajs, wins, r, fps, cfg,
-                                              jax.random.fold_in(key, 1000 + 10 * ri + fi), make_dec)
+            done = journal.get(name) if journal is not None else None
+            results[name] = done if done is not None else _evaluate_rollout(
+                apply_fn, variables, trajs, wins, r, fps, cfg, jax.random.fold_in(key, 1000 + 10 * ri + fi), make_dec)
+            if journal is not None and done is None:
+                journal.put(name, results[name])
     return results
 
 

@@ -90,6 +90,7 @@ def run_plan(job: PlanJob) -> RunResult:
     from rae_nwm_jax.api import check_encoder, check_token_normalization, load_world_model
     from rae_nwm_jax.data import nwm_format
     from rae_nwm_jax.data.token_cache import TokenCache
+    from rae_nwm_jax.eval.journal import Journal, variables_digest
     from rae_nwm_jax.eval.planning import (compare_planners, load_problem_trajectories, lpips_planning_score,
                                           per_problem, write_planning_report)
     from rae_nwm_jax.eval.trajectories import load_trajectories
@@ -123,10 +124,14 @@ def run_plan(job: PlanJob) -> RunResult:
         starts = pl.problem_starts(problems, [tr.name for tr in trajs], [len(tr) for tr in trajs],
                                    horizon=job.cem.horizon, context=wm.cfg.context, every=job.every)
     sampler = wm.sampler_for(job.sampler, job.sampler_steps, job.sampler_shift)
+    # Each finished batch is on disk at once (a failure late in the run keeps them; a rerun of the same
+    # job on the same model and cache resumes there).
+    journal = Journal(job.out, "plan_metrics", {"job": {k: v for k, v in dataclasses.asdict(job).items() if k != "out"},
+                                                "model": variables_digest(wm.variables), "cache": cache.index})
     rows, run = compare_planners(
         wm.variables, trajs, rollout_fn=WorldModelRollout(wm.apply_fn, sampler),
         cfg=job.cem, prior=prior, key=jax.random.key(job.seed), context=wm.cfg.context, every=job.every,
-        batch_size=job.batch, max_problems=job.max_problems, starts=starts, score=score)
+        batch_size=job.batch, max_problems=job.max_problems, starts=starts, score=score, journal=journal)
     meta = {"problems": len(run.starts), "score": job.score, "problem_list": str(source) if source else None,
             # Trajectories of the problem list that the split's traj_names.txt does not list (e.g. NWM's
             # sacson navigation_eval.pkl names RAE-NWM training trajectories).
@@ -137,6 +142,7 @@ def run_plan(job: PlanJob) -> RunResult:
             "seed": job.seed, "per_problem": per_problem(run)}
     paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
                                   f"{len(run.starts)} problems", run=run, meta=meta)
+    journal.finish()
     objects = {"run": run, "trajectories": trajs, "world_model": wm}
     return RunResult({"metrics": rows, **meta}, list(paths.values()), _text(paths), objects)
 
@@ -222,28 +228,34 @@ def run_eval(job: EvalJob) -> RunResult:
         image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics)
     from rae_nwm_jax.api import check_encoder, check_token_normalization
     from rae_nwm_jax.data.token_cache import TokenCache, encoder_identity
+    from rae_nwm_jax.hub import resolve
 
     if job.cache is not None:
         cache = TokenCache(job.cache)
+        tokens = cache.index  # what the journal's results depend on
         if not job.ignore_normalization:
             check_token_normalization(wm, cache.normalized, f"token cache {job.cache}")
         if not job.ignore_encoder:
             check_encoder(wm, cache.encoder, f"token cache {job.cache}")
     else:
+        tokens = encoder_identity(resolve(job.encoder, "encoder"), job.stats)
         if not job.ignore_normalization:
             check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
         if not job.ignore_encoder:
-            from rae_nwm_jax.hub import resolve
-
-            check_encoder(wm, encoder_identity(resolve(job.encoder, "encoder"), job.stats), f"encoder {job.encoder}")
+            check_encoder(wm, tokens, f"encoder {job.encoder}")
     encode_fn = encoder.encode if encoder else None
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
                               split_root=job.split_root, spacing=job.spacing)
     sampler = wm.sampler_for(job.sampler, job.steps, job.sampler_shift)
     cfg = dataclasses.replace(job.prediction, context=wm.cfg.context, sampler=sampler)
+    from rae_nwm_jax.eval.journal import Journal, variables_digest
+
+    journal = Journal(job.out, "open_loop", {"job": {k: v for k, v in dataclasses.asdict(job).items() if k != "out"},
+                                             "model": variables_digest(wm.variables), "tokens": tokens})
     res = ol.evaluate_prediction(wm.apply_fn, wm.variables, trajs, jax.random.key(job.seed), cfg,
                                  decode_fn=decode_fn, encode_fn=encode_fn,
-                                 image_metrics=image_metrics, feature_fns=feature_fns)
+                                 image_metrics=image_metrics, feature_fns=feature_fns, journal=journal)
     paths = ol.write_prediction_report(res, job.out, title=f"Open-loop prediction, {job.dataset} {job.split} "
                                        "(DINO distance, token space)")
+    journal.finish()
     return RunResult(res, list(paths.values()), _text(paths), {"world_model": wm, "trajectories": trajs})

@@ -22,8 +22,9 @@ class NonFiniteTraining(InputError):
 class TrainJob:
     config: str | dict = option("rae_nwm_b", "config name (rae_nwm_jax/configs) or a path to a .py file "
                                 "(from Python also the config dict itself)")
+    # min_free: the loop itself checks for room for one checkpoint of the model it builds.
     workdir: str | None = option(None, "checkpoints + metrics (default: runs/<config>); resumes if present",
-                                 path="dir")
+                                 path="dir", min_free=1 << 20)
     overrides: tuple[str, ...] = option((), "override a config entry, e.g. --set train.lr=2e-4 (repeatable)",
                                         flag="--set", nargs="append")
 
@@ -47,7 +48,7 @@ def run_train(job: TrainJob) -> RunResult:
     if job.workdir is None:
         from rae_nwm_jax.outputs import check_output_dir
 
-        check_output_dir(workdir, "workdir")
+        check_output_dir(workdir, "workdir", 1 << 20)
     logging.getLogger("rae_nwm_jax").info("distributed: %s; workdir %s", dist, workdir)
     out = train(config, workdir)
     if out["status"] == "nonfinite":
@@ -68,7 +69,7 @@ class DistillJob:
 
     teacher: str = option(help="teacher: a training workdir (its config is reused), a world-model folder (--config), or a Hub "
                                 "repo id / hf:// path")
-    workdir: str = option(help="the student's workdir (resumes if present)", path="dir")
+    workdir: str = option(help="the student's workdir (resumes if present)", path="dir", min_free=1 << 20)
     steps: int = option(4, "Euler steps the student is distilled for (its evaluations per prediction)")
     teacher_sampler: str = option("euler", "the teacher's ODE sampler", choices=ODE_METHODS)
     teacher_steps: int = option(49, "the teacher's sampler steps (49 = reference)")
