@@ -89,3 +89,60 @@ def test_plan_lpips_score_needs_its_decoder_and_weights(tmp_path, capsys):
 
     job = options.from_args(PlanJob, build_parser(argv).parse_args(argv))
     assert (job.score, job.decoder, job.pixel_weights) == ("lpips", "dec", "w")
+
+
+@pytest.mark.parametrize("override,named", [
+    ("train.b1=1.5", "train.b1=1.5: must be in [0, 1)"),
+    ("train.b2=1.0", "train.b2=1.0: must be in [0, 1)"),
+    ("train.eps=-1e999", "train.eps=-inf: must be a finite number > 0"),
+    ("train.end_lr=-1", "train.end_lr=-1.0: must be a finite number >= 0"),
+    ("train.weight_decay=-3", "train.weight_decay=-3.0: must be a finite number >= 0"),
+    ("train.lr=1e999", "train.lr=inf: must be a finite number > 0"),
+    ("train.grad_clip=nan", "train.grad_clip=nan"),
+    ("train.time_shift=abc", "train.time_shift takes a number"),
+    ("train.decay_steps=abc", "train.decay_steps takes an integer"),
+    ("train.time_shift=-2", "train.time_shift=-2.0: must be a finite number > 0"),
+    ("data.spacings={'recon': float('nan')}", "data.spacings"),
+    ("model.mlp_ratio=-1.0", "WorldModelConfig.mlp_ratio=-1.0 must be a finite number > 0"),
+    ("model.depth=0", "WorldModelConfig.depth=0 must be an integer >= 1"),
+])
+def test_out_of_range_or_mistyped_training_settings_exit_2_before_anything_runs(override, named, tmp_path, capsys):
+    """Every optimizer and model setting is range-checked before the model is built: an Adam b1 of 1.5,
+    an infinite lr or eps, a negative decay or mlp_ratio, or a word for a number where the preset has
+    None, exit 2 naming the key (they used to train on, or end in a traceback)."""
+    from rae_nwm_jax.cli import main
+
+    assert main(["train", "--config", "tiny_cpu", "--workdir", str(tmp_path / "w"), "--set", override]) == 2
+    err = capsys.readouterr().err
+    assert named in err and "Traceback" not in err, err
+    assert not (tmp_path / "w" / "metrics.jsonl").exists()
+
+
+def test_none_default_settings_take_their_own_type():
+    """Keys the presets leave at None take the type they mean: a number for train.time_shift, an
+    integer for train.decay_steps, a path for data.token_cache, a dict for data.spacings."""
+    from rae_nwm_jax.configs import apply_overrides, load_config
+
+    c = apply_overrides(load_config("rae_nwm_b"), ["train.time_shift=2", "train.decay_steps=1e3", "data.token_cache=cache",
+                                                   "data.spacings={'mybot': 0.31}", "train.epochs=None"])
+    assert c["train"]["time_shift"] == 2.0 and isinstance(c["train"]["time_shift"], float)
+    assert c["train"]["decay_steps"] == 1000 and isinstance(c["train"]["decay_steps"], int)
+    assert c["data"]["token_cache"] == "cache" and c["data"]["spacings"] == {"mybot": 0.31}
+    assert c["train"]["epochs"] is None
+    demo = apply_overrides(load_config("demo"), ["data.spacings={'mybot': 0.31}"])  # a dict, not a section
+    assert demo["data"]["spacings"] == {"mybot": 0.31}
+
+
+@pytest.mark.parametrize("flag,value", [("--sampler-shift", "inf"), ("--sampler-shift", "nan"), ("--spacing", "nan"),
+                                        ("--spacing", "-0.25"), ("--spacing", "0"), ("--spacing", "inf")])
+@pytest.mark.parametrize("command", ["plan", "eval"])
+def test_a_non_finite_or_non_positive_shift_or_spacing_is_a_usage_error(command, flag, value, capsys):
+    """A spacing of -0.25 flips the robot's dx, dy; nan gives NaN actions and a NaN ATE with exit 0;
+    an infinite time-grid shift breaks the sampler: all refused by the flag itself (exit 2)."""
+    from rae_nwm_jax.cli import main
+
+    base = {"plan": ["plan", "--checkpoint", "c", "--cache", "k", "--data", "d", "--dataset", "recon", "--out", "o"],
+            "eval": ["eval", "--checkpoint", "c", "--data", "d", "--dataset", "recon", "--cache", "k", "--out", "o"]}
+    with pytest.raises(SystemExit) as e:
+        main([*base[command], flag, value])
+    assert e.value.code == 2 and flag in capsys.readouterr().err

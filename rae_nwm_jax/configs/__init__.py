@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import copy
+import math
 import importlib.util
 from collections.abc import Iterable
 from pathlib import Path
@@ -70,12 +71,23 @@ def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:
     return config
 
 
+# Keys whose default is None (or a dict that is a value, not a section) and what they take when set.
+_NONE_DEFAULTS = {
+    "train.time_shift": float, "train.decay_steps": int, "train.epochs": int, "train.wandb": dict,
+    "data.root": str, "data.split_root": str, "data.token_cache": str, "data.spacings": dict,
+    "demo.eval_windows": int, "demo.plan_problems": int,
+}
+_DICT_VALUED = {"data.spacings", "train.wandb"}
+
+
 def cast_override(key: str, raw: str, current):
     """``raw`` (the text after ``=``) as a value of ``current``'s type, or ``ConfigError`` naming ``key``.
 
     bool keys take True/False/true/false/1/0; int keys integers; float keys any number; tuple and
     list keys a literal sequence, a bare word becoming a one-element one (``data.datasets=recon``);
-    str keys the text itself; keys whose value is None take any literal (else the text).
+    str keys the text itself. Keys the presets may leave at None (:data:`_NONE_DEFAULTS`) take None
+    or their own type (a number for ``train.time_shift``, a path for ``data.token_cache``, a dict for
+    ``data.spacings``); other None keys take any literal (else the text).
     """
     try:
         value = ast.literal_eval(raw)
@@ -86,10 +98,22 @@ def cast_override(key: str, raw: str, current):
     def bad(what):
         return ConfigError(f"--set {key}={raw}: {key} takes {what} (it is {current!r}), got {raw!r}")
 
-    if isinstance(current, dict):
+    if key in _NONE_DEFAULTS and value is None:  # None is what these keys mean by "not set"
+        return None
+    if isinstance(current, dict) and key not in _DICT_VALUED:
         raise bad("a section, not a value")
-    if current is None:
-        return value
+    if current is None or key in _DICT_VALUED:
+        kind = _NONE_DEFAULTS.get(key)
+        if kind is None:
+            return value
+        if kind is str:
+            return raw if not isinstance(value, str) else value
+        if kind is dict:
+            if not isinstance(value, dict):
+                raise bad("a dict literal, e.g. {'mybot': 0.31}, or None")
+            return value
+        # an int or float key that is None by default (e.g. train.decay_steps: None = train.num_steps)
+        return cast_override(key, raw, kind(0))
     if isinstance(current, bool):
         if isinstance(value, bool) or value in (0, 1):
             return bool(value)
@@ -130,11 +154,26 @@ _RANGES = [
     ("train", "keep_checkpoints", lambda v: v >= 1, ">= 1"),
     ("train", "eval_every", lambda v: v >= 0, ">= 0 (0 = no evaluation)"),
     ("train", "eval_batches", lambda v: v >= 1, ">= 1"),
-    ("train", "lr", lambda v: v > 0, "> 0"),
-    ("train", "ema_decay", lambda v: 0 <= v <= 1, "in [0, 1]"),
-    ("train", "grad_clip", lambda v: v is None or v > 0, "> 0 or None"),
+    ("train", "lr", lambda v: _finite(v) and v > 0, "a finite number > 0"),
+    ("train", "end_lr", lambda v: v is None or (_finite(v) and v >= 0), "a finite number >= 0 or None"),
+    ("train", "warmup_steps", lambda v: v >= 0, ">= 0"),
+    ("train", "decay_steps", lambda v: v is None or v >= 1, ">= 1 or None (None: train.num_steps)"),
+    ("train", "b1", lambda v: _finite(v) and 0 <= v < 1, "in [0, 1) (Adam's first-moment decay)"),
+    ("train", "b2", lambda v: _finite(v) and 0 <= v < 1, "in [0, 1) (Adam's second-moment decay)"),
+    ("train", "eps", lambda v: _finite(v) and v > 0, "a finite number > 0"),
+    ("train", "weight_decay", lambda v: _finite(v) and v >= 0, "a finite number >= 0"),
+    ("train", "ema_decay", lambda v: _finite(v) and 0 <= v <= 1, "in [0, 1]"),
+    ("train", "grad_clip", lambda v: v is None or (_finite(v) and v > 0), "a finite number > 0 or None"),
+    ("train", "time_shift", lambda v: v is None or (_finite(v) and v > 0), "a finite number > 0 or None"),
     ("data", "goals_per_obs", lambda v: v >= 1, ">= 1"),
+    ("data", "spacings", lambda v: v is None or (isinstance(v, dict) and all(
+        isinstance(k, str) and _finite(x) and x > 0 for k, x in v.items())),
+     "None or {dataset: metres}, each a finite number > 0"),
 ]
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def check_train_config(config: dict) -> None:

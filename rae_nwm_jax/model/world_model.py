@@ -61,6 +61,15 @@ class WorldModelConfig:
     remat: bool = False
 
     def __post_init__(self):
+        for name in ("in_dim", "grid", "hidden", "depth", "heads", "context", "head_hidden", "head_depth",
+                     "head_heads", "fourier_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise InvalidInputError(f"WorldModelConfig.{name}={value!r} must be an integer >= 1")
+        for name in ("mlp_ratio", "head_mlp_ratio", "rope_theta"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+                raise InvalidInputError(f"WorldModelConfig.{name}={value!r} must be a finite number > 0")
         if self.conditioning not in cond_lib.CONDITIONING_KINDS:
             raise InvalidInputError(f"WorldModelConfig.conditioning={self.conditioning!r}; choose one of {cond_lib.CONDITIONING_KINDS}")
         if self.dtype not in DTYPES:
