@@ -114,7 +114,7 @@ def _add(parser, dest: str, flag: str, default, meta: dict) -> None:
     if conv is not None:
         kw["type"] = conv
     if meta.get("nargs") == "append":  # a repeatable flag: --set a=1 --set b=2
-        parser.add_argument(flag, action="append", default=[], metavar="KEY=VALUE", **kw)
+        parser.add_argument(flag, action="append", default=[], metavar=meta.get("metavar") or "KEY=VALUE", **kw)
         return
     if isinstance(default, tuple) or meta.get("nargs"):
         kw["nargs"] = meta.get("nargs") or "+"
