@@ -5,7 +5,6 @@ path winning over a repo id, and the card's license, config, checks and SHA-256.
 import hashlib
 import json
 import shutil
-import time
 
 import huggingface_hub
 import jax
@@ -124,7 +123,15 @@ def test_without_the_cache_it_fails_at_once_naming_repo_and_command(offline, mon
         monkeypatch.setenv("HF_HUB_OFFLINE", "0")
         monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
         monkeypatch.setenv("HF_ENDPOINT", "http://127.0.0.1:9")
-    start = time.monotonic()
+    import socket
+
+    attempts, connect = [], socket.socket.connect
+
+    def counted(sock, address):
+        attempts.append(address)
+        return connect(sock, address)
+
+    monkeypatch.setattr(socket.socket, "connect", counted)
     with pytest.raises(InputError) as e:
         load_world_model("org/absent@v2")
     msg = str(e.value)
@@ -132,7 +139,9 @@ def test_without_the_cache_it_fails_at_once_naming_repo_and_command(offline, mon
     assert ("HF_HUB_OFFLINE" in msg) != online and ("downloading it failed" in msg) == online
     assert main(["convert", "raenwm", "hf://org/absent/raw/ckpt.pt", str(offline / "nothing")]) == 2
     assert "hf download org/absent --include 'raw/ckpt.pt*'" in capsys.readouterr().err
-    assert time.monotonic() - start < 5
+    # "At once": one connection attempt per lookup (two lookups above), no retry loop or backoff
+    # against an unreachable Hub; none at all offline. Counted, not timed.
+    assert len(attempts) <= (2 if online else 0), attempts
     monkeypatch.setenv("HF_HUB_CACHE", str(offline / "cache"))  # the repo is cached, the path inside it is not
     with pytest.raises(InputError, match="no 'missing/sub'") as e:
         load_world_model("hf://org/wm/missing/sub")
