@@ -212,11 +212,13 @@ def test_notebook_on_the_demo_reproduces_its_report(demo_dir, tmp_path, monkeypa
 
 def test_each_training_stage_times_its_own_run(demo_dir):
     """A training stage's ``seconds`` (the report's Timings) is its own run's time, not the time since
-    the first training run began: it fits between the previous stage's finish and its own."""
+    the first training run began: each run starts after the previous one finished, and its seconds
+    are its own start to its own finish (the stages' recorded times, one clock; no file mtimes)."""
     out, _ = demo_dir
-    marks = sorted((out / name / "stage.json" for name in os.listdir(out) if name.startswith("train_")),
-                   key=lambda p: p.stat().st_mtime)
-    assert len(marks) == 4
-    for before, after in zip(marks, marks[1:]):
-        seconds = json.loads(after.read_text())["result"]["seconds"]
-        assert 0 < seconds <= after.stat().st_mtime - before.stat().st_mtime + 0.05, (after.parent.name, seconds)
+    runs = sorted((json.loads((out / name / "stage.json").read_text())["result"] for name in os.listdir(out)
+                   if name.startswith("train_")), key=lambda r: r["started"])
+    assert len(runs) == 4
+    for before, after in zip(runs, runs[1:]):
+        assert after["started"] >= before["finished"]
+    for r in runs:
+        assert 0 < r["seconds"] == r["finished"] - r["started"]

@@ -32,7 +32,7 @@ class Stage:
         self.name = name
         self.inputs = inputs
         self.key = _digest(inputs)
-        self._t0 = time.perf_counter()
+        self._t0 = time.time()
         marker = self.dir / "stage.json"
         if marker.is_file() and json.loads(marker.read_text()).get("key") != self.key:
             print(f"[demo] {name}: inputs changed, redoing it")
@@ -43,16 +43,19 @@ class Stage:
 
     def start_clock(self) -> None:
         """Count ``seconds`` from now (a stage created long before its work starts)."""
-        self._t0 = time.perf_counter()
+        self._t0 = time.time()
 
     @property
     def done(self) -> bool:
         return json.loads((self.dir / "stage.json").read_text())["done"]
 
     def finish(self, result: dict | None = None) -> None:
-        """Mark the stage complete; ``seconds`` is the time of the run that completed it."""
+        """Mark the stage complete; ``seconds`` is the time of the run that completed it, from
+        ``started`` to ``finished`` (Unix times)."""
         rec = json.loads((self.dir / "stage.json").read_text())
-        rec.update(done=True, result={"seconds": time.perf_counter() - self._t0, **(result or {})})
+        finished = time.time()
+        rec.update(done=True, result={"seconds": finished - self._t0, "started": self._t0, "finished": finished,
+                                      **(result or {})})
         (self.dir / "stage.json").write_text(json.dumps(rec, default=str, indent=1))
 
     @property
