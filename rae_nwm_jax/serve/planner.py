@@ -1,9 +1,23 @@
 """The planner a server keeps warm: encoder + world model + CEM, batched over sessions.
 
+Camera frames (uint8 ``[B, H, W, 3]``, any size) are prepared as the token cache's frames were:
+NWM's 4:3 centre crop and PIL's bilinear resize to ``frame_size`` (:mod:`rae_nwm_jax.data.frames`,
+the function ``cache-tokens`` runs), scaled to [0, 1] as the cache does (``nwm_format``'s model
+range and back), then the encoder resizes them to its own input (:meth:`Planner.encode_frames`).
+
 A planning decision is one CEM call (``planning.cem.cem_plan``) for a batch of problems, each with
-its own PRNG key, so a session's answer depends only on its own context, goal and key, never on
-the sessions it was batched with. Batches are padded (repeating the last row) to a few fixed sizes
-(powers of two up to ``max_batch``), so the server compiles a handful of programs once, at start.
+its own PRNG key. Batches of problems (and of frames to encode) are padded, repeating the last row,
+to a few fixed sizes (powers of two up to ``max_batch``), so the server compiles a handful of
+programs once, at start (:meth:`Planner.warm_up`).
+
+What holds exactly. A session's answer depends on its own context, goal and key, never on the
+other problems of its batch, up to float32 rounding: a batch of 2 and a batch of 1 are different
+XLA programs, which may round differently on some CPUs (seen on an AMD EPYC: scores 6e-8 apart,
+equal actions; ``tests/test_serve.py`` allows 1e-5). Bit for bit, a server answer equals
+:meth:`Planner.plan` called with the same problems in the same rows (the step's ``batch_size``
+and ``batch_index``), their frames encoded as the server did (:meth:`Planner.encode_frames` of
+the batch's views in one call, of each goal alone): then both run the very same compiled
+programs on the same inputs.
 
 Keys: session ``seed`` gives ``jax.random.key(seed)``; its decision ``k`` (0, 1, ...) uses
 ``fold_in(that key, k)`` (:func:`step_key`), which is what a caller passes to :meth:`Planner.plan`
@@ -20,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rae_nwm_jax.data import frames as frames_lib
+from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data.actions import action_to_metric
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.flow.samplers import SamplerConfig
@@ -78,12 +94,14 @@ class Planner:
     """Encoder, world model, CEM settings and prior, with batched, padded, per-key planning.
 
     ``encoder`` must give the world model's tokens: its ``image_size // patch_size`` is the model's
-    grid and its width the model's ``in_dim`` (checked here).
+    grid and its width the model's ``in_dim`` (checked here). ``frame_size``: the side, in pixels,
+    of the frames the world model's token cache was encoded from (``cache-tokens --image-size``;
+    NWM's 224 by default): camera frames are prepared at this size, then resized by the encoder.
     """
 
     def __init__(self, world_model, encoder, cem: CEMConfig, prior: Prior, spacing: float,
                  default: PlanSettings | None = None, max_batch: int = 8, sampler: str = "euler",
-                 shift: float | None = None):
+                 shift: float | None = None, frame_size: int = nwm_format.IMAGE_SIZE):
         cfg = world_model.cfg
         if encoder.image_size is None or encoder.image_size // encoder.patch_size != cfg.grid \
                 or encoder.hidden_size != cfg.in_dim:
@@ -92,9 +110,12 @@ class Planner:
                 f"{None if encoder.image_size is None else encoder.image_size // encoder.patch_size}; the world "
                 f"model needs {cfg.in_dim} channels on a {cfg.grid}x{cfg.grid} grid (encoder image size "
                 f"{cfg.grid * encoder.patch_size})")  # fmt: skip
+        if not (isinstance(frame_size, int) and frame_size >= 1):
+            raise InvalidInputError(f"frame_size must be an integer >= 1 (pixels), got {frame_size!r}")
         self.world_model, self.encoder, self.cem, self.prior, self.spacing = world_model, encoder, cem, prior, spacing
         self.sampler = sampler  # the ODE method; the step count is a session setting
         self.shift = shift  # the time-grid shift (None: from the token shape)
+        self.frame_size = frame_size
         self.default = default or PlanSettings(cem.num_samples, cem.opt_steps, 49)
         self.buckets = buckets(max_batch)
         self.mu, self.sigma = (jnp.asarray(a) for a in prior.arrays(cem.num_control_points))
@@ -109,6 +130,7 @@ class Planner:
 
     @property
     def image_size(self) -> int:
+        """The encoder's input side (pixels)."""
         return self.encoder.image_size
 
     def cem_config(self, s: PlanSettings) -> CEMConfig:
@@ -118,9 +140,35 @@ class Planner:
         """Equal for equal steps, so each setting compiles once."""
         return WorldModelRollout(self.world_model.apply_fn, SamplerConfig(self.sampler, sampler_steps, self.shift))
 
+    def _pad(self, a: np.ndarray) -> np.ndarray:
+        """``a [b, ...]`` (``1 <= b <= max_batch``) padded to the next bucket by repeating its last row."""
+        size = next(n for n in self.buckets if n >= len(a))
+        return np.concatenate([a, np.repeat(a[-1:], size - len(a), axis=0)]) if size > len(a) else a
+
     def encode(self, images) -> np.ndarray:
-        """Images ``[B, H, W, 3]`` float in [0, 1] (resized by the encoder) -> tokens ``[B, L, D]``."""
-        return np.asarray(self.encoder.encode(np.asarray(images, np.float32)))
+        """Images ``[B, H, W, 3]`` float in [0, 1] (resized by the encoder) -> tokens ``[B, L, D]``,
+        one encoder call per ``max_batch`` images, each padded to a bucket."""
+        images = np.asarray(images, np.float32)
+        return np.concatenate([np.asarray(self.encoder.encode(self._pad(images[i:i + self.max_batch])))
+                               [:len(images[i:i + self.max_batch])] for i in range(0, len(images), self.max_batch)])
+
+    def prepare_frames(self, frames) -> np.ndarray:
+        """Camera frames uint8 ``[B, H, W, 3]`` (any size) -> uint8 ``[B, S, S, 3]``, ``S = frame_size``:
+        the token cache's crop and resize (:func:`rae_nwm_jax.data.frames.prepare_frames`)."""
+        frames = np.asarray(frames)
+        if frames.ndim != 4:
+            raise InvalidInputError(f"camera frames must be uint8 [B, H, W, 3], got {frames.dtype} {frames.shape}")
+        return frames_lib.prepare_frames(frames, self.frame_size)
+
+    def encode_prepared(self, prepared) -> np.ndarray:
+        """Prepared frames uint8 ``[B, S, S, 3]`` (:meth:`prepare_frames`) -> tokens ``[B, L, D]``,
+        scaled to [0, 1] as the token cache does (``to_encoder_range(to_model_range(u8))``)."""
+        return self.encode(nwm_format.to_encoder_range(nwm_format.to_model_range(np.asarray(prepared, np.uint8))))
+
+    def encode_frames(self, frames) -> np.ndarray:
+        """Camera frames uint8 ``[B, H, W, 3]`` of any size -> tokens ``[B, L, D]``: prepared as the
+        token cache's frames, then encoded (module docstring)."""
+        return self.encode_prepared(self.prepare_frames(frames))
 
     def plan(self, context, goal, keys, settings: PlanSettings | None = None) -> Plan:
         """Plan ``B <= max_batch`` problems: context ``[B, C, L, D]``, goal ``[B, L, D]`` tokens,
@@ -131,29 +179,27 @@ class Planner:
         if not 1 <= b <= self.max_batch or len(goal) != b or keys.shape != (b, 2):
             raise InvalidInputError(f"plan: {b} contexts, {len(goal)} goals and keys {keys.shape} for a planner "
                                     f"of max_batch {self.max_batch}")  # fmt: skip
-        size = next(n for n in self.buckets if n >= b)
-
-        def pad(a):
-            return np.concatenate([a, np.repeat(a[-1:], size - b, axis=0)]) if size > b else a
-
-        res = cem_plan(self.world_model.variables, pad(context), pad(goal), self.mu, self.sigma, pad(keys),
-                       rollout_fn=self.rollout_fn(s.sampler_steps), cfg=self.cem_config(s))
+        res = cem_plan(self.world_model.variables, self._pad(context), self._pad(goal), self.mu, self.sigma,
+                       self._pad(keys), rollout_fn=self.rollout_fn(s.sampler_steps), cfg=self.cem_config(s))
         normalized = np.asarray(res.actions)[:b]
         return Plan(np.asarray(action_to_metric(normalized, self.spacing)), normalized, np.asarray(res.score)[:b])
 
-    def plan_images(self, context_images, goal_image, keys, settings: PlanSettings | None = None) -> Plan:
-        """:meth:`plan` from ``uint8`` images: context ``[B, C, H, W, 3]``, goal ``[B, H, W, 3]``."""
-        ctx = np.asarray(context_images, np.float32) / 255.0
+    def plan_images(self, context_frames, goal_frame, keys, settings: PlanSettings | None = None) -> Plan:
+        """:meth:`plan` from uint8 camera frames of any size (:meth:`encode_frames`): context
+        ``[B, C, H, W, 3]`` (oldest first), goal ``[B, H, W, 3]``."""
+        ctx = np.asarray(context_frames)
+        if ctx.ndim != 5:
+            raise InvalidInputError(f"context frames must be uint8 [B, C, H, W, 3], got {ctx.dtype} {ctx.shape}")
         b, c = ctx.shape[:2]
-        tokens = self.encode(ctx.reshape(b * c, *ctx.shape[2:]))
-        goal = self.encode(np.asarray(goal_image, np.float32) / 255.0)
-        return self.plan(tokens.reshape(b, c, *tokens.shape[1:]), goal, keys, settings)
+        tokens = self.encode_frames(ctx.reshape(b * c, *ctx.shape[2:]))
+        return self.plan(tokens.reshape(b, c, *tokens.shape[1:]), self.encode_frames(goal_frame), keys, settings)
 
     def warm_up(self, settings: PlanSettings | None = None) -> list[int]:
-        """Compile the encoder and every padded batch size for ``settings``; returns the sizes."""
+        """Compile the encoder and the planner for every padded batch size (``settings``); returns the sizes."""
         cfg = self.world_model.cfg
-        view = self.encode(np.zeros((1, self.image_size, self.image_size, 3), np.float32))
+        prepared = np.zeros((1, self.frame_size, self.frame_size, 3), np.uint8)
         for n in self.buckets:
+            view = self.encode_prepared(np.repeat(prepared, n, axis=0))[:1]
             ctx = np.broadcast_to(view[:, None], (n, cfg.context, *view.shape[1:]))
             self.plan(ctx, np.repeat(view, n, axis=0), np.stack([step_key(0, i) for i in range(n)]), settings)
         return list(self.buckets)
