@@ -196,6 +196,19 @@ def test_batched_sessions_equal_the_planner_on_the_same_batch_bit_for_bit_and_al
         assert metrics["step_latency_s"]["count"] >= 3 and metrics["step_latency_s"]["p95"] > 0
 
 
+def test_planner_encodes_a_16_9_camera_frame_exactly_as_cache_tokens_does(planner, tmp_path):
+    """The server's and plan_images' frames are the token cache's: ``load_frame`` (4:3 crop, PIL
+    bilinear to the frame size), its [0, 1] scaling, the encoder's resize; same encoder program."""
+    from rae_nwm_jax.data import nwm_format
+
+    frame = np.random.default_rng(26).integers(0, 256, (90, 160, 3), dtype=np.uint8)
+    Image.fromarray(frame).save(tmp_path / "0.png")
+    cached = nwm_format.load_frame(tmp_path / "0.png", planner.frame_size)[None]
+    np.testing.assert_array_equal(planner.prepare_frames(frame[None]), cached)
+    want = np.asarray(planner.encoder.encode(nwm_format.to_encoder_range(nwm_format.to_model_range(cached))))
+    np.testing.assert_array_equal(planner.encode_frames(frame[None]), want)
+
+
 def test_bad_requests_get_4xx_and_the_good_session_goes_on(server, planner):
     url, app = server
     rng = np.random.default_rng(2)
