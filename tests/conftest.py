@@ -14,6 +14,11 @@ import os
 # differences are far below every parity tolerance. Subprocesses that run with one device take
 # FAST_COMPILE alone.
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+# TESTS_XLA_CPU_MAX_ISA=SSE4_2 (or AVX, AVX2, AVX512) caps the instructions XLA:CPU may use, here and in
+# every subprocess: the same suite as on an older or smaller CPU (tests/test_isa.py runs the tests
+# that compare two computations under such caps).
+if os.environ.get("TESTS_XLA_CPU_MAX_ISA"):
+    FAST_COMPILE += f" --xla_cpu_max_isa={os.environ['TESTS_XLA_CPU_MAX_ISA']}"
 os.environ.setdefault("TESTS_ONE_DEVICE_XLA_FLAGS", FAST_COMPILE)
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8 " + FAST_COMPILE)
 # One persistent compilation cache for the run, shared by the xdist workers and the subprocesses.
@@ -39,6 +44,13 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker per available core, at most 4 (each worker compiles its own programs
+    and holds ~1-2 GiB); a 1-core runner gets 1."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, 4))
 
 
 @pytest.fixture(scope="session")

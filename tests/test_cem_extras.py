@@ -295,7 +295,7 @@ def test_plan_runner_takes_the_split_folders_list_like_the_authors(tmp_path, mon
 
     _synthetic_cache(tmp_path)
     nav = _pickle(tmp_path / "data_splits" / "recon" / "test" / pl.NAVIGATION_EVAL, [("traj_0", 3, 4, 4), ("traj_2", 5, 4, 4)])
-    wm = types.SimpleNamespace(variables={}, apply_fn=None, cfg=types.SimpleNamespace(context=4),
+    wm = types.SimpleNamespace(variables={}, apply_fn=None, cfg=types.SimpleNamespace(context=4), encoder=None,
                                sampler_for=lambda method, steps, shift=None: types.SimpleNamespace(
                                    method=method, num_steps=1, shift=shift))
     seen = {}

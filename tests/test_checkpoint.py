@@ -118,7 +118,7 @@ def test_corrupted_latest_is_reported_and_the_previous_one_used(tmp_path, caplog
     import types
 
     hook, seen = sys.unraisablehook, []
-    assert type(hook).__name__ == "_QuietFailedReads"
+    assert type(hook).__name__ == "_QuietFailedOps"
     previous, hook.previous = hook.previous, seen.append
     try:
         hook(types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed"), object=None))

@@ -238,7 +238,7 @@ def test_overrides_are_cast_to_the_type_they_replace_and_ranges_checked_up_front
             apply_overrides(config, [bad])
     for bad, needle in [("train.checkpoint_every=0", "train.checkpoint_every=0: must be >= 1"),
                         ("train.global_batch=0", "train.global_batch=0: must be >= 1"),
-                        ("train.lr=-1e-4", "train.lr=-0.0001: must be > 0")]:  # fmt: skip
+                        ("train.lr=-1e-4", "train.lr=-0.0001: must be a finite number > 0")]:  # fmt: skip
         with pytest.raises(ConfigError, match=needle):
             check_train_config(apply_overrides(config, [bad]))
     check_train_config(config)
