@@ -75,6 +75,7 @@ def test_missing_path_is_a_clear_error(tmp_path):
         rae_nwm_jax.load_world_model(tmp_path / "nope")
 
 
+@pytest.mark.cross_program
 def test_rollout_compiles_once_across_weights_and_matches_predict():
     a_model = api.WorldModel(CFG, random_variables(CFG, seed=1, scale=0.3))
     b_model = a_model.with_variables(random_variables(CFG, seed=2, scale=0.3))

@@ -233,6 +233,7 @@ def test_cem_compiles_once_per_shape():
     assert TRACES["n"] == traced
 
 
+@pytest.mark.cross_program
 def test_plan_sharded_matches_unsharded():
     # 8 problems on the 8 fake CPU devices: the same numbers as the unsharded program for the same
     # key (tolerance 1e-5), with the result spread over the devices. 5 problems are padded to 8 and

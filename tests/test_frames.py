@@ -18,6 +18,8 @@ from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data.frames import prepare_frames
 from rae_nwm_jax.errors import InvalidInputError
 
+pytestmark = pytest.mark.cross_program  # compares computations across meshes / programs (tests/test_isa.py)
+
 
 def pil_reference(frame: np.ndarray, size: int) -> np.ndarray:
     """NWM's loader on one uint8 frame: CenterCropAR (torchvision rounding and padding), PIL resize."""

@@ -18,6 +18,8 @@ from rae_nwm_jax.train.state import create_train_state
 from rae_nwm_jax.train.step import make_train_step, make_world_model_loss
 from test_train_step import _toy_batch, standin_config, standin_model
 
+pytestmark = pytest.mark.cross_program  # compares computations across meshes / programs (tests/test_isa.py)
+
 BATCH = 16  # observations per global batch (2 goals each)
 
 

@@ -147,6 +147,7 @@ def assert_same_answer(got: dict, plan, row: int):
     assert got["score"] == float(plan.score[row])
 
 
+@pytest.mark.cross_program
 def test_batched_sessions_equal_the_planner_on_the_same_batch_bit_for_bit_and_alone_within_float32(server, planner):
     url, app = server
     rng = np.random.default_rng(1)
@@ -633,6 +634,7 @@ def test_export_view_size_zero_negative_or_not_two_values_is_refused_naming_the_
     assert "--view-size" in capsys.readouterr().err and built == []
 
 
+@pytest.mark.cross_program
 def test_exported_planner_takes_raw_camera_frames_without_flax_and_matches_the_live_planner(
         exported, planner, tmp_path):
     meta = json.loads((exported / "planner.json").read_text())

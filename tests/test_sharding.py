@@ -10,6 +10,8 @@ from rae_nwm_jax.configs import load_config
 from rae_nwm_jax.train.loop import train
 from test_train_step import standin_config, standin_model
 
+pytestmark = pytest.mark.cross_program  # compares computations across meshes / programs (tests/test_isa.py)
+
 RULES = {"rules": [(r".*kernel", "fsdp"), (r"keep/.*", ("fsdp", None)), (r".*", "replicate")], "fsdp_min_size": 16}
 
 
