@@ -1,4 +1,4 @@
-"""Planar poses and actions in SE(2) (REFERENCE.md section 7).
+"""Planar poses and actions in SE(2) (docs/protocol.md#actions).
 
 An action (or relative pose) is ``(dx, dy, dyaw)``: the translation expressed in the frame of the
 pose it starts from, and the heading change in radians wrapped to ``[-pi, pi)``.
@@ -40,7 +40,7 @@ def rotate(xy, yaw):
 
 
 def relative_pose(pos_from, yaw_from, pos_to, yaw_to):
-    """The action taking pose ``from`` to pose ``to`` (section 7).
+    """The action taking pose ``from`` to pose ``to`` (docs/protocol.md#actions).
 
     ``dxy = (p_to - p_from) @ R(yaw_from)`` with ``R = [[c, -s], [s, c]]`` (i.e. rotate by
     ``-yaw_from``), ``dyaw = wrap(yaw_to - yaw_from)``.

@@ -1,4 +1,4 @@
-"""Actions (REFERENCE.md section 7) against poses worked out by hand."""
+"""Actions (docs/protocol.md#actions) against poses worked out by hand."""
 
 import jax.numpy as jnp
 import numpy as np

@@ -1,4 +1,4 @@
-"""The authors' CEM extras (REFERENCE.md section 12, github.com/20robo/raenwm): the optional motion
+"""The authors' CEM extras (docs/protocol.md#cem, docs/protocol.md#planning-problems): the optional motion
 prior, the pluggable score, predefined problem lists, Matterport3D-format poses.
 
 Planner runs use the pose-encoding stub world model of tests/test_cem.py (no world-model compile).

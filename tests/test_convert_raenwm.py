@@ -15,7 +15,7 @@ from rae_nwm_jax.convert.torch_raenwm import (
 )
 from rae_nwm_jax.model.store import load_world_model
 from rae_nwm_jax.model.world_model import WorldModelConfig
-from torch_reference.cdit_dh import TorchCDiTDH, randomize_
+from rae_nwm_reference.cdit_dh import TorchCDiTDH, randomize_
 
 TINY = dict(in_dim=32, grid=4, hidden=48, depth=2, heads=3, context=2, head_hidden=64, head_depth=1, head_heads=4)
 

@@ -1,5 +1,5 @@
 """DreamSim's ensemble in JAX (eval.nets.dreamsim) against transformers' ViT / CLIP vision towers with
-random weights (tests/torch_reference/dreamsim_ensemble.py), saved in dreamsim's cache_dir layout
+random weights (rae_nwm_reference/dreamsim_ensemble.py), saved in dreamsim's cache_dir layout
 and read back through the loader; LoRA merged here vs applied unmerged (peft's inference path)
 there. Small networks of the ensemble's structure run; the full-size key set is checked on shapes."""
 
@@ -18,7 +18,7 @@ from safetensors.torch import save_file
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval import pixel_metrics as pm
 from rae_nwm_jax.eval.nets import dreamsim as ds
-from tests.torch_reference import dreamsim_ensemble as ref
+from rae_nwm_reference import dreamsim_ensemble as ref
 
 TINY = tuple(dataclasses.replace(c, width=32, depth=2, heads=2, mlp_dim=64, patch=8, image=32, proj_dim=16)
              for c in ds.ENSEMBLE)

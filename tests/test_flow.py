@@ -1,4 +1,4 @@
-"""Flow-matching path, time shift, time sampling and losses (Eq. 5, REFERENCE.md section 5)."""
+"""Flow-matching path, time shift, time sampling and losses (Eq. 5, docs/protocol.md#flow-matching)."""
 
 import math
 

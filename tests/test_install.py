@@ -15,7 +15,7 @@ pytestmark = pytest.mark.xdist_group("wheel")
 def test_wheel_install_runs_params_and_train_from_an_empty_folder(installed, tmp_path):
     out = installed(["params", "--config", "rae_nwm_b"])
     assert out.returncode == 0, out.stderr
-    assert "total" in out.stdout and "362.07M" in out.stdout  # REFERENCE.md: CDiT-B/2 + DDT head
+    assert "total" in out.stdout and "362.07M" in out.stdout  # CDiT-B/2 + DDT head: docs/protocol.md#parameter-counts
     probe = subprocess.run([str(installed.venv / "bin" / "python"), "-c",
                             "import rae_nwm_jax.configs as c; print(c.CONFIG_DIR)"],
                            capture_output=True, text=True, cwd=tmp_path)  # fmt: skip

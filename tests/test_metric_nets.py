@@ -1,5 +1,5 @@
 """Metric networks in JAX vs hand-written PyTorch references with torchvision's / lpips's names and
-random weights (tests/torch_reference/{inception_v3,lpips_alexnet}.py), saved as the real weight
+random weights (rae_nwm_reference/{inception_v3,lpips_alexnet}.py), saved as the real weight
 files' state dicts and read back through the converters; torcheval's FID formula vs scipy."""
 
 import numpy as np
@@ -10,8 +10,8 @@ import torch.nn.functional as F
 from rae_nwm_jax.eval import pixel_metrics as pm
 from rae_nwm_jax.eval.nets import inception
 from rae_nwm_jax.eval.nets import torch_weights as tw
-from tests.torch_reference.inception_v3 import random_inception, torcheval_features
-from tests.torch_reference.lpips_alexnet import random_lpips
+from rae_nwm_reference.inception_v3 import random_inception, torcheval_features
+from rae_nwm_reference.lpips_alexnet import random_lpips
 
 
 def _nchw(x):

@@ -1,6 +1,6 @@
-"""MiDaS DPT_Large depth consistency (REFERENCE.md section 12; the authors' ``evaluate.py``
+"""MiDaS DPT_Large depth consistency (docs/protocol.md#depth-l1; the authors' ``evaluate.py``
 ``DepthConsistencyMetric``): a tiny random-weight DPT against the hand-written torch MiDaS
-reference (``torch_reference/midas_dpt.py``, real checkpoint key names), the converter's key
+reference (``rae_nwm_reference/midas_dpt.py``, real checkpoint key names), the converter's key
 checks, the missing-file error, and the full DPT_Large parameter shapes against the checkpoint's
 key set (shapes only: ``jax.eval_shape`` and torch's meta device, nothing full-size runs)."""
 
@@ -14,7 +14,7 @@ import torch
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.eval.nets import midas
 from rae_nwm_jax.eval.nets.torch_weights import MissingWeightsError
-from torch_reference.midas_dpt import DPTDepth, depth_l1, randomize_
+from rae_nwm_reference.midas_dpt import DPTDepth, depth_l1, randomize_
 
 # DPT_Large's structure (patch 16, 4 hooked blocks, project readout, x4/x2/x1/x1/2 reassembly, 4 fusion
 # blocks, the head) at tiny widths. The metric's 80 px input is a 5x5 patch grid against a 4x4 position

@@ -201,7 +201,7 @@ def test_all_configs_build():
 
 
 def _reference_state_dict_shapes():
-    """CDiT-B/2 + DDT head tensors as listed in REFERENCE.md section 9 (torch layout)."""
+    """CDiT-B/2 + DDT head tensors as listed in docs/conversion.md#state-dict-keys (torch layout)."""
     s = {"pos_embed": (5, 256, 768), "x_embedder.proj.weight": (768, 768, 1, 1), "x_embedder.proj.bias": (768,)}
 
     def linear(name, out, inp):

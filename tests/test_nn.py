@@ -96,7 +96,7 @@ def test_layer_norm_no_affine_matches_torch():
 
 
 def test_swiglu_hidden_widths_and_formula():
-    assert swiglu_hidden(768, 4.0) == 2048 and swiglu_hidden(2048, 4.0) == 5461  # REFERENCE section 9
+    assert swiglu_hidden(768, 4.0) == 2048 and swiglu_hidden(2048, 4.0) == 5461  # docs/conversion.md#state-dict-keys
     mlp = SwiGLU(hidden=12)
     x = jax.random.normal(jax.random.key(0), (2, 3, 8))
     params = mlp.init(jax.random.key(1), x)["params"]

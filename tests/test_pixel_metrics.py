@@ -29,7 +29,7 @@ def test_missing_weight_file_is_named(tmp_path, loader, filename):
 
 
 def test_fid_defaults_to_torchvision_weights_not_pytorch_fid():
-    # REFERENCE.md section 12: the authors' FID is torcheval's, on torchvision's Inception weights.
+    # docs/protocol.md#fid: the authors' FID is torcheval's, on torchvision's Inception weights.
     assert pm.INCEPTION_FILE == "inception_v3_google-0cc3c7bd.pth"
     assert pm.PYTORCH_FID_FILE.startswith("pt_inception-2015-12-05")
     assert "fid" in pm.METRICS and "fid_pytorch_fid" in pm.METRICS

@@ -24,7 +24,8 @@ def test_presets_have_nwm_sizes_and_the_b_preset_is_the_paper_model(capsys):
     assert load_config("cdit_b2") == load_config("rae_nwm_b")
     cfg = config_from_dict(load_config("cdit_b2"))
     ours = sum(count_parameters(cfg).values())  # jax.eval_shape: nothing allocated
-    assert ours == 362_070_868 and ours + unused_reference_parameters(cfg) == 365_220_692  # REFERENCE section 3
+    # The paper model's counts, ours and the reference's: docs/protocol.md#parameter-counts
+    assert ours == 362_070_868 and ours + unused_reference_parameters(cfg) == 365_220_692
     assert main(["params", "--config", "cdit_b2"]) == 0
     assert "365.22M" in capsys.readouterr().out
 

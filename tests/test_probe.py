@@ -1,5 +1,5 @@
 """Linear dynamics probe: analytic R^2 on synthetic linear systems, controls, pairs, the authors'
-recipe (REFERENCE.md section 12) end to end through ``rae-nwm probe``, report."""
+recipe (docs/protocol.md#linear-probe) end to end through ``rae-nwm probe``, report."""
 
 import dataclasses
 import json
@@ -315,7 +315,7 @@ def _random_cls_encoder(folder):
 
 def test_cli_probe_defaults_follow_the_authors_recipe(tmp_path, capsys, monkeypatch):
     # `rae-nwm probe` with defaults except sizes (batch 8, an evaluation every 4 steps) against the
-    # authors' train_probe.py (REFERENCE.md section 12): the lr passed to every optimizer step is the
+    # authors' train_probe.py (docs/protocol.md#linear-probe): the lr passed to every optimizer step is the
     # constant 1e-4; 5 epochs of full batches over the pooled recon + sacson + scand pairs
     # (3 x 2 train trajectories x 6 starts = 36 pairs, 4 steps an epoch); r2_z every 4 steps, the
     # best step's parameters tested (the test set is < 30 batches, so the final plain R^2 is that

@@ -1,4 +1,4 @@
-"""The authors' protocol as defaults (REFERENCE.md section 12, read from github.com/20robo/raenwm).
+"""The authors' protocol as defaults (docs/protocol.md, read from github.com/20robo/raenwm).
 
 Each test names where its pinned value comes from. Other pins live beside the code they test:
 SCAND's spacing (tests/test_nwm_format.py), goals without replacement (tests/test_pipeline.py),

@@ -18,7 +18,7 @@ from rae_nwm_jax.encoders.rae_decoder import (
     load_rae_decoder,
     mae_sincos_pos_embed,
 )
-from torch_reference.rae_decoder import TorchRAEDecoder, mae_pos_embed, randomize_
+from rae_nwm_reference.rae_decoder import TorchRAEDecoder, mae_pos_embed, randomize_
 
 TINY = dict(in_dim=32, hidden=64, depth=2, heads=4, mlp_dim=96, patch=4, grid=4)
 

@@ -1,4 +1,5 @@
-"""SE(2) action composition, direct prediction and sequential rollouts (REFERENCE.md sections 6-7)."""
+"""SE(2) action composition, direct prediction and sequential rollouts (docs/protocol.md#rollouts,
+docs/protocol.md#actions)."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Samplers against analytic ODE solutions (REFERENCE.md section 5)."""
+"""Samplers against analytic ODE solutions (docs/protocol.md#sampling)."""
 
 import math
 

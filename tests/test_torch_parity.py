@@ -1,4 +1,4 @@
-"""CDiT-DH velocity parity: JAX (converted weights) vs the independent PyTorch reference in torch_reference/.
+"""CDiT-DH velocity parity: JAX (converted weights) vs the independent PyTorch reference in rae_nwm_reference/.
 
 Every tensor (zero-initialised adaLN / final layers, MHA ``bias_k/v``, Fourier ``W``, ``pos_embed``
 included) holds random values, float32. Tolerance: max |v_jax - v_torch| <= 1e-4 * max |v_torch|.
@@ -13,7 +13,7 @@ import torch
 
 from rae_nwm_jax.convert.torch_raenwm import convert_state_dict, infer_config
 from rae_nwm_jax.model.world_model import CDiTDH
-from torch_reference.cdit_dh import TorchCDiTDH, randomize_
+from rae_nwm_reference.cdit_dh import TorchCDiTDH, randomize_
 
 TINY = dict(in_dim=32, grid=4, hidden=48, depth=2, heads=3, context=2, head_hidden=64, head_depth=2, head_heads=4)
 

@@ -156,7 +156,7 @@ def test_step_updates_params_not_constants_and_folds_the_step_into_the_key():
 
 
 def test_nonfinite_step_under_skip_updates_no_parameter_and_advances_step_schedule_and_ema():
-    """A NaN batch under the default "skip" (the authors' gradient scaler, REFERENCE.md section 12:
+    """A NaN batch under the default "skip" (the authors' gradient scaler, docs/protocol.md#training-recipe:
     "skips the update and training goes on (EMA and LR schedule still advance)"): no parameter or Adam
     moment changes; the step counter, the schedule's counter (not Adam's) and the EMA (toward the
     unchanged params) advance; the next finite step trains."""
@@ -295,7 +295,7 @@ def test_full_size_train_step_lowers_ahead_of_time():
         jax.tree.map(lambda a: (a.shape, a.dtype), state.params)
     assert set(metrics) >= {"loss", "grad_norm", "lr", "finite"}
     # The whole network is in the program: forward + backward of 4 samples is ~3 x 4 x 177 GFLOPs
-    # (REFERENCE.md section 11); XLA's count must be at least the forward passes alone.
+    # (docs/protocol.md#compute-cost); XLA's count must be at least the forward passes alone.
     cost = lowered.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     assert cost["flops"] > b * g * 170e9

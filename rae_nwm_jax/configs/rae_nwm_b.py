@@ -1,4 +1,4 @@
-"""RAE-NWM as in the paper: CDiT-B/2 + DDT head (REFERENCE section 3), learned dynamics gate."""
+"""RAE-NWM as in the paper: CDiT-B/2 + DDT head (docs/protocol.md#transition-model), learned dynamics gate."""
 
 
 def get_config():
@@ -21,7 +21,7 @@ def get_config():
             "rope_theta": 1e4,
             "dtype": "bfloat16",
         },
-        # Reference recipe (REFERENCE section 8); `configs/paper_recipe.py` has the paper text's.
+        # Reference recipe (docs/protocol.md#training-recipe); `configs/paper_recipe.py` has the paper text's.
         "train": {
             "objective": "flow",  # "flow" (Eq. 5) or "dino_reg" (supplement C)
             "time_sampling": "uniform",  # or "logit_normal" (RAE)

@@ -20,7 +20,7 @@ import numpy as np
 
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
-# What the authors' checkpoints need beyond tensors and containers (REFERENCE.md section 8).
+# What the authors' checkpoints need beyond tensors and containers (docs/conversion.md#trust).
 SAFE_GLOBALS = (argparse.Namespace,)
 
 

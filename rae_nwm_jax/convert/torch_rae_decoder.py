@@ -1,6 +1,6 @@
 """Convert the released RAE decoder (PyTorch ``model.pt`` state_dict) and ``stat.pt`` to Flax.
 
-Names and layouts only (REFERENCE.md section 2). Loading follows the authors' ``strict=False``:
+Names and layouts only (docs/protocol.md#rae-decoder). Loading follows the authors' ``strict=False``:
 keys the decoder does not use (``mask_token``, an encoder's weights...) are reported, not fatal;
 a missing or mis-shaped decoder tensor is an error that lists every offender.
 """

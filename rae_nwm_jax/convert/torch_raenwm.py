@@ -1,7 +1,8 @@
 """The authors' PyTorch RAE-NWM checkpoints <-> this package's world-model folders (names and layouts only).
 
 ``convert raenwm`` writes a world-model folder (``rae_nwm_jax.model.store``) whose ``config.json``
-also records the source and the conversion notes (REFERENCE.md sections 8-9).
+also records the source and the conversion notes (docs/conversion.md#rae-nwm-checkpoint,
+docs/conversion.md#state-dict-keys).
 
 Key mapping (one rule, both directions): torch ``a.N.b`` <-> Flax ``a_N/b``; a Linear ``weight
 [out, in]`` is a Flax ``kernel [in, out]``; the 1x1 convs ``x_embedder(_head).proj.weight [out, in,

@@ -1,4 +1,4 @@
-"""Navigation data in the NWM / NoMaD processed format (REFERENCE.md section 7).
+"""Navigation data in the NWM / NoMaD processed format (docs/data.md#nwm-format).
 
 ``nwm_format`` reads trajectories and preprocesses frames, ``actions`` turns poses into the model's
 actions, ``pipeline`` samples training/evaluation batches with grain, ``token_cache`` stores encoder

@@ -1,4 +1,4 @@
-"""Navigation actions: goal pose in the current frame, normalized for the model (REFERENCE.md section 7).
+"""Navigation actions: goal pose in the current frame, normalized for the model (docs/protocol.md#actions).
 
 Units: a pose difference in metres is divided by the dataset's ``metric_waypoint_spacing`` (giving
 "waypoint" units), then min-max normalized from ``[ACTION_MIN, ACTION_MAX] = [-64, 64]`` to
@@ -47,7 +47,7 @@ def unnormalize_action(action):
 
 
 def goal_actions(positions, yaws, t: int, goal_times, spacing: float) -> np.ndarray:
-    """The model's action for each goal: the goal pose in frame ``t``, normalized (section 7).
+    """The model's action for each goal: the goal pose in frame ``t``, normalized (docs/protocol.md#actions).
 
     ``dxy = (p_goal - p_t) @ R(yaw_t) / spacing``, min-max normalized by ``[-64, 64]``;
     ``dyaw = wrap(yaw_goal - yaw_t)`` in radians.
@@ -65,13 +65,13 @@ def goal_actions(positions, yaws, t: int, goal_times, spacing: float) -> np.ndar
 
 
 def rel_time(offsets):
-    """Horizon conditioning ``rel_t = k / 128`` for frame offsets ``k [...]`` (section 4)."""
+    """Horizon conditioning ``rel_t = k / 128`` for frame offsets ``k [...]`` (docs/protocol.md#actions)."""
     xp = geometry._xp(offsets)
     return xp.asarray(offsets, xp.float32) / REL_T_SCALE
 
 
 def step_deltas(positions, yaws, spacing: float):
-    """Per-step actions along waypoints, each in the previous waypoint's frame, normalized (section 7).
+    """Per-step actions along waypoints, each in the previous waypoint's frame, normalized (docs/protocol.md#actions).
 
     Args: ``positions [..., K+1, 2]`` metres, ``yaws [..., K+1]`` radians, ``spacing`` metres.
     Returns: ``[..., K, 3]`` in model units; ``compose_deltas`` of them equals the direct
@@ -92,7 +92,7 @@ def accumulate_deltas(deltas):
 def compose_deltas(deltas):
     """Compose normalized per-step actions ``[..., K, 3]`` into one direct action ``[..., 3]`` (model units).
 
-    Used for direct ("time") prediction at horizon K (section 6): ``rel_t = K / 128``.
+    Used for direct ("time") prediction at horizon K (docs/protocol.md#rollouts): ``rel_t = K / 128``.
     """
     return normalize_action(geometry.compose_steps(unnormalize_action(deltas)))
 

@@ -1,4 +1,5 @@
-"""Reader for the NWM / NoMaD processed navigation format (REFERENCE.md section 7).
+"""Reader for the NWM / NoMaD processed navigation format (docs/data.md#nwm-format; frames:
+docs/protocol.md#frames-and-images).
 
 On disk::
 

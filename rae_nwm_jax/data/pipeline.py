@@ -1,4 +1,4 @@
-"""Training / evaluation samples through grain (REFERENCE.md section 7).
+"""Training / evaluation samples through grain (docs/protocol.md#training-samples).
 
 One *record* is an observation ``(trajectory, t)`` with ``t`` in ``[context-1, T-max_horizon-1]``
 (``[3, T-65]`` for the reference). One *sample* is the record plus ``goals_per_obs`` goal offsets
@@ -156,7 +156,8 @@ def open_source(
 
 
 def goal_offsets(rng: np.random.Generator, t: int, length: int, count: int, max_horizon: int) -> np.ndarray:
-    """``count`` offsets uniform on ``[max(-H, -t), min(H, T-t-1)]`` without 0 (section 7): int ``[count]``.
+    """``count`` offsets uniform on ``[max(-H, -t), min(H, T-t-1)]`` without 0: int ``[count]``
+    (docs/protocol.md#training-samples).
 
     Drawn without replacement, as the authors' dataset does (``np.random.choice(allowed, replace=False)``),
     unless fewer offsets than ``count`` are allowed.

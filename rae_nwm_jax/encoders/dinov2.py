@@ -1,4 +1,4 @@
-"""DINOv2 / DINOv2-with-registers feature interface in Flax Linen (REFERENCE.md section 1).
+"""DINOv2 / DINOv2-with-registers feature interface in Flax Linen (docs/protocol.md#encoder).
 
 The network matches Hugging Face ``Dinov2Model`` / ``Dinov2WithRegistersModel`` (transformers 5.27)
 for any ViT size and any input size that is a multiple of the patch size: its config (read from a

@@ -1,4 +1,4 @@
-"""RAE latent normalization statistics (REFERENCE.md section 1).
+"""RAE latent normalization statistics (docs/protocol.md#latent-normalization).
 
 The authors ship ``stat.pt = {"mean": [D, h, w], "var": [D, h, w]}`` (channels-first, ``mean`` may be
 absent and then means 0). Files in this module keep that on-disk layout; ``to_token_layout`` turns a

@@ -1,4 +1,4 @@
-"""RAE pixel decoder (REFERENCE.md section 2): DINOv2 tokens ``[B, L, D]`` -> RGB ``[B, H, W, 3]``.
+"""RAE pixel decoder (docs/protocol.md#rae-decoder): DINOv2 tokens ``[B, L, D]`` -> RGB ``[B, H, W, 3]``.
 
 An MAE-style pre-LN ViT whose Flax names follow Hugging Face ``ViTMAELayer``
 (``decoder_layers_i/{layernorm_before, attention/{query,key,value,output}, layernorm_after,
@@ -154,7 +154,7 @@ def decode_unclamped(cfg: RAEDecoderConfig, variables: dict, tokens: jax.Array) 
 def decode(cfg: RAEDecoderConfig, variables: dict, tokens: jax.Array) -> jax.Array:
     """Normalised DINOv2 tokens ``[B, L, D]`` -> images ``[B, H, W, 3]`` in [0, 1].
 
-    Path (section 2): un-normalise with the latent statistics in ``variables["constants"]``
+    Path (docs/protocol.md#rae-decoder): un-normalise with the latent statistics in ``variables["constants"]``
     (``latent_mean``, ``latent_var`` [L|1, D]; skipped when absent) -> decoder ->
     unpatchify -> ImageNet un-normalisation -> clamp.
     """

@@ -1,4 +1,4 @@
-"""Open-loop evaluation against logged test trajectories (REFERENCE.md sections 6 and 10).
+"""Open-loop evaluation against logged test trajectories (docs/protocol.md#rollouts, docs/protocol.md#metrics).
 
 Nothing here acts in an environment: predictions are compared with what the logged trajectory
 did.
@@ -52,7 +52,7 @@ def windows(trajs: Sequence[Trajectory], context: int, frames: int, *, stride: i
 
 
 def step_actions_at(tr: Trajectory, t: int, frames: int) -> np.ndarray:
-    """Logged per-step actions ``[frames, 3]`` from frame ``t`` on (normalized, section 7)."""
+    """Logged per-step actions ``[frames, 3]`` from frame ``t`` on (normalized, docs/protocol.md#actions)."""
     sl = slice(t, t + frames + 1)
     return np.asarray(actions_lib.step_deltas(tr.positions[sl], tr.yaws[sl], tr.spacing), np.float32)
 
@@ -82,7 +82,7 @@ def _mean_std(x, keep: bool = False) -> dict:
 class PredictionConfig:
     """What :func:`evaluate_prediction` measures. Horizons and rollout lengths are in frames (4 fps).
 
-    Defaults are the authors' protocol (REFERENCE.md section 12): windows every 8 frames, each needing
+    Defaults are the authors' protocol (docs/protocol.md#evaluation-windows): windows every 8 frames, each needing
     64 future frames, the same windows for every horizon; direct prediction at 1, 2, 4, 8, 16 s; a
     64-frame rollout at 4 fps (``rollout_fps`` 1 adds the 1 fps rollout with 4-step actions composed
     in SE(2)); Euler with the 50-point grid (49 evaluations).
@@ -184,7 +184,7 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
                         decode_fn: DecodeFn | None = None, encode_fn: EncodeFn | None = None,
                         image_metrics: Mapping[str, Callable] | None = None,
                         feature_fns: Mapping[str, Callable] | None = None, journal=None) -> dict:
-    """Direct prediction and sequential rollouts on ``trajs`` (section 6).
+    """Direct prediction and sequential rollouts on ``trajs`` (docs/protocol.md#rollouts).
 
     Direct: for each horizon ``h`` the logged per-step actions are composed in SE(2) into one
     action and ``rel_t = h / 128``; the prediction is compared with the frame ``h`` ahead.

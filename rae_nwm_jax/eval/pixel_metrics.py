@@ -1,5 +1,5 @@
 """Pixel-space metrics with user-supplied weights, as the authors' ``evaluate.py`` computes them
-(REFERENCE.md sections 10 and 12).
+(docs/protocol.md#metrics).
 
 * ``lpips``: LPIPS v0.1 with AlexNet, in JAX (``eval.nets.lpips``), from torchvision's
   ``alexnet-owt-7be5be79.pth`` and the lpips package's ``weights/v0.1/alex.pth``.

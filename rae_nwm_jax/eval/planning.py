@@ -1,4 +1,4 @@
-"""Open-loop planning evaluation on logged trajectories (REFERENCE.md section 6; ``rae-nwm plan``).
+"""Open-loop planning evaluation on logged trajectories (docs/protocol.md#planning-problems; ``rae-nwm plan``).
 
 A planning problem is a start frame ``t`` of a logged :class:`~rae_nwm_jax.eval.trajectories.Trajectory`:
 the context is frames ``t-C+1..t``, the goal is the frame ``cfg.horizon`` ahead, and a plan is

@@ -1,4 +1,4 @@
-"""Linear dynamics probe (paper Section 3.2, supplement B; REFERENCE.md sections 10 and 12).
+"""Linear dynamics probe (paper Section 3.2, supplement B; docs/protocol.md#linear-probe).
 
 ``z_hat_{i+k} = z_i + A z_i + B a_{i->i+k}``: ``A`` a per-position linear map over channels (a 1x1
 conv; bias optional: the authors' code has one, the paper's text has none), ``B`` a bias-free
@@ -7,7 +7,7 @@ conv; bias optional: the authors' code has one, the paper's text has none), ``B`
 every flattened element of the held-out pairs.
 
 The default recipe is the authors' ``train_probe.py`` with ``config/probe.yaml`` and their README
-command (section 12): pairs start at ``i <= T - 1 - len_traj_pred`` (context 1, ``len_traj_pred``
+command (docs/protocol.md#linear-probe): pairs start at ``i <= T - 1 - len_traj_pred`` (context 1, ``len_traj_pred``
 10), target ``k = 2``; AdamW at a constant lr 1e-4, weight decay 0.01, gradient norm clipped to
 1.0, batch 256, 5 epochs; every 1000 steps ``r2_z`` on the first 30 test batches, and the best of
 those parameters is the probe that is tested. The controls are test-time scores of that one probe:
@@ -155,7 +155,7 @@ def probe_pairs(trajectories: Sequence[Trajectory], k: int, len_traj_pred: int =
     Starts: ``0 <= i <= T - 1 - len_traj_pred`` (the authors' ``EvalDataset`` with context 1:
     ``range(0, T - len_traj_pred)``), the same starts for every ``k <= len_traj_pred``;
     ``len_traj_pred=0``: every ``i <= T - 1 - k``. ``a = normalize(relative_pose(pose_i,
-    pose_{i+k}) / spacing)``: goal pose in frame i (section 7), with each trajectory's ``spacing``.
+    pose_{i+k}) / spacing)``: goal pose in frame i (docs/protocol.md#actions), with each trajectory's ``spacing``.
     """
     if k < 1:
         raise InvalidInputError(f"probe horizon k must be >= 1, got {k}")

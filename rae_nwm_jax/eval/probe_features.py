@@ -1,4 +1,4 @@
-"""What the linear dynamics probe reads per frame (REFERENCE.md section 12, "Encoders compared").
+"""What the linear dynamics probe reads per frame (docs/protocol.md#linear-probe).
 
 ``tokens``: the RAE token cache (``rae-nwm cache-tokens``), ``[L, D]`` per frame.
 ``cls``: the DINOv2 CLS token, ``[1, D]`` per frame, as the authors' ``dinov2_cls`` encoder: the

@@ -1,4 +1,4 @@
-"""Planning metrics (REFERENCE.md section 6): ATE, RPE, final position and yaw error
+"""Planning metrics (docs/protocol.md#ate-and-rpe): ATE, RPE, final position and yaw error
 (the evaluation that uses them: ``eval.planning``).
 
 Positions are ``[..., T, 2]`` in waypoint-spacing units, the ``T`` poses after each step (the start

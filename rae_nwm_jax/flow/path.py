@@ -1,4 +1,4 @@
-"""Flow matching (paper Eq. 5, REFERENCE.md section 5) and the DINO-Reg objective (supplement C).
+"""Flow matching (paper Eq. 5, docs/protocol.md#flow-matching) and the DINO-Reg objective (supplement C).
 
 Tokens are channels-last: targets ``x [N, L, D]``, context ``x_cond [N, C, L, D]``, actions
 ``y [N, 3]``, horizons ``rel_t [N]``. Flow time ``t`` runs from 0 (data) to 1 (noise).
@@ -19,7 +19,7 @@ ApplyFn = Callable[..., jax.Array]
 
 # Training times are drawn from [0, T_MAX) so the path never reaches pure noise (reference code).
 T_MAX = 0.999
-# The shift is 1 for a 4096-dimensional latent (e.g. 16x16x16 SD-VAE); section 5.
+# The shift is 1 for a 4096-dimensional latent (e.g. 16x16x16 SD-VAE); docs/protocol.md#time-grid.
 SHIFT_BASE_DIM = 4096
 
 
@@ -35,7 +35,7 @@ def target_velocity(x, eps):
 
 
 def mse(pred, target):
-    """Plain MSE: mean over each sample's token tensor, then over the batch (section 5)."""
+    """Plain MSE: mean over each sample's token tensor, then over the batch (docs/protocol.md#flow-matching)."""
     per_sample = jnp.mean(jnp.square(pred - target), axis=tuple(range(1, pred.ndim)))
     return jnp.mean(per_sample)
 
@@ -47,12 +47,12 @@ def shift_factor(num_tokens: int, dim: int) -> float:
 
 def shift_time(u, shift):
     """Time shift ``t = s u / (1 + (s - 1) u)``: monotone on [0, 1], fixes 0 and 1, s > 1 moves
-    mass toward noise (section 5)."""
+    mass toward noise (docs/protocol.md#time-grid)."""
     return shift * u / (1.0 + (shift - 1.0) * u)
 
 
 def sample_time(key, n: int, shift: float, method: str = "uniform", loc: float = 0.0, scale: float = 1.0):
-    """Training flow times ``t [n]``: ``u`` then ``shift_time(u)`` (section 5).
+    """Training flow times ``t [n]``: ``u`` then ``shift_time(u)`` (docs/protocol.md#flow-matching).
 
     ``method="uniform"``: ``u ~ U[0, 0.999)`` (reference code). ``method="logit_normal"``:
     ``u = sigmoid(z)``, ``z ~ N(loc, scale^2)`` truncated so that ``u`` lies in ``[0, 0.999]`` (the

@@ -1,4 +1,4 @@
-"""Prediction and rollouts with the world model (REFERENCE.md section 6).
+"""Prediction and rollouts with the world model (docs/protocol.md#rollouts).
 
 Tokens are channels-last: context ``[N, C, L, D]`` (oldest frame first), predictions ``[N, L, D]``,
 rollouts ``[N, T, L, D]``. Actions are in the model's (normalized) units, ``(dx, dy, dyaw)``.
@@ -21,7 +21,7 @@ from rae_nwm_jax import geometry
 from rae_nwm_jax.flow.path import ApplyFn, dino_reg_predict
 from rae_nwm_jax.flow.samplers import SamplerConfig, sample
 
-# rel_t = frames / 128 (section 6): the reference's horizon normalization.
+# rel_t = frames / 128 (docs/protocol.md#rollouts): the reference's horizon normalization.
 FRAMES_PER_UNIT_REL_T = 128.0
 
 
@@ -80,7 +80,7 @@ def predict_direct(
     frames_per_step=1,
     sampler: SamplerConfig = SamplerConfig(),
 ):
-    """Direct ("time") prediction ``k`` steps ahead in one generation (section 6).
+    """Direct ("time") prediction ``k`` steps ahead in one generation (docs/protocol.md#rollouts).
 
     The per-step actions ``[N, k, 3]`` (each in the previous step's frame) are composed in SE(2)
     into one action; ``rel_t = k * frames_per_step / 128``. Composing normalized actions is exact
@@ -103,7 +103,7 @@ def rollout(
     frames_per_step=1,
     sampler: SamplerConfig = SamplerConfig(),
 ):
-    """Sequential rollout: one prediction per action, fed back as context (section 6).
+    """Sequential rollout: one prediction per action, fed back as context (docs/protocol.md#rollouts).
 
     Step i predicts ``frames_per_step`` frames ahead from the current ``C``-frame context with
     ``actions[:, i]`` and key ``fold_in(key, i)``; the predicted tokens are appended to the context

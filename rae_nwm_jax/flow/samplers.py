@@ -1,4 +1,5 @@
-"""ODE samplers for the flow model (REFERENCE.md section 5): Euler (the reference's), Heun, and two
+"""ODE samplers for the flow model (docs/protocol.md#sampling, docs/protocol.md#time-grid): Euler (the
+reference's), Heun, and two
 multistep methods that reuse past evaluations, so they cost one evaluation per step like Euler:
 
 * ``ab2``: variable-step Adams-Bashforth of order 2 in ``t`` (the first step is Euler's).

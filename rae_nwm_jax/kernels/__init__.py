@@ -4,7 +4,7 @@
 platform. ``"cudnn"``: on a GPU, cuDNN's fused attention for 16-bit inputs, chosen per lowering
 platform with ``jax.lax.platform_dependent``, so one function still lowers for cpu, cuda and tpu
 (elsewhere, and for float32, it is the XLA attention). The hand-written CPU BLAS kernels of earlier
-versions were removed: they were not faster than XLA's (bench/RESULTS.md, section 1, session 6).
+versions were removed: they were not faster than XLA's (docs/results.md#removed-measurements).
 
 The choice is, from strongest to weakest: an explicit ``CDiTDH(cfg, kernels=...)``, the innermost
 ``with kernels.use("blas"):`` block, ``$RAE_NWM_JAX_KERNELS``, ``"xla"``. It is read when a model is

@@ -1,4 +1,4 @@
-"""CDiT backbone pieces (REFERENCE section 3): the per-token embedder and the conditioned block."""
+"""CDiT backbone pieces (docs/protocol.md#transition-model): the per-token embedder and the conditioned block."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Dynamics conditioning (paper Eq. 3, REFERENCE section 4): the global vector ``c`` that drives adaLN.
+"""Dynamics conditioning (paper Eq. 3, docs/protocol.md#dynamics-conditioning): the global vector ``c``
+that drives adaLN.
 
 The learned gate of the reference code::
 

@@ -1,4 +1,4 @@
-"""DDT head (REFERENCE section 3): spatial (per-token) adaLN blocks and the final layer.
+"""DDT head (docs/protocol.md#ddt-head): spatial (per-token) adaLN blocks and the final layer.
 
 The head re-embeds the raw noisy input and is conditioned per token by
 ``z_head = head_projector(silu(backbone_out + t_emb))``; it has no cross-attention.

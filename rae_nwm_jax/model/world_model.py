@@ -1,4 +1,4 @@
-"""The CDiT-DH world model (REFERENCE sections 3-4): config, Flax module, init and parameter count.
+"""The CDiT-DH world model (docs/protocol.md#transition-model): config, Flax module, init and parameter count.
 
 ``v = CDiTDH(cfg).apply(variables, x_t [N,L,D], t [N], y [N,3], x_cond [N,C,L,D], rel_t [N])`` with
 ``v [N,L,D]`` (float32), tokens channels-last, ``L = grid*grid`` row-major (h, w).

@@ -1,4 +1,4 @@
-"""AdaLN modulation (DiT's adaLN-Zero, REFERENCE section 3)."""
+"""AdaLN modulation (DiT's adaLN-Zero, docs/protocol.md#transition-model)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""Attention layers of CDiT-DH (REFERENCE section 3). Tokens are ``[N, L, D]``, heads split D contiguously."""
+"""Attention layers of CDiT-DH (docs/protocol.md#transition-model).
+
+Tokens are ``[N, L, D]``, heads split D contiguously."""
 
 from __future__ import annotations
 

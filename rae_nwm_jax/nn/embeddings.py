@@ -1,4 +1,5 @@
-"""Fixed embeddings: the MAE 2D sin-cos table and the Gaussian Fourier embedding (REFERENCE 3-4)."""
+"""Fixed embeddings: the MAE 2D sin-cos table (docs/protocol.md#transition-model) and the Gaussian
+Fourier embedding (docs/protocol.md#dynamics-conditioning)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Initializers of the reference (REFERENCE section 3, "Init").
+"""Initializers of the reference (docs/protocol.md#transition-model).
 
 Every linear layer is xavier-uniform with a zero bias; the timestep/action embedder MLPs are
 N(0, 0.02); adaLN output layers and the final linear are zero so the untrained model gives v = 0.

@@ -1,4 +1,4 @@
-"""Normalization layers (REFERENCE section 3): RMSNorm with a learned weight, affine-free LayerNorm.
+"""Normalization layers (docs/protocol.md#transition-model): RMSNorm with a learned weight, affine-free LayerNorm.
 
 Both compute in float32 whatever the input dtype and cast the result back, as the reference does
 under bf16 autocast.

@@ -1,4 +1,4 @@
-"""2D rotary position embedding (REFERENCE section 3; EVA ``VisionRotaryEmbeddingFast``, "lang" freqs).
+"""2D rotary position embedding (docs/protocol.md#transition-model; EVA ``VisionRotaryEmbeddingFast``, "lang" freqs).
 
 For a head of width ``hd`` on a ``grid x grid`` token grid (row-major, positions 0..grid-1):
 with ``half = hd // 2`` the frequencies are ``1 / theta^(arange(0, half, 2) / half)``, each repeated

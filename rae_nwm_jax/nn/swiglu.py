@@ -1,4 +1,4 @@
-"""SwiGLU feed-forward (REFERENCE section 3): ``w3(silu(a) * b)`` with ``[a, b] = w12(x)``."""
+"""SwiGLU feed-forward (docs/protocol.md#transition-model): ``w3(silu(a) * b)`` with ``[a, b] = w12(x)``."""
 
 from __future__ import annotations
 

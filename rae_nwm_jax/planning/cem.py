@@ -1,4 +1,4 @@
-"""Cross-entropy-method planning in token space (REFERENCE.md section 6), as one jitted program.
+"""Cross-entropy-method planning in token space (docs/protocol.md#cem), as one jitted program.
 
 For each planning problem (context frames + goal tokens) CEM samples candidates from a Gaussian
 over control points, expands them to per-step actions (``trajectory_samplers``), rolls every

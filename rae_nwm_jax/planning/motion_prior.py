@@ -1,5 +1,5 @@
 """The optional motion prior of the authors' CEM (``planning_eval.py``: ``--prior_mix``,
-``--backtrack_allow``, ``--prior_beta``; REFERENCE.md section 12). Off by default.
+``--backtrack_allow``, ``--prior_beta``; docs/protocol.md#cem). Off by default.
 
 When on, every candidate's interpolated steps ``dxy [H, 2]`` (normalized units, before the yaw is
 derived from them) are blended with a version of themselves that does not back up:

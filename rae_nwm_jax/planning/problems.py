@@ -1,5 +1,5 @@
-"""Predefined planning problem lists, in the two formats of the authors' evaluation (REFERENCE.md
-section 12; ``planning_eval.py`` ``get_dataset_eval`` and ``datasets.py``):
+"""Predefined planning problem lists, in the two formats of the authors' evaluation
+(docs/protocol.md#planning-problems; ``planning_eval.py`` ``get_dataset_eval`` and ``datasets.py``):
 
 - ``rollout_traj_names.txt``: trajectory names, one per line (blank lines ignored). The problems are
   every start of those trajectories, exactly as without a list (``t = C-1, C-1+every, ...``).

@@ -1,4 +1,4 @@
-"""Token-space scores shared by the planner and the evaluation (REFERENCE.md sections 6 and 10)."""
+"""Token-space scores shared by the planner and the evaluation (docs/protocol.md#token-dino-distance)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
-"""CEM candidate parametrisations: the "curve" and "line" samplers (REFERENCE.md section 6).
+"""CEM candidate parametrisations: the "curve" and "line" samplers (docs/protocol.md#cem).
 
 A candidate is a ``[P, 3]`` array of control points ``(dx, dy, b)``: ``P = 3`` for "curve",
 ``P = 1`` for "line". It expands to ``H`` per-step actions ``[H, 3]`` = ``(dx, dy, yaw)`` in the
-training action convention (REFERENCE.md section 7): ``dx, dy`` in waypoint-spacing units
+training action convention (docs/protocol.md#actions): ``dx, dy`` in waypoint-spacing units
 min-max normalized with min -64 / max 64 (``rae_nwm_jax.data.actions``), ``yaw`` in radians.
 """
 
@@ -182,7 +182,7 @@ def heading_deltas(dxy):
     """Per-step yaw ``[H]`` from steps ``dxy [H, 2]`` (waypoint-spacing units).
 
     ``diff(atan2(dy, dx))`` with a leading 0 heading, so the first step turns to its own heading
-    (REFERENCE.md section 6; not wrapped, as in the reference).
+    (docs/protocol.md#cem; not wrapped, as in the reference).
     """
     heading = jnp.arctan2(dxy[:, 1], dxy[:, 0])
     return jnp.diff(heading, prepend=jnp.zeros((1,), heading.dtype))

@@ -17,7 +17,7 @@ RECORDED = "(default: the model's recorded sampler, e.g. a DINO-Reg model's dino
 SAMPLER_HELP = "sampler of each prediction " + RECORDED
 STEPS_HELP = "sampler steps per prediction (default: the model's recorded sampler, else 49 = reference)"
 SHIFT_HELP = ("time-grid shift of the sampler (default: the model's recorded one, else sqrt(tokens x channels / "
-              "4096)); bench/RESULTS.md section 7 has a measured search, e.g. dpm2m 8 steps at shift 3")
+              "4096)); docs/results.md#few-step-samplers has a search, e.g. dpm2m 8 steps at shift 3")
 CHECKPOINT_HELP = "converted world-model folder, training workdir, or the authors' .pth.tar"
 ENCODER_HELP = ("go on when the tokens come from another encoder (config, weights or statistics) than the one the "
                 "world model's training tokens came from (by default an error when both are recorded)")

@@ -1,4 +1,5 @@
-"""``rae-nwm probe``: the linear dynamics probe (paper section 3.2; the authors' recipe, section 12)."""
+"""``rae-nwm probe``: the linear dynamics probe (paper section 3.2; the authors' recipe:
+docs/protocol.md#linear-probe)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from rae_nwm_jax.runners.evaluate import _text
 @dataclasses.dataclass(frozen=True)
 class ProbeJob:
     """``rae-nwm probe``: linear dynamics probe, R^2 vs horizon k, with controls. Defaults follow the
-    authors' train_probe.py (REFERENCE.md section 12); this project's variants are options."""
+    authors' train_probe.py (docs/protocol.md#linear-probe); this project's variants are options."""
 
     data: str = option(help="NWM-format data root (poses, splits and, for cls / pixels, the frames)")
     out: str = option(help="output directory for probe_r2.{json,md,png}", path="dir")

@@ -1,4 +1,4 @@
-"""Optimizer and EMA (reference recipe, REFERENCE.md section 8).
+"""Optimizer and EMA (reference recipe, docs/protocol.md#training-recipe).
 
 Reference code: AdamW lr 1e-4 -> 1e-6 linear decay, no warmup, betas (0.9, 0.95), wd 0,
 grad-norm clip 1.0, EMA 0.9999 every step. Paper text: 2e-4 -> 2e-6 (``configs/paper_recipe.py``).

@@ -1,5 +1,5 @@
 """torchvision's Inception-v3 as torcheval's ``FrechetInceptionDistance`` uses it, in Flax (FID,
-REFERENCE.md section 12: the authors' ``evaluate.py`` builds ``FrechetInceptionDistance(feature_dim=2048)``).
+docs/protocol.md#fid: the authors' ``evaluate.py`` builds ``FrechetInceptionDistance(feature_dim=2048)``).
 
 torcheval's default feature network is ``torchvision.models.inception_v3(weights="DEFAULT")``
 (the file ``inception_v3_google-0cc3c7bd.pth``) with ``fc`` replaced by the identity, in eval mode:

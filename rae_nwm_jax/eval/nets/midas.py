@@ -1,4 +1,4 @@
-"""MiDaS DPT_Large in Flax and the authors' depth-consistency metric (REFERENCE.md section 12).
+"""MiDaS DPT_Large in Flax and the authors' depth-consistency metric (docs/protocol.md#depth-l1).
 
 The network is MiDaS's ``DPTDepthModel(backbone="vitl16_384", non_negative=True)``, what
 ``torch.hub.load("intel-isl/MiDaS", "DPT_Large")`` builds: a timm ViT-L/16 (position table resized
