@@ -9,9 +9,9 @@ default and ``-m "not slow"`` skips them.
 import os
 
 # Compiling dominates the tiny programs' cost. Backend optimisation level 0 and XLA:CPU's older loop
-# emitters instead of its MLIR fusion emitters (``--xla_cpu_use_fusion_emitters=false``) compile the
-# tiny training step 2.9x faster than O0 alone (1.09 s vs 3.13 s; steps 21 % longer); rounding
-# differences are far below every parity tolerance. Subprocesses that run with one device take
+# emitters instead of its MLIR fusion emitters (``--xla_cpu_use_fusion_emitters=false``): faster to
+# compile for somewhat slower steps (docs/results.md#compile-flags); rounding differences stay far
+# below every parity tolerance. Subprocesses that run with one device take
 # FAST_COMPILE alone.
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 # TESTS_XLA_CPU_MAX_ISA=SSE4_2 (or AVX, AVX2, AVX512) caps the instructions XLA:CPU may use, here and in

@@ -109,7 +109,7 @@ def test_plan_lpips_score_needs_its_decoder_and_weights(tmp_path, capsys):
 def test_out_of_range_or_mistyped_training_settings_exit_2_before_anything_runs(override, named, tmp_path, capsys):
     """Every optimizer and model setting is range-checked before the model is built: an Adam b1 of 1.5,
     an infinite lr or eps, a negative decay or mlp_ratio, or a word for a number where the preset has
-    None, exit 2 naming the key (they used to train on, or end in a traceback)."""
+    None, exit 2 naming the key, never a traceback or a run that trains on."""
     from rae_nwm_jax.cli import main
 
     assert main(["train", "--config", "tiny_cpu", "--workdir", str(tmp_path / "w"), "--set", override]) == 2

@@ -135,7 +135,7 @@ def test_recon_folder_of_only_hidden_files_is_an_error_that_says_so(tmp_path, ca
 
 @pytest.mark.parametrize("bad", ["0", "-1"])
 def test_recon_max_files_zero_or_negative_is_refused_not_dropping_files(tmp_path, capsys, bad):
-    _recon_folder(tmp_path)  # --max-files -1 used to drop the last file, 0 every file, with exit 0
+    _recon_folder(tmp_path)  # -1 would drop the last file, 0 every file: refused
     assert _exit_code(["prepare", "recon", tmp_path / "raw", tmp_path / "out", "--max-files", bad]) == 2
     assert "--max-files" in capsys.readouterr().err and not (tmp_path / "out").exists()
 

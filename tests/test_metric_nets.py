@@ -20,7 +20,7 @@ def _nchw(x):
 
 @pytest.fixture(scope="module", autouse=True)
 def _torch_one_thread():
-    # Two torch threads on two shared cores make the references ~10x slower than one.
+    # One torch thread while these run: the suite's workers already share the cores.
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

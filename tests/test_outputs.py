@@ -39,8 +39,8 @@ def readonly(tmp_path_factory):
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))
 def test_an_unwritable_output_is_refused_before_any_work(command, readonly, tmp_path, capsys, monkeypatch):
-    """`plan ... --out /ro/p` on a read-only mount used to plan for minutes and then lose the results
-    in a traceback: every command refuses it at once (exit 2, naming the path)."""
+    """An output on a read-only mount (`plan ... --out /ro/p`) is refused at once by every command
+    (exit 2, naming the path), never after minutes of work lost in a traceback."""
     monkeypatch.chdir(tmp_path)
     out = str(readonly / "out")
     assert main(COMMANDS[command](out)) == 2

@@ -21,8 +21,8 @@ rounding, zero padding when the crop exceeds the image) then ``transforms.Resize
 NWM applies both to PIL images, for which torchvision calls PIL's ``Image.resize(BILINEAR)``
 (bilinear with PIL's built-in antialiasing support scaling), so using PIL here matches the reference
 bit for bit (uint8). torchvision's tensor path, ``F.interpolate(bilinear, antialias=True)``, is not what NWM
-runs; measured against it on 160x120..640x480 inputs this resize differs by at most 1 uint8 level
-(mean 0.13-0.25 levels) after rounding (``tests/test_nwm_format.py``). Model inputs are ``x * 2 - 1`` in ``[-1, 1]``; the encoder gets ``x * 0.5 + 0.5``.
+runs; against it this resize differs by at most 1 uint8 level after rounding
+(``tests/test_nwm_format.py::test_resize_close_to_torch_antialiased_bilinear``). Model inputs are ``x * 2 - 1`` in ``[-1, 1]``; the encoder gets ``x * 0.5 + 0.5``.
 """
 
 from __future__ import annotations
