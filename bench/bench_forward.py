@@ -7,7 +7,7 @@ Command (from the repository root)::
     .venv/bin/python bench/bench_forward.py --batches 8 --dtypes float32 --repeats 5
     .venv/bin/python bench/bench_forward.py --batches 8 --dtypes bfloat16 --kernels xla cudnn   # on a GPU
 
-The PyTorch side is ``tests/torch_reference/cdit_dh.py`` (eager, ``torch.set_num_threads(2)``,
+The PyTorch side is ``rae_nwm_reference.cdit_dh`` (eager, ``torch.set_num_threads(2)``,
 ``inference_mode``; bfloat16 = ``torch.autocast("cpu", bfloat16)``), with every tensor random
 (``randomize_``); the JAX side gets the same weights through ``convert_state_dict`` and runs the
 jitted ``CDiTDH.apply(variables, ...)`` with the variables as an argument. JAX and torch calls are

@@ -42,19 +42,6 @@ TINY = {**preset_sizes("tiny_cpu"), "depth": 2}  # two blocks, as every RESULTS.
 SIZES = {"paper": PAPER, "tiny": TINY}
 
 
-@functools.lru_cache(maxsize=None)
-def torch_reference():
-    """The independent PyTorch reference (``tests/torch_reference/cdit_dh.py``), loaded from its file so
-    the benchmarks do not put the test suite on ``sys.path``."""
-    import importlib.util
-
-    path = ROOT / "tests" / "torch_reference" / "cdit_dh.py"
-    spec = importlib.util.spec_from_file_location("rae_nwm_bench_torch_reference", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def setup_torch(threads: int = TORCH_THREADS):
     import torch
 
@@ -343,15 +330,15 @@ def make_jax_only(sizes: dict, seed: int = 0, dtype: str = "float32") -> Pair:
 
 
 def make_pair(sizes: dict, seed: int = 0, dtype: str = "float32") -> Pair:
-    """Random-weight PyTorch reference (every tensor non-zero, ``randomize_``) converted to JAX
-    with the project's converter (``export`` layout -> ``convert_state_dict``)."""
+    """Random-weight PyTorch reference (``rae_nwm_reference.cdit_dh``, every tensor non-zero,
+    ``randomize_``) converted to JAX with the project's converter (``export`` layout ->
+    ``convert_state_dict``). Needs torch (the ``test`` extra)."""
     import dataclasses as dc
 
     import jax
 
     from rae_nwm_jax.convert.torch_raenwm import convert_state_dict, infer_config
-    ref = torch_reference()
-    TorchCDiTDH, randomize_ = ref.TorchCDiTDH, ref.randomize_  # noqa: N806
+    from rae_nwm_reference.cdit_dh import TorchCDiTDH, randomize_
 
     setup_torch()
     torch_model = randomize_(TorchCDiTDH(**sizes), seed).eval()
