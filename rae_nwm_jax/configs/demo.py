@@ -34,9 +34,8 @@ def get_config():
         "dino_reg_steps": 1500,
         "eval_horizons": (4, 8, 16),  # frames ahead at 4 fps: 1, 2, 4 s (the paper's shortest horizons)
         "rollout_steps": 8,  # one frame per step: a 2 s sequential rollout
-        # Every held-out window under the rule (60 on the 3 test trajectories, stride 4); the first 4 fps
-        # rollout step is within 0.03 of copy-last, and 24 of them could not resolve that (bench/RESULTS.md
-        # section 12b).
+        # None: every held-out window under the rule (a start every 4 frames with 16 future frames; 60 on
+        # the 3 test trajectories). Why all of them: docs/results.md#training-length.
         "eval_windows": None,
         "sampler_steps": 12,  # Euler steps per prediction (the reference's 49 costs 4x more)
         # Seed s trains both models (train.seed = data.seed = s) and evaluates them with seed s; every
@@ -44,7 +43,7 @@ def get_config():
         # seeds averaged per unit.
         "seeds": (0, 1, 2),
         # XLA's CPU kernels single-threaded for the demo's process, set when the demo starts JAX
-        # (1.05-1.20x per training step on 2 cores, bench/bench_demo_train.py; demo/training.py).
+        # (demo/training.py; the step's timing: docs/results.md#demo-training-step).
         "single_thread_kernels": True,
         "plan_problems": None,  # every held-out problem: a start every `plan_every` frames (the authors' 8)
         "plan_every": 8,
@@ -52,19 +51,18 @@ def get_config():
         "plan_stride": 4,  # frames per world-model step inside CEM (2 predictions per candidate)
         "plan_samples": 48,
         "plan_iterations": 2,
-        # 12 of 48: with the demo's weakly position-informative score, 3 elites (the authors') follow the
-        # score's noise (CEM - prior mean on ATE +0.062 [-0.157, +0.282]) and 12 do not (-0.197 [-0.377,
-        # -0.017]); 96 candidates and 24 elites: -0.262 at twice the cost (bench/RESULTS.md section 17).
+        # Elites per CEM iteration, of plan_samples (the authors keep 3; the budget study behind 12:
+        # docs/results.md#cem-prior).
         "plan_elites": 12,
         "diagnosis_samples": 32,  # prior samples per problem scored for the planning-score diagnosis
-        # ... and scored by MiniWorld itself, a perfect world model (eval.oracle): how informative the
-        # score is, whatever the model (bench/RESULTS.md sections 13-14)
+        # ... the same samples also scored by MiniWorld itself as a perfect world model (eval.oracle):
+        # the score's informativeness apart from the model's (docs/results.md#oracle-world-models)
         "diagnosis_oracle": True,
         # Navigation episodes any policy that drives straight at the goal solves: goals 1.5-3 m away
         # and 16 steps of at most 0.25 m; the goal view faces along the start-to-goal line (as a logged
         # future frame faces the direction of travel) and, like the start view, sees 3 m of floor (a
         # view into a nearby wall is a grey patch that matches every wall; the collection never records
-        # one). Measured on the demo's model: bench/RESULTS.md section 10.
+        # one). The rules' study: docs/results.md#navigation-episodes.
         "nav_episodes": 12,
         "nav_max_steps": 16,
         "nav_min_goal_dist": 1.5,
@@ -72,27 +70,25 @@ def get_config():
         "nav_goal_heading": "bearing",
         "nav_clearance": 3.0,
         "nav_stop_distance": 0.02,
-        "nav_greedy_turn": 0.25,  # goal-greedy's turn per step: 0.5 rad overshoots the goal's bearing
+        "nav_greedy_turn": 0.25,  # goal-greedy's turn per step, rad (docs/results.md#navigation-episodes)
         "nav_samples": 32,
-        "nav_elites": 12,  # as planning: 3 elites follow the score's noise
+        "nav_elites": 12,  # of nav_samples, as planning (docs/results.md#navigation-episodes)
         "nav_iterations": 1,
-        # Euler steps per prediction inside the navigation CEM (16 decisions x 12 episodes x 3 seeds): with
-        # 4 instead of 49 the three seeds' models end as close to the goal (1.88 vs 1.96 m, paired
-        # difference -0.09 [-0.36, +0.18]; bench/RESULTS.md section 7b) at a twelfth of the cost.
+        # Euler steps per prediction inside the navigation CEM, which predicts for every decision (16 x 12
+        # episodes x 3 seeds); 4 against the reference's 49: docs/results.md#few-step-samplers.
         "nav_sampler_steps": 4,
     }
     config["model"].update(
         in_dim=64, grid=IMAGE_SIZE // 14, hidden=64, depth=2, heads=4,
         head_hidden=96, head_depth=1, head_heads=4, fourier_dim=32,
-        # One context frame: the reference's frames share one position table (no temporal
-        # embedding), and a model this small trained this briefly cannot tell which of 4 frames is
-        # the current one; the paper's 4-frame context is configs/rae_nwm_b.py.
+        # One context frame; the paper's four are configs/rae_nwm_b.py (context frames share one
+        # position table, with no temporal embedding: docs/protocol.md#transition-model).
         context=1,
     )
     config["train"].update(
         lr=2e-3, end_lr=2e-4, ema_decay=0.995, global_batch=8, num_steps=5000,
-        # A checkpoint every 1000 steps: an interrupted demo redoes at most 1000 steps, and the 2-core
-        # VM serialises 5 saves per run instead of 20 (how often is not part of a stage's key).
+        # A checkpoint every 1000 steps: an interrupted demo redoes at most 1000 steps, in 5 saves per
+        # run (how often is not part of a stage's key).
         log_every=25, checkpoint_every=1000, eval_every=0, progress=True,
     )
     config["data"].update(

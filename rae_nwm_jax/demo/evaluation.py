@@ -15,9 +15,8 @@ from rae_nwm_jax.eval import plots
 from rae_nwm_jax.demo.claims import claims_of, navigation_claims
 from rae_nwm_jax.demo.stages import CEM, FLOW, ORACLE, REG, Stage, _log
 
-# Part of the eval stage's inputs: a finished evaluation is redone when what it measures changes
-# (2: navigation with every seed's model and draws; 3: the planning-score diagnosis after the navigation;
-# 4, 5: the planning prior fitted per control point, the navigation's not).
+# Part of the eval stage's inputs: raise it whenever what the evaluation measures changes, so that a
+# finished evaluation of an earlier definition is redone instead of reused.
 EVAL_VERSION = 5
 
 
@@ -112,10 +111,9 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         timings[name] = time.perf_counter() - t0
         return res
 
-    # The CEM prior of both planning evaluations, fitted per control point to the training split's 8-step
-    # windows (one spread at every point left a candidate's heading independent of its path, so CEM's heading
-    # gain never reached the ATE); the navigation's, one spread at every point (its closed loop executes a
-    # plan's first step, which the fitted prior's narrow first point cannot turn). bench/RESULTS.md section 17.
+    # Planning's CEM prior: fitted per control point to the training split's windows of plan_horizon steps
+    # (planning.fit_prior); navigation's: one spread at every point (per_point=False), whose first step,
+    # the only one a closed loop executes, is as free to turn as the last. Why: docs/results.md#cem-prior.
     train, spacing = nwm_format.load_split(data.dir, DATASET, "train"), nwm_format.spacing_for(DATASET)
     prior = fit_prior(train, spacing, horizon=d["plan_horizon"])
     prior_file = str(prior.save(ev.dir / "prior.json"))
@@ -169,9 +167,9 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
             prior=nav_prior_file, cem=nav_cem, steps=d["nav_sampler_steps"], draw_seed=s)).results
     shutil.copy(ev.dir / "navigation" / "navigation_strip.png", ev.dir / "navigation_strip.png")
     figures["navigation"] = "navigation_strip.png"
-    # After the navigation: the diagnosis' oracle renders MiniWorld on a worker thread, and the first
-    # navigation run after it saw views up to 3e-3 off in token distance from the same job run alone
-    # (`rae-nwm navigate`, bench/RESULTS.md section 16); run here, every navigation matches its runner.
+    # The diagnosis runs after every navigation: its oracle renders MiniWorld on a worker thread, and each
+    # seed's navigation must equal `rae-nwm navigate` run alone on that seed's model
+    # (docs/results.md#navigation-episodes).
     diagnosis = (timed("planning score diagnosis", diagnose_scores, d, data, tokens, encoder_dir, prior, cem, first,
                        seeds[0]) if d["diagnosis_samples"] else {})
     table = open_loop_rows(ol)

@@ -1,11 +1,10 @@
 """The demo's training stages: every (model, seed) run of the real training loop, one after another.
 
-One training step of the demo's model is a few milliseconds of many tiny kernels. The demo runs
-XLA's CPU kernels single-threaded for its own process (``demo.single_thread_kernels``, set when the
-demo starts JAX; a process whose JAX already runs keeps its kernels): ``bench/bench_demo_train.py``
-measured it 1.05x and 1.20x faster per step than the default in two rounds on the 2-core VM, inside
-that VM's drift (``bench/RESULTS.md`` section 8); two training processes side by side were slower
-than one (29 steps/s together).
+One training step of the demo's model is a few milliseconds of many small kernels. With
+``demo.single_thread_kernels`` the demo runs XLA's CPU kernels single-threaded for its own process:
+the flag is added to ``XLA_FLAGS`` before JAX starts its backends, and a process whose JAX already
+runs keeps its kernels. The runs train one at a time, in one process. Timings behind both choices:
+docs/results.md#demo-training-step.
 """
 
 from __future__ import annotations

@@ -3,11 +3,11 @@
 ``"xla"`` (the default): XLA's own kernels and the einsum attention (``nn.attention``), on every
 platform. ``"cudnn"``: on a GPU, cuDNN's fused attention for 16-bit inputs, chosen per lowering
 platform with ``jax.lax.platform_dependent``, so one function still lowers for cpu, cuda and tpu
-(elsewhere, and for float32, it is the XLA attention). The hand-written CPU BLAS kernels of earlier
-versions were removed: they were not faster than XLA's (docs/results.md#removed-measurements).
+(elsewhere, and for float32, it is the XLA attention). A CPU runs XLA's kernels under either choice
+(hand-written CPU kernels were measured and are not offered: docs/results.md#removed-measurements).
 
 The choice is, from strongest to weakest: an explicit ``CDiTDH(cfg, kernels=...)``, the innermost
-``with kernels.use("blas"):`` block, ``$RAE_NWM_JAX_KERNELS``, ``"xla"``. It is read when a model is
+``with kernels.use("cudnn"):`` block, ``$RAE_NWM_JAX_KERNELS``, ``"xla"``. It is read when a model is
 built (``api.apply_fn_for``), so a compiled function keeps the kernels it was traced with. The
 choice never changes parameters, checkpoints or saved configs; the numbers agree to float rounding.
 """

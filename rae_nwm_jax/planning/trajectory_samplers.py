@@ -74,19 +74,20 @@ def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_poi
     ``b`` is what the final yaw needs beyond the fitted steps' heading, over pi. The prior is the mean
     and standard deviation of those fits per control point.
 
-    Logged motion that curves (MiniWorld's explorer turns 0.9 rad in 2 s) bends a path sideways
-    more and more along it: a fit gives the first control point a narrow lateral spread and the last
-    one a wide one, which ties a candidate's final heading to where it ends. One spread at every
-    point (the authors' priors, ``per_point=False``) leaves the two independent, so a score
-    that tells the heading says little about the path (bench/RESULTS.md section 17).
+    Each control point gets its own spread: on logged motion that curves, a path bends sideways more
+    and more along it, so the first point's lateral spread is narrow and the last one's wide, and a
+    candidate's final heading is tied to where it ends. With one spread at every point (the
+    authors' priors, ``per_point=False``) a candidate's final heading is independent of its path.
+    Which prior the demo plans and navigates with, and why: docs/results.md#cem-prior.
 
     ``per_point=False``: one control point for every point instead: the forward mean and spread of
     one logged step, a lateral spread as large as the forward step (turns up to ~45 degrees per point)
-    and the default turn spread. A closed loop that executes only a plan's first step needs that
-    first step free to turn: with the fitted prior's narrow first point the demo's navigation CEM
-    ended farther from the goal than the random walk (bench/RESULTS.md section 17).
+    and the default turn spread: the first step is as free to turn as the last.
 
-    ``trajectories``: objects with ``positions [T, 2]`` (m) and ``yaws [T]`` (rad).
+    ``trajectories``: objects with ``positions [T, 2]`` (m) and ``yaws [T]`` (rad); ``spacing``: the
+    dataset's metres per waypoint unit. Returns a :class:`Prior` in normalized units: ``mu`` and
+    ``sigma`` ``[num_control_points][3]``, or 3 numbers each with ``per_point=False`` (a fitted sigma is
+    at least 1e-4).
     """
     from rae_nwm_jax import geometry
 
