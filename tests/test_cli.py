@@ -146,3 +146,20 @@ def test_a_non_finite_or_non_positive_shift_or_spacing_is_a_usage_error(command,
     with pytest.raises(SystemExit) as e:
         main([*base[command], flag, value])
     assert e.value.code == 2 and flag in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command,base,old,new", [
+    ("eval", ["--checkpoint", "c", "--data", "d", "--dataset", "recon", "--out", "o"], "--steps", "--sampler-steps"),
+    ("navigate", ["--checkpoint", "c", "--encoder", "e", "--out", "o"], "--steps", "--sampler-steps"),
+    ("distill", ["--teacher", "t", "--workdir", "w"], "--steps", "--student-steps"),
+    ("distill", ["--teacher", "t", "--workdir", "w"], "--num-steps", "--train-steps"),
+])
+def test_renamed_flags_keep_their_old_spelling_with_a_notice(command, base, old, new, capsys):
+    """The sampler's steps are --sampler-steps in every command, distill's two step counts are
+    --student-steps and --train-steps; the old spellings set the same field and name the new flag."""
+    parse = lambda argv: options.from_args(_job_class(command), build_parser(argv).parse_args(argv))  # noqa: E731
+    assert parse([command, *base, old, "7"]) == parse([command, *base, new, "7"])
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{old} is renamed {new}" in err
+    field = {"--sampler-steps": "sampler_steps", "--student-steps": "student_steps", "--train-steps": "train_steps"}
+    assert getattr(parse([command, *base, old, "7"]), field[new]) == 7

@@ -51,12 +51,12 @@ def test_distill_trains_a_student_that_loads_records_its_sampler_and_plans(tmp_p
     teacher = random_variables(wm_cfg, scale=0.1)
     save_world_model(tmp_path / "teacher", wm_cfg, teacher)
     student = tmp_path / "student"
-    base = ["distill", "--teacher", str(tmp_path / "teacher"), "--workdir", str(student), "--steps", "2",
+    base = ["distill", "--teacher", str(tmp_path / "teacher"), "--workdir", str(student), "--student-steps", "2",
             "--teacher-steps", "1", "--set", "train.progress=False", "--set", "train.tensorboard=False",
             "--set", "train.checkpoint_every=3", "--set", "model.depth=1"]  # fmt: skip
-    assert main(base + ["--num-steps", "3"]) == 2  # a world-model folder carries no training config
+    assert main(base + ["--train-steps", "3"]) == 2  # a world-model folder carries no training config
     assert "--config" in capsys.readouterr().err
-    assert main(base + ["--num-steps", "3", "--config", "tiny_cpu"]) == 0  # resuming is the training loop's (test_resume)
+    assert main(base + ["--train-steps", "3", "--config", "tiny_cpu"]) == 0  # resuming is the training loop's (test_resume)
     wm = load_world_model(student)
     assert wm.sampler == SamplerConfig("euler", 2) and "step 3" in wm.source
     # What eval / plan / navigate / serve use without --steps: the student's 2 (the teacher: 49).

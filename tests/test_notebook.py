@@ -26,7 +26,7 @@ def test_settings_from_variables_default_to_the_protocol_and_the_data(tmp_path):
     assert s.eval_job.dataset == "recon"  # the only dataset under the data root
     assert s.eval_job.prediction.horizons == (4, 8) and s.eval_job.prediction.rollout_lengths == (8,)
     assert s.eval_job.prediction.stride == PredictionConfig().stride
-    assert s.eval_job.steps is None and s.plan_job.sampler_steps is None  # the model's own, else 49 (api)
+    assert s.eval_job.sampler_steps is None and s.plan_job.sampler_steps is None  # the model's own, else 49 (api)
     assert s.plan_job.cem.num_samples == 2 and s.plan_job.cem.num_elites == 2  # elites clipped to the samples
     assert s.eval_job.seed == s.plan_job.seed == 3 and s.eval_job.out == str(tmp_path / "nb" / "open_loop")
     assert "| CEM | 2 samples" in s.table()
@@ -42,7 +42,7 @@ def test_settings_from_variables_default_to_the_protocol_and_the_data(tmp_path):
 
 
 def test_demo_jobs_round_trip_and_variables_override_them(tmp_path):
-    ev = EvalJob(checkpoint="c", data="d", dataset="miniworld", out="o", cache="k", steps=12, seed=5,
+    ev = EvalJob(checkpoint="c", data="d", dataset="miniworld", out="o", cache="k", sampler_steps=12, seed=5,
                  prediction=PredictionConfig(horizons=(4, 8, 16), rollout_lengths=(8,), stride=4, window_frames=16))
     plan = PlanJob(checkpoint="c", cache="k", data="d", dataset="miniworld", out="p", prior="prior.json",
                    cem=CEMConfig(num_samples=48, horizon=8, opt_steps=2, rollout_stride=4), sampler_steps=12)
@@ -55,7 +55,7 @@ def test_demo_jobs_round_trip_and_variables_override_them(tmp_path):
     assert dataclasses.replace(s.eval_job, out="o") == ev and dataclasses.replace(s.plan_job, out="p") == plan
     assert s.encoder == str(tmp_path / "demo" / "encoder" / "dinov2")
     s = notebook_settings({"RAE_NWM_DEMO": str(tmp_path / "demo"), "RAE_NWM_SAMPLER_STEPS": "4"})
-    assert s.eval_job.steps == s.plan_job.sampler_steps == 4
+    assert s.eval_job.sampler_steps == s.plan_job.sampler_steps == 4
     assert s.eval_job.sampler_shift is None
     s = notebook_settings({"RAE_NWM_DEMO": str(tmp_path / "demo"), "RAE_NWM_SAMPLER_SHIFT": "3"})
     assert s.eval_job.sampler_shift == s.plan_job.sampler_shift == 3.0

@@ -157,7 +157,7 @@ def test_eval_cli_end_to_end(tiny_setup, capsys):
     out = tiny_setup / "out"
     rc = main(["eval", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                "--dataset", "recon", "--cache", str(tiny_setup / "cache"), "--out", str(out),
-               "--horizons", "4", "8", "--rollouts", "8", "--steps", "2", "--stride", "5", "--window-frames", "8",
+               "--horizons", "4", "8", "--rollouts", "8", "--sampler-steps", "2", "--stride", "5", "--window-frames", "8",
                "--batch", "4", "--encoder", str(tiny_setup / "enc"), "--decoder", str(tiny_setup / "dec"),
                "--pixel-weights", str(tiny_setup / "weights"), "--pixel-metrics", "dino_image"])
     assert rc == 0, capsys.readouterr().err
@@ -178,7 +178,7 @@ def test_eval_cli_end_to_end(tiny_setup, capsys):
     # The authors' default windows need 64 future frames: these 20-frame trajectories have none.
     assert main(["eval", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                  "--dataset", "recon", "--cache", str(tiny_setup / "cache"), "--out", str(tiny_setup / "o2"),
-                 "--steps", "1"]) == 2
+                 "--sampler-steps", "1"]) == 2
     assert "no trajectory has 68 frames" in capsys.readouterr().err
     for png in ("dino_vs_horizon.png", "rollout_4fps_dino_per_step.png"):
         assert (out / png).stat().st_size > 1000

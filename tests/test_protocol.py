@@ -133,7 +133,7 @@ def test_eval_cli_uses_stride_8_windows_with_64_future_frames(tmp_path, capsys):
     save_world_model(tmp_path / "wm", wm, random_variables(wm))
     assert main(["eval", "--checkpoint", str(tmp_path / "wm"), "--data", str(root), "--dataset", "recon",
                  "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "--horizons", "4", "64",
-                 "--rollouts", "8", "--steps", "1"]) == 0, capsys.readouterr().err
+                 "--rollouts", "8", "--sampler-steps", "1"]) == 0, capsys.readouterr().err
     res = json.loads((tmp_path / "out" / "open_loop.json").read_text())
     # 2 test trajectories of 84 frames: t in range(3, 84 - 64, 8) = 3, 11, 19 each.
     assert res["windows"] == {"direct 4": 6, "direct 64": 6, "rollout_4fps": 6}
@@ -164,7 +164,7 @@ def test_tokens_normalized_unlike_the_checkpoint_are_refused(tmp_path, capsys):
     def run(cache, *extra):
         return main(["eval", "--checkpoint", str(tmp_path / "wm"), "--data", str(root), "--dataset", "recon",
                      "--cache", str(tmp_path / cache), "--out", str(tmp_path / f"out_{cache}"), "--horizons", "4",
-                     "--rollouts", "4", "--window-frames", "4", "--steps", "1", *extra])
+                     "--rollouts", "4", "--window-frames", "4", "--sampler-steps", "1", *extra])
 
     assert run("raw") == 2
     err = capsys.readouterr().err

@@ -41,6 +41,9 @@ class SamplerConfig:
       ``"dpm2m"`` (2nd-order multistep, 1 evaluation per step; module docstring) or ``"dino_reg"``
       (one evaluation of a regression-trained network, supplement C).
     num_steps: grid intervals S; the grid has S + 1 points. 49 is the reference (49 evaluations).
+      The same number is ``sampler_steps`` in a job and ``--sampler-steps`` on the command line;
+      here, inside the sampler's own config (and a config's ``sampler`` section, a checkpoint's
+      recorded sampler), it needs no prefix.
     shift: time shift s; ``None`` uses ``sqrt(L * D / 4096)`` from the token shape.
     """
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.eval.open_loop import PredictionConfig
 from rae_nwm_jax.flow.samplers import METHODS
-from rae_nwm_jax.options import count, option, positive
+from rae_nwm_jax.options import count, option, positive, renamed_fields
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult, runner
 
@@ -152,6 +152,7 @@ def _text(paths) -> str:
     return paths["md"].read_text() + "\nwrote " + ", ".join(map(str, paths.values()))
 
 
+@renamed_fields(steps="sampler_steps")
 @dataclasses.dataclass(frozen=True)
 class EvalJob:
     """``rae-nwm eval``: open-loop prediction, DINO distance per horizon (direct and rollout) against
@@ -187,7 +188,7 @@ class EvalJob:
     sampler: str | None = option(None, "velocity sampler (ab2, dpm2m: 2nd-order multistep, one "
                                  "evaluation per step; dino_reg: a DINO-Reg model's) " + RECORDED,
                                  choices=METHODS)
-    steps: int | None = option(None, STEPS_HELP, type=count)
+    sampler_steps: int | None = option(None, STEPS_HELP, type=count, aliases=("--steps",))
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
     split: str = option("test", "split to evaluate")
     split_root: str | None = option(None, "data_splits folder (default: found beside --data)")
@@ -246,7 +247,7 @@ def run_eval(job: EvalJob) -> RunResult:
     encode_fn = encoder.encode if encoder else None
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
                               split_root=job.split_root, spacing=job.spacing)
-    sampler = wm.sampler_for(job.sampler, job.steps, job.sampler_shift)
+    sampler = wm.sampler_for(job.sampler, job.sampler_steps, job.sampler_shift)
     cfg = dataclasses.replace(job.prediction, context=wm.cfg.context, sampler=sampler)
     from rae_nwm_jax.eval.journal import Journal, variables_digest
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 from rae_nwm_jax.eval.navigation import NavConfig
-from rae_nwm_jax.options import count, option
+from rae_nwm_jax.options import count, option, renamed_fields
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult, runner
 from rae_nwm_jax.errors import UnknownKeyError
@@ -18,6 +18,7 @@ POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
 
 
+@renamed_fields(steps="sampler_steps")
 @dataclasses.dataclass(frozen=True)
 class NavigateJob:
     checkpoint: str = option(help="world model: converted folder, training workdir or .pth.tar")
@@ -51,7 +52,7 @@ class NavigateJob:
     cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
                                                                           "horizon", "rollout_stride")})
     sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
-    steps: int | None = option(None, STEPS_HELP, type=count)
+    sampler_steps: int | None = option(None, STEPS_HELP, type=count, aliases=("--steps",))
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
 
 
@@ -82,7 +83,7 @@ def run_navigate(job: NavigateJob) -> RunResult:
 
             check_encoder(wm, encoder_identity(resolve(job.encoder, "encoder"), job.stats), f"encoder {job.encoder}")
         cfg = dataclasses.replace(cfg, context=wm.cfg.context)
-        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(job.sampler, job.steps, job.sampler_shift))
+        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(job.sampler, job.sampler_steps, job.sampler_shift))
         make["cem"] = lambda: nav.cem_policy(rollout_fn, wm.variables, cem, prior, cfg.spacing)
     policies = {POLICY_LABELS[name]: make[name]() for name in POLICIES if name in job.policies}
     draw_seed = cfg.seed if job.draw_seed is None else job.draw_seed

@@ -62,7 +62,7 @@ class NotebookSettings:
         e, p = self.eval_job, self.plan_job
         rows = [("checkpoint", e.checkpoint), ("data / dataset / split", f"{e.data} / {e.dataset} / {e.split}"),
                 ("token cache", e.cache), ("encoder", self.encoder), ("decoder", self.decoder),
-                ("sampler", f"{e.sampler}, {e.steps or MODEL_STEPS} steps"), ("horizons (frames)", e.prediction.horizons),
+                ("sampler", f"{e.sampler}, {e.sampler_steps or MODEL_STEPS} steps"), ("horizons (frames)", e.prediction.horizons),
                 ("rollout (frames)", e.prediction.rollout_lengths), ("window stride / max windows",
                                                                      f"{e.prediction.stride} / {e.prediction.max_windows}"),
                 ("seed", e.seed), ("output", self.out)]  # fmt: skip
@@ -147,7 +147,7 @@ def notebook_settings(env=None) -> NotebookSettings:
     stats = _get(env, "RAE_NWM_STATS")
     ev = dataclasses.replace(ev, out=str(out / "open_loop"), prediction=pred, seed=seed, split=split,
                              sampler=pick("RAE_NWM_SAMPLER", str, ev.sampler),
-                             steps=pick("RAE_NWM_SAMPLER_STEPS", int, ev.steps),
+                             sampler_steps=pick("RAE_NWM_SAMPLER_STEPS", int, ev.sampler_steps),
                              sampler_shift=pick("RAE_NWM_SAMPLER_SHIFT", float, ev.sampler_shift),
                              stats=stats or ev.stats)
     if plan is not None:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.flow.samplers import ODE_METHODS
-from rae_nwm_jax.options import option
+from rae_nwm_jax.options import option, renamed_fields
 from rae_nwm_jax.runners import RunResult, runner
 
 
@@ -60,20 +60,23 @@ def run_train(job: TrainJob) -> RunResult:
     return RunResult(results, [Path(workdir)], f"{workdir}: {out['status']} at step {out['step']}")
 
 
+@renamed_fields(steps="student_steps", num_steps="train_steps")
 @dataclasses.dataclass(frozen=True)
 class DistillJob:
     """``rae-nwm distill``: a few-step student of a world model by reflow (``flow.path.reflow_loss``),
     trained through the same loop as ``train`` (sharded, resumable, orbax checkpoints); the student
     starts as the teacher and records its sampler in its config, so every command loads it as any
-    world model (pass ``--steps`` / ``--sampler-steps`` equal to its ``--steps``)."""
+    world model (pass ``--sampler-steps`` equal to its ``--student-steps``)."""
 
     teacher: str = option(help="teacher: a training workdir (its config is reused), a world-model folder (--config), or a Hub "
                                 "repo id / hf:// path")
     workdir: str = option(help="the student's workdir (resumes if present)", path="dir", min_free=1 << 20)
-    steps: int = option(4, "Euler steps the student is distilled for (its evaluations per prediction)")
+    student_steps: int = option(4, "Euler steps the student is distilled for (its evaluations per prediction)",
+                                aliases=("--steps",))
     teacher_sampler: str = option("euler", "the teacher's ODE sampler", choices=ODE_METHODS)
     teacher_steps: int = option(49, "the teacher's sampler steps (49 = reference)")
-    num_steps: int = option(1000, "distillation steps")
+    train_steps: int = option(1000, "distillation training steps (train.num_steps of the student's run)",
+                              aliases=("--num-steps",))
     config: str | None = option(None, "training config for the data, batch and optimizer (default: the teacher "
                                       "workdir's own)")  # fmt: skip
     overrides: tuple[str, ...] = option((), "override a config entry, e.g. --set train.lr=1e-4 (repeatable)",
@@ -95,18 +98,18 @@ def distill_config(job: DistillJob) -> dict:
     config = copy.deepcopy(load_config(job.config) if job.config is not None else saved)
     tcfg = config["train"]
     end = float(tcfg.get("end_lr") or tcfg["lr"])
-    tcfg.update(objective="reflow", num_steps=job.num_steps, epochs=None, lr=end, end_lr=end / 10, warmup_steps=0,
+    tcfg.update(objective="reflow", num_steps=job.train_steps, epochs=None, lr=end, end_lr=end / 10, warmup_steps=0,
                 decay_steps=None, distill={"teacher": str(Path(job.teacher).absolute()),
                                            "teacher_sampler": job.teacher_sampler,
-                                           "teacher_steps": job.teacher_steps, "student_steps": job.steps})
-    config["sampler"] = {"method": "euler", "num_steps": job.steps}
+                                           "teacher_steps": job.teacher_steps, "student_steps": job.student_steps})
+    config["sampler"] = {"method": "euler", "num_steps": job.student_steps}
     return apply_overrides(config, job.overrides)
 
 
 @runner
 def run_distill(job: DistillJob) -> RunResult:
-    if job.steps < 1 or job.teacher_steps < 1:
-        raise InputError("--steps and --teacher-steps must be >= 1")
+    if job.student_steps < 1 or job.teacher_steps < 1:
+        raise InputError("--student-steps and --teacher-steps must be >= 1")
     from rae_nwm_jax import hub
 
     # A Hub teacher (org/name, hf://...) is fetched into the cache; its snapshot path is recorded.
@@ -114,5 +117,5 @@ def run_distill(job: DistillJob) -> RunResult:
     if not Path(job.teacher).exists():
         raise InputError(f"no teacher at {job.teacher}")
     res = run_train(TrainJob(config=distill_config(job), workdir=job.workdir))
-    res.text += f"; a {job.steps}-step student of {job.teacher} (sample it with {job.steps} Euler steps)"
+    res.text += f"; a {job.student_steps}-step student of {job.teacher} (sample it with {job.student_steps} Euler steps)"
     return res
