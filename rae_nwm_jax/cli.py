@@ -1,6 +1,7 @@
 """The ``rae-nwm`` command line: flags in, one runner call, its text out.
 
-Every command is a job dataclass and a runner in ``rae_nwm_jax.runners``; its flags, defaults and
+Every command is a job dataclass and a runner in ``rae_nwm_jax.runners`` (the demo's in
+``rae_nwm_jax.demo.command``, beside the demo that composes the runners); its flags, defaults and
 help come from the dataclass fields (``rae_nwm_jax.options``), so nothing here restates a default.
 Only the chosen command's module is imported, so ``rae-nwm --help`` stays fast. Exit code 2 is for
 what the user must change: the project's own input errors (``rae_nwm_jax.errors.InputError``,
@@ -17,9 +18,10 @@ import sys
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.kernels import KERNELS  # imports no jax
 
-# name -> (runner module, job class, runner function, help); "group sub" names a sub-subcommand.
+# name -> (runner module, job class, runner function, help); "group sub" names a sub-subcommand. A module
+# is one of rae_nwm_jax.runners unless its name is a full dotted path.
 COMMANDS = {
-    "demo": ("demo", "DemoJob", "run_demo_job",
+    "demo": ("rae_nwm_jax.demo.command", "DemoJob", "run_demo_job",
              "the whole system end to end on the embedded MiniWorld default (CPU, no downloads)"),
     "params": ("convert", "ParamsJob", "run_params", "print the parameter count of a world-model config"),
     "plan-memory": ("memory", "PlanMemoryJob", "run_plan_memory",
@@ -84,9 +86,13 @@ def _chosen(argv: list[str]) -> str | None:
     return None
 
 
+def _module(name: str):
+    return importlib.import_module(name if "." in name else f"rae_nwm_jax.runners.{name}")
+
+
 def _job_class(name: str):
     module, job, _, _ = COMMANDS[name]
-    return getattr(importlib.import_module(f"rae_nwm_jax.runners.{module}"), job)
+    return getattr(_module(module), job)
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -123,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     module, _, runner, _ = COMMANDS[args.chosen]
     try:
         job = options.from_args(_job_class(args.chosen), args)
-        run = getattr(importlib.import_module(f"rae_nwm_jax.runners.{module}"), runner)
+        run = getattr(_module(module), runner)
         with kernels.use(args.kernels or kernels.current()):
             result = run(job)
     except InputError as e:

@@ -122,6 +122,25 @@ def test_report_files_exist_and_agree_with_metrics(demo_dir):
         assert c["seeds"] == 2 and len(c["per_seed"]) == 2
         assert c["lo"] <= c["mean"] <= c["hi"]
         assert c["verdict"] == ("holds" if c["hi"] < 0 else "fails" if c["lo"] > 0 else "inside the noise")
+    # The report opens with every claim's verdict and interval, written from the claims: a comparison
+    # inside the noise is listed as inside the noise, never as a failed check.
+    from rae_nwm_jax.demo.report import METRIC_NAMES
+
+    assert report.index("## Summary") < report.index("## Claims") and "**NO**" not in report
+    summary = report.split("## Summary", 1)[1].split("## Claims", 1)[0].splitlines()
+    listed = [(n, w, c) for w, r in claims["open_loop"].items() for n, c in r.items()]
+    listed += [(n, METRIC_NAMES[m], c) for m, r in claims["planning"].items() for n, c in r.items()]
+    listed += [(n, METRIC_NAMES[m], c) for m, r in nav_claims.items() if m != "success_rate" for n, c in r.items()]
+    listed += [(f"{n}'s SR above zero", "SR", c) for n, c in nav_claims["success_rate"].items()]
+    for name, where, c in listed:
+        bullet = next(line for line in summary if line.startswith(f"- {name} ("))
+        parts = bullet.split("**")
+        assert f"{where} {fmt(c)}" in dict(zip(parts[1::2], parts[2::2]))[c["verdict"]], (name, where, bullet)
+    assert f"{len(listed)} comparisons: " in "\n".join(summary)
+    # Where the numbers reproduce: the machine the evaluation recorded, and the cross-machine section.
+    machine = json.loads((out / "eval" / "stage.json").read_text())["result"]["machine"]
+    assert "## Reproducible where" in report and f"JAX {machine['jax']} / jaxlib {machine['jaxlib']}" in report
+    assert "docs/evaluation.md#reproducibility-across-machines" in report
     # The planning claims are over every held-out problem of both seeds' runner reports.
     per = json.loads((ev / "planning" / "plan_metrics.json").read_text())["per_problem"]
     assert claims["planning"]["ate"]["CEM + RAE-NWM (flow, Euler) - prior mean"]["units"] == len(per["problems"])

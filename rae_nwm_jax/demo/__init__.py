@@ -23,8 +23,8 @@ import shutil
 from pathlib import Path
 
 from rae_nwm_jax.demo.evaluation import EVAL_VERSION, evaluate
-from rae_nwm_jax.demo.report import write_report
-from rae_nwm_jax.demo.stages import Stage, _log, cache_tokens, collect_data, make_encoder, train_config
+from rae_nwm_jax.demo.report import machine_record, write_report
+from rae_nwm_jax.demo.stages import Stage, cache_tokens, collect_data, make_encoder, progress, train_config
 from rae_nwm_jax.demo.training import single_thread_kernels, train_models
 
 __all__ = ["Stage", "run_demo"]
@@ -76,7 +76,7 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
         metrics, figures, timings = evaluate(ev, d, data, tokens, encoder_dir, flows, regs)
         metrics["random_encoder"] = random_encoder
         (ev.dir / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
-        ev.finish({"figures": figures, "timings": timings})
+        ev.finish({"figures": figures, "timings": timings, "machine": machine_record()})
     metrics = json.loads((ev.dir / "metrics.json").read_text())
     # Seconds of the run that completed each stage (a reused stage keeps its original time).
     timings = {name: st.result["seconds"] for name, st in stages.items() if "seconds" in st.result}
@@ -85,7 +85,8 @@ def run_demo(out: str | Path, encoder: str | None = None, config: str | dict = "
         shutil.copy(ev.dir / name, out / name)
     shutil.copy(ev.dir / "metrics.json", out / "metrics.json")
     report = write_report(out, config={**cfg, "encoder_dir": str(encoder_dir)}, random_encoder=random_encoder,
-                          metrics=metrics, figures=ev.result["figures"], timings=timings)
-    _log(f"wrote {report}")
+                          metrics=metrics, figures=ev.result["figures"], timings=timings,
+                          machine=ev.result.get("machine"))
+    progress(f"wrote {report}")
     print(report.read_text().split("## Training")[0])
     return metrics

@@ -13,7 +13,7 @@ import numpy as np
 from rae_nwm_jax.demo.report import open_loop_rows, plot_losses, plot_open_loop
 from rae_nwm_jax.eval import plots
 from rae_nwm_jax.demo.claims import claims_of, navigation_claims
-from rae_nwm_jax.demo.stages import CEM, FLOW, ORACLE, REG, Stage, _log
+from rae_nwm_jax.demo.stages import CEM, FLOW, ORACLE, REG, Stage, progress
 
 # Part of the eval stage's inputs: raise it whenever what the evaluation measures changes, so that a
 # finished evaluation of an earlier definition is redone instead of reused.
@@ -134,7 +134,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     for s in seeds:
         for name, (by_seed, sampler) in models.items():
             st = by_seed[s]
-            _log(f"open-loop evaluation and CEM planning: {name}, seed {s}")
+            progress(f"open-loop evaluation and CEM planning: {name}, seed {s}")
             job = EvalJob(checkpoint=str(st.dir), out=str(ev.dir / "open_loop" / st.name), prediction=pred,
                           seed=s, **sampler, **split)
             ol_seeds[name][s] = timed(f"open-loop eval ({name}, seed {s})", run_eval, job).results
@@ -160,7 +160,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     nav_cfg, nav_cem = navigation_settings(d)
     nav = {}  # seed s: the same episodes, seed s's flow model, the policies' draws from seed s
     for s in seeds:
-        _log(f"closed-loop navigation: {d['nav_episodes']} episodes, seed {s}")
+        progress(f"closed-loop navigation: {d['nav_episodes']} episodes, seed {s}")
         sub = "navigation" if s == seeds[0] else f"navigation_{flows[s].name}"
         nav[s] = timed(f"navigation (seed {s})", run_navigate, NavigateJob(
             checkpoint=str(flows[s].dir), encoder=str(encoder_dir), out=str(ev.dir / sub), nav=nav_cfg,
@@ -184,6 +184,8 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         "planning_seeds": {name: {str(s): r["metrics"] for s, r in by.items()} for name, by in plans.items()},
         "claims": claims_of(ol_seeds, plans, seeds),
         "diagnosis": diagnosis,
+        # Comparisons of the seed-0 means, without intervals (for scripts); the report's verdicts are the
+        # claims'.
         "checks": {"beats_copy_last_everywhere": all(r[FLOW] < r["copy last frame"] for r in table.values()),
                    "beats_random_ate": rows[CEM]["ate"] < rows["random (prior sample)"]["ate"]},
     }

@@ -1,8 +1,15 @@
-"""The demo's report: the combined tables and figures of both models, and ``report.md``."""
+"""The demo's report: the combined tables and figures of both models, and ``report.md``.
+
+Every statement of an outcome in the report is written from the metrics: a comparison's verdict is
+its claim's (``demo.claims``: holds, fails or inside the noise, with its interval and seeds). Fixed
+text only says what a section measures and how to read it.
+"""
 
 from __future__ import annotations
 
 import json
+import os
+import platform
 from pathlib import Path
 
 import numpy as np
@@ -72,8 +79,8 @@ def _table(rows: dict[str, dict[str, float]], first: str) -> str:
 
 
 def claims_section(metrics: dict, d: dict) -> list[str]:
-    """The claims table (paired differences, 95 % intervals) and what they show and do not."""
-
+    """The claims table (paired differences, 95 % intervals), the planning-score diagnosis, and the
+    context the numbers and configs give for reading them."""
     cl = metrics["claims"]
     seeds = ", ".join(map(str, cl["seeds"]))
     lines = ["## Claims, with 95 % intervals", "",
@@ -109,7 +116,7 @@ def claims_section(metrics: dict, d: dict) -> list[str]:
             m = g["mean"]
             lines.append(f"| {name} | {m['rho_ate']:.2f} | {m['rho_yaw']:.2f} | {m['top_ate']:.2f} / {m['random_ate']:.2f} "
                          f"| {m['top_yaw']:.2f} / {m['random_yaw']:.2f} | {m['better_than_logged']:.2f} |")
-    lines += ["", "### What this shows and what it does not", "", *_reading(metrics, d), ""]
+    lines += ["", "### Reading the comparisons", "", *_reading(metrics, d), ""]
     return lines
 
 
@@ -139,80 +146,151 @@ def _navigation_line(metrics: dict, d: dict) -> str:
     else:
         line += (f"a goal farther than {reach:g} m (steps x step + the {cfg.success_radius:g} m radius) is out of "
                  "reach for any policy: these episodes test reachability more than planning.")
-    # The two navigation claims the demo makes (every comparison is listed under Navigation below).
-    from rae_nwm_jax.runners.navigate import POLICY_LABELS
-
-    cl = metrics.get("navigation_claims", {})
-    greedy = cl.get("success_rate", {}).get(POLICY_LABELS["greedy"])
-    cem_random = cl.get("success", {}).get(f"{POLICY_LABELS['cem']} - {POLICY_LABELS['random']}")
-    if greedy:
-        line += f" Goal-greedy's SR above zero: {fmt(greedy)} ({greedy['verdict']})."
-    if cem_random:
-        line += f" CEM's SR above the random walk's: {fmt(cem_random)} ({cem_random['verdict']})."
     return line
 
 
 def _reading(metrics: dict, d: dict) -> list[str]:
-    """Plain sentences from the numbers (no verdict is written that the intervals do not give)."""
-    from rae_nwm_jax.demo.stages import FLOW, REG
+    """Context for the comparisons from the numbers and the configs; no verdict but the claims'."""
+    from rae_nwm_jax.demo.stages import FLOW
 
     cl = metrics["claims"]
-    ol = cl["open_loop"]
-    flow_copy = {w: r[f"{FLOW} - copy last"]["verdict"] for w, r in ol.items()}
-    failing = [w for w, v in flow_copy.items() if v != "holds"]
-    reg_1s = next((r[f"{REG} - copy last"] for w, r in ol.items() if w == "direct 1 s"), None)
-    plan = cl["planning"]
-    ate_pm = plan["ate"][f"CEM + {FLOW} - prior mean"]
-    yaw_pm = plan["final_yaw_err"][f"CEM + {FLOW} - prior mean"]
-    vs_reg = plan["ate"][f"CEM + {FLOW} - CEM + {REG}"]
     g = metrics["diagnosis"].get(FLOW, {}).get("mean")
     oracle = metrics["diagnosis"].get(ORACLE, {}).get("mean")
-    out = [
-        f"- Open loop: RAE-NWM is below copy-last with the interval below zero at "
-        f"{len(flow_copy) - len(failing)} of {len(flow_copy)} reported horizons"
-        + (f"; not at {', '.join(failing)}." if failing else "."),
-        (f"- DINO-Reg vs copy-last at 1 s (direct): {reg_1s['mean']:+.3f}, {reg_1s['verdict']}." if reg_1s else
-         "- DINO-Reg vs copy-last at 1 s: not measured (no 1 s horizon)."),
-        f"- Planning, CEM + RAE-NWM vs the prior mean (a plan that never looks at the world model): ATE "
-        f"{ate_pm['mean']:+.3f} ({ate_pm['verdict']}), final yaw error {yaw_pm['mean']:+.3f} ({yaw_pm['verdict']})."
-        + (f" The score's rank correlation with a candidate's final yaw error is {g['rho_yaw']:.2f}, with its ATE "
-           f"{g['rho_ate']:.2f} (1: the score orders candidates exactly by the error)." if g else "")
-        + (f" With MiniWorld itself as the world model (the oracle row, same candidates) the same score's rank "
-           f"correlation is {oracle['rho_yaw']:.2f} with the yaw error and {oracle['rho_ate']:.2f} with ATE"
-           + (": even a perfect model's score orders candidates by their heading more than by their path."
-              if oracle["rho_ate"] < oracle["rho_yaw"] else ".") if oracle else ""),
-        f"- CEM + RAE-NWM vs CEM + DINO-Reg on ATE (the paper's claim: RAE-NWM lower): {vs_reg['mean']:+.3f} "
-        f"({vs_reg['verdict']}).",
-        _navigation_line(metrics, d),
-        "- What limits the comparisons that do not hold at this size was measured outside the demo, on its "
-        "models and problems: training length and the number of held-out windows (`bench/bench_demo_steps.py`, "
-        "`bench/RESULTS.md` sections 12 and 12b), CEM with MiniWorld itself as a perfect world model under the "
-        "same score (`bench/bench_oracle_score.py`, section 13), that oracle in other scenes and at 8x8 tokens "
-        "(`bench/bench_env_score.py`, section 14) and as CEM's world model in these navigation episodes "
-        "(`bench/bench_nav_oracle.py`, section 15), navigation on more episodes (`bench/bench_nav_episodes.py`, "
-        "section 16) and the CEM prior (`bench/bench_prior.py`, section 17). The smallest setting measured that "
-        "puts RAE-NWM below copy-last at every reported horizon, the first rollout step (0.25 s) included, is "
-        "20000 training steps instead of 5000 (three seeds, every held-out window); 4 Euler steps per prediction "
-        "instead of 12 do not (`bench/bench_solvers.py`, section 7c). The CEM prior is fitted per control point "
-        "to the logged 8-step windows: with one spread at every point (the demo's prior before, the shape of the "
-        "authors' per-dataset priors) CEM + RAE-NWM was not below the prior mean on ATE at any training length "
-        "or CEM budget tried (+0.053 [-0.273, +0.380] on these problems), because a candidate's final heading, "
-        "which the score tells best, then said nothing about its path; 96 candidates and 24 elites widen the "
-        "lead the fitted prior gives (-0.262 [-0.442, -0.082] against the demo's 48 and 12). "
-        "CEM's navigation SR is above the random walk's on 96 episodes (eight times these 12, three seeds): "
-        "+0.059 [+0.002, +0.116] with the demo's CEM and +0.108 [+0.045, +0.170] with 96 candidates, 24 elites "
-        "and 2 iterations, which is level with goal-greedy there; on 12 episodes a difference that size is "
-        "inside the noise.",
-        f"- Seeds: {len(cl['seeds'])} training runs per model; with so few, an interval over problems or windows "
-        "says how sure the comparison is on these problems for these runs, and the per-seed column shows how much "
-        "a training run moves it. Nothing here is about pretrained DINOv2 features when the encoder is the random "
-        "stand-in.",
-    ]
+    out = []
+    if g:
+        out.append(f"- Planning score ({FLOW}): its rank correlation with a candidate's final yaw error is "
+                   f"{g['rho_yaw']:.2f}, with its ATE {g['rho_ate']:.2f} (1: the score orders candidates exactly by "
+                   "the error)." + (f" With MiniWorld itself as the world model (the oracle row, the same candidates): "
+                                    f"{oracle['rho_yaw']:.2f} with the yaw error, {oracle['rho_ate']:.2f} with ATE."
+                                    if oracle else ""))
+    out.append(_navigation_line(metrics, d))
+    studies = [(area, link, [c for c in claims if c["verdict"] != "holds"], len(claims))
+               for area, link, claims in _study_areas(metrics)]
+    pointers = [f"{area} ({len(open_)} of {n} not holding): {link}" for area, link, open_, n in studies if open_]
+    if pointers:
+        out.append("- What moves the comparisons that do not hold here was studied outside the demo, on its models "
+                   "and problems (`docs/results.md` in the repository): " + "; ".join(pointers) + ".")
+    out.append(f"- Seeds: {len(cl['seeds'])} training runs per model; with so few, an interval over problems or "
+               "windows says how sure the comparison is on these problems for these runs, and the per-seed column "
+               "shows how much a training run moves it."
+               + (" Nothing here is about pretrained DINOv2 features: the encoder is the random stand-in."
+                  if metrics.get("random_encoder") else ""))
     return out
 
 
-def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict, figures: dict, timings: dict) -> Path:
-    checks = metrics["checks"]
+def _study_areas(metrics: dict):
+    """``(area, docs/results.md pointer, [claims])`` for the open loop, planning and navigation."""
+    cl = metrics["claims"]
+    nav = [c for metric, r in metrics.get("navigation_claims", {}).items() if metric != "success_rate"
+           for c in r.values()]
+    return [("open loop", "docs/results.md#training-length", [c for r in cl["open_loop"].values() for c in r.values()]),
+            ("planning", "docs/results.md#cem-prior, docs/results.md#oracle-world-models",
+             [c for r in cl["planning"].values() for c in r.values()]),
+            ("navigation", "docs/results.md#navigation-episodes", nav)]
+
+
+VERDICTS = ("holds", "inside the noise", "fails")
+METRIC_NAMES = {"ate": "ATE", "final_yaw_err": "final yaw error", "final_distance": "final distance (m)",
+                "success": "success"}
+# What a comparison is, where the paper makes a claim about it (a method statement, not a result).
+PAPER_CLAIM = "the paper's claim: RAE-NWM lower"
+
+
+def _by_verdict(items: list[tuple[str, dict]], word: str) -> str:
+    """``holds at A x [lo, hi], B ...; inside the noise at C ...; fails at D ...`` for ``[(where, claim)]``."""
+    parts = []
+    for v in VERDICTS:
+        hits = [f"{where} {fmt(c)}" for where, c in items if c["verdict"] == v]
+        if hits:
+            parts.append(f"**{v}** {word} " + ", ".join(hits))
+    return "; ".join(parts)
+
+
+def _summary_rows(metrics: dict) -> list[tuple[str, str, list[tuple[str, dict]], str]]:
+    """``(comparison, what is compared, [(where, claim)], preposition)`` for every claim of the report."""
+    from rae_nwm_jax.demo.stages import FLOW, REG
+
+    cl = metrics["claims"]
+    seeds = ", ".join(map(str, cl["seeds"]))
+    rows = []
+    names = list(dict.fromkeys(n for r in cl["open_loop"].values() for n in r))
+    for name in names:
+        items = [(where, r[name]) for where, r in cl["open_loop"].items() if name in r]
+        n = items[0][1]["units"]
+        rows.append((name, f"DINO distance, lower is better; {n} windows, seeds {seeds}", items, "at"))
+    names = list(dict.fromkeys(n for r in cl["planning"].values() for n in r))
+    for name in names:
+        items = [(METRIC_NAMES.get(m, m), r[name]) for m, r in cl["planning"].items() if name in r]
+        n = items[0][1]["units"]
+        note = f"; {PAPER_CLAIM}" if name == f"CEM + {FLOW} - CEM + {REG}" else ""
+        rows.append((name, f"lower is better{note}; {n} problems, seeds {seeds}", items, "on"))
+    nav = metrics.get("navigation_claims", {})
+    nav_seeds = ", ".join(map(str, metrics.get("seeds", cl["seeds"])))
+    names = list(dict.fromkeys(n for m, r in nav.items() if m != "success_rate" for n in r))
+    for name in names:
+        items = [(METRIC_NAMES.get(m, m), r[name]) for m, r in nav.items() if m != "success_rate" and name in r]
+        sides = ", ".join(f"{w}: {'higher' if c['higher_is_better'] else 'lower'} is better" for w, c in items)
+        rows.append((name, f"navigation; {sides}; {items[0][1]['units']} episodes, seeds {nav_seeds}", items, "on"))
+    for name, c in nav.get("success_rate", {}).items():
+        rows.append((f"{name}'s SR above zero", f"navigation, higher is better; {c['units']} episodes, seeds "
+                     f"{nav_seeds}", [("SR", c)], "on"))
+    return rows
+
+
+def summary_section(metrics: dict) -> list[str]:
+    """The report's opening: every claim's verdict with its interval, grouped by comparison, written from
+    ``metrics`` (the claims and the navigation claims) alone."""
+    rows = _summary_rows(metrics)
+    claims = [c for _, _, items, _ in rows for _, c in items]
+    counts = {v: sum(c["verdict"] == v for c in claims) for v in VERDICTS}
+    lines = ["## Summary", "",
+             "Every comparison of this report, from the claims below: a paired difference (the first method minus "
+             "the second) with its 95 % interval over the units, each unit averaged over the seeds. **holds**: the "
+             "interval lies on the better side of zero; **fails**: on the worse side; **inside the noise**: it "
+             "contains zero, so these units and seeds cannot tell the two apart (neither a success nor a failure).",
+             "", f"{len(claims)} comparisons: {counts['holds']} hold, {counts['inside the noise']} inside the noise, "
+             f"{counts['fails']} fail.", ""]
+    lines += [f"- {name} ({what}): {_by_verdict(items, word)}." for name, what, items, word in rows]
+    return [*lines, ""]
+
+
+def machine_record() -> dict:
+    """What computed the evaluation: CPU model, JAX's backend and device, versions, ``XLA_FLAGS``."""
+    import jax
+    import jaxlib
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    dev = jax.devices()[0]
+    return {"cpu": cpu, "cores": os.cpu_count(), "system": f"{platform.system()} {platform.machine()}",
+            "backend": dev.platform, "device": dev.device_kind, "devices": jax.device_count(),
+            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
+def reproducibility_section(machine: dict | None) -> list[str]:
+    """Where this report's numbers reproduce: the machine that computed them, and what a rerun elsewhere gives."""
+    if machine:
+        where = (f"The evaluation ran on {machine['cpu']} ({machine['cores']} cores, {machine['system']}), JAX {machine['jax']} / jaxlib "
+                 f"{machine['jaxlib']} on {machine['devices']} {machine['backend']} device(s) ({machine['device']}), "
+                 f"`XLA_FLAGS` {('`' + machine['xla_flags'] + '`') if machine['xla_flags'] else 'empty'}.")
+    else:
+        where = "The machine of this evaluation is not recorded (an evaluation stage from before the record)."
+    return ["## Reproducible where", "",
+            f"{where} Rerun on the same machine with the same configs (below), the demo "
+            "gives the same numbers to the last digit. On other machines (other CPUs, other XLA builds) each "
+            "figure moves within the float32 rounding of the program that computes it, so an interval that ends "
+            "that close to zero can change its verdict: "
+            "`docs/evaluation.md#reproducibility-across-machines` in the repository.", ""]
+
+
+def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict, figures: dict, timings: dict,
+                 machine: dict | None = None) -> Path:
+    """``out/report.md`` from the metrics, figures, timings and configs; every verdict in it is a claim's
+    (``demo.claims``). ``machine``: :func:`machine_record` of the process that ran the evaluation."""
     enc_line = ("**Encoder: a randomly initialised small DINOv2 with registers** (no pretrained weights were "
                 "given). The numbers show the system working end to end, not the quality of DINOv2 features; "
                 "rerun with `--encoder DIR` for real ones." if random_encoder else
@@ -226,11 +304,7 @@ def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict
         f"{config['model']['head_depth']}x{config['model']['head_hidden']}, {config['model']['conditioning']}) "
         f"trained {config['train']['num_steps']} steps; DINO-Reg baseline {config['demo']['dino_reg_steps']} steps.",
         "",
-        "## Checks", "",
-        f"- RAE-NWM beats copy-last-frame on DINO distance at every reported horizon: "
-        f"**{'yes' if checks['beats_copy_last_everywhere'] else 'NO'}**",
-        f"- CEM with the world model beats the random plan on ATE: **{'yes' if checks['beats_random_ate'] else 'NO'}**",
-        "",
+        *summary_section(metrics),
         *claims_section(metrics, config["demo"]),
         "## Open-loop prediction (DINO distance, token space; lower is better)", "",
         _table(metrics["open_loop_table"], "horizon"), "",
@@ -260,6 +334,7 @@ def write_report(out: Path, *, config: dict, random_encoder: bool, metrics: dict
         f"![Training loss]({figures['loss']})", "",
         "## Timings (s)", "",
         "\n".join(f"- {k}: {v:.1f}" for k, v in timings.items()), "",
+        *reproducibility_section(machine),
         "## Exact configs", "",
         "```json", json.dumps(config, indent=1, default=str), "```", "",
     ]

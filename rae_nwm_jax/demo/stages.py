@@ -1,4 +1,5 @@
-"""The demo's unit of reuse (:class:`Stage`) and its data, encoder, token and training stages."""
+"""The demo's unit of reuse (:class:`Stage`), its progress lines, and its data, encoder, token and training
+stages."""
 
 from __future__ import annotations
 
@@ -13,6 +14,11 @@ FLOW = "RAE-NWM (flow, Euler)"  # the world model's name in the open-loop table
 REG = "DINO-Reg"  # the regression baseline's name
 CEM = "CEM + world model"  # the planner's row in run_plan's table
 ORACLE = "oracle: MiniWorld renders each candidate"  # the planning-score diagnosis of a perfect world model
+
+
+def progress(msg: str) -> None:
+    """One line of the demo's progress on stdout, ``[demo] msg``, flushed at once."""
+    print(f"[demo] {msg}", flush=True)
 
 
 def _digest(obj) -> str:
@@ -35,7 +41,7 @@ class Stage:
         self._t0 = time.time()
         marker = self.dir / "stage.json"
         if marker.is_file() and json.loads(marker.read_text()).get("key") != self.key:
-            print(f"[demo] {name}: inputs changed, redoing it")
+            progress(f"{name}: inputs changed, redoing it")
             shutil.rmtree(self.dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         if not marker.is_file():
@@ -63,16 +69,12 @@ class Stage:
         return json.loads((self.dir / "stage.json").read_text()).get("result", {})
 
 
-def _log(msg: str) -> None:
-    print(f"[demo] {msg}", flush=True)
-
-
 def collect_data(out: Path, d: dict) -> Stage:
     from rae_nwm_jax.runners.data import CollectMiniworldJob, run_collect_miniworld
 
     st = Stage(out, "data", {k: d[k] for k in ("env", "trajectories", "steps", "render", "seed")})
     if not st.done:
-        _log(f"collecting {d['trajectories']} MiniWorld '{d['env']}' trajectories of {d['steps']} frames")
+        progress(f"collecting {d['trajectories']} MiniWorld '{d['env']}' trajectories of {d['steps']} frames")
         run_collect_miniworld(CollectMiniworldJob(out=str(st.dir), env=d["env"], trajectories=d["trajectories"],
                                                   seed=d["seed"], steps=d["steps"], width=d["render"][0],
                                                   height=d["render"][1]))  # fmt: skip
@@ -83,7 +85,7 @@ def collect_data(out: Path, d: dict) -> Stage:
 def make_encoder(out: Path, d: dict, encoder_dir: str | None) -> tuple[Path, bool]:
     """The encoder folder and whether it is the random stand-in."""
     if encoder_dir is not None:
-        _log(f"encoder: the pretrained DINOv2 at {encoder_dir}")
+        progress(f"encoder: the pretrained DINOv2 at {encoder_dir}")
         return Path(encoder_dir), False
     import jax
     from transformers import Dinov2WithRegistersConfig
@@ -96,7 +98,7 @@ def make_encoder(out: Path, d: dict, encoder_dir: str | None) -> tuple[Path, boo
         params = dinov2.init_params(dinov2.DinoV2Config.from_hf(hf), jax.random.key(d["seed"]))
         dinov2.save_converted(st.dir / "dinov2", hf.to_json_string(), params)
         st.finish()
-    _log("encoder: a RANDOMLY INITIALISED small DINOv2 with registers (no pretrained weights were given; "
+    progress("encoder: a RANDOMLY INITIALISED small DINOv2 with registers (no pretrained weights were given; "
          "pass --encoder DIR with a converted or Hugging Face DINOv2 for real features)")
     return st.dir / "dinov2", True
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from rae_nwm_jax.demo.stages import Stage, _log
+from rae_nwm_jax.demo.stages import Stage, progress
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false"
 # Training settings that change how a run executes, not the model it trains (not in a stage's key).
@@ -49,7 +49,7 @@ def train_models(out: Path, runs: dict[str, dict]) -> dict[str, Stage]:
     todo = [name for name, st in stages.items() if not st.done]
     for i, name in enumerate(todo):
         cfg = runs[name]
-        _log(f"{name} ({i + 1} of {len(todo)} to train): {cfg['train']['num_steps']} steps "
+        progress(f"{name} ({i + 1} of {len(todo)} to train): {cfg['train']['num_steps']} steps "
              f"({cfg['train']['objective']}, seed {cfg['train']['seed']})")
         stages[name].start_clock()  # its own time, not since the first run began
         res = run_train(TrainJob(config=cfg, workdir=str(stages[name].dir)))

@@ -1,4 +1,8 @@
-"""``rae-nwm demo``: the whole system end to end on the embedded MiniWorld default (``demo.run_demo``)."""
+"""``rae-nwm demo``: its job (the flags) and its runner, which calls :func:`rae_nwm_jax.demo.run_demo`.
+
+The demo composes the runners of ``rae_nwm_jax.runners`` (collect, cache, train, eval, plan, navigate);
+its own command lives here, beside it, so that nothing in ``rae_nwm_jax.runners`` imports the demo.
+"""
 
 from __future__ import annotations
 
@@ -23,6 +27,8 @@ class DemoJob:
 
 @runner
 def run_demo_job(job: DemoJob) -> RunResult:
+    """Run (or resume) the demo under ``job.out``: the metrics as results, ``report.md`` and
+    ``metrics.json`` as paths."""
     from rae_nwm_jax.demo import run_demo
 
     logging.basicConfig(level=logging.WARNING)
