@@ -15,42 +15,7 @@ from rae_nwm_jax.eval.trajectory_metrics import ate
 from rae_nwm_jax.planning import trajectory_samplers as ts
 from rae_nwm_jax.planning.cem import CEMConfig, cem_plan, cem_update, plan_sharded, stride_actions
 from rae_nwm_jax.planning.scores import dino_distance
-
-L, D, J, C = 4, 16, 8, 2  # tokens per frame, channels (= 2J), Fourier features, context frames
-POS_SCALE = 10.0  # waypoint-spacing units per unit of the stub's pose code
-
-
-def stub_variables(seed=0):
-    rng = np.random.default_rng(seed)
-    return {"params": {"freqs": jnp.asarray(rng.normal(size=(J, 3)), jnp.float32),
-                       "phase": jnp.asarray(rng.uniform(0, 2 * np.pi, size=(L, J)), jnp.float32)}}
-
-
-def encode_pose(variables, pos, yaw):
-    """Tokens ``[..., L, D]`` of a pose: <enc(q), enc(q')> per position = mean_j cos(w_j.(q-q'))."""
-    q = jnp.concatenate([pos / POS_SCALE, yaw[..., None]], axis=-1)
-    arg = (q @ variables["params"]["freqs"].T)[..., None, :] + variables["params"]["phase"]
-    return jnp.concatenate([jnp.cos(arg), jnp.sin(arg)], axis=-1) / np.sqrt(J)
-
-
-TRACES = {"n": 0}
-
-
-def stub_rollout(variables, context, actions, frames_per_step, key):
-    """Pose after each step (cumsum in the start frame, like the planner's trajectory) -> tokens."""
-    TRACES["n"] += 1
-    assert context.shape[0] == actions.shape[0] and isinstance(frames_per_step, int)
-    pos = ts.predicted_trajectory(actions)
-    yaw = jnp.cumsum(actions[..., 2], axis=-1)
-    return encode_pose(variables, pos, yaw)
-
-
-def goal_for(variables, ctrl, horizon):
-    """Goal tokens ``[L, D]`` and the true trajectory ``[H, 2]`` of candidate ``ctrl [P, 3]``."""
-    actions = ts.candidate_actions(jnp.asarray(ctrl, jnp.float32), horizon)
-    traj = ts.predicted_trajectory(actions)
-    return encode_pose(variables, traj[-1], actions[:, 2].sum()), traj
-
+from fixtures_cem import C, D, L, TRACES, encode_pose, stub_problems, stub_rollout, stub_variables
 
 # --- samplers ---------------------------------------------------------------------------------
 
@@ -172,13 +137,6 @@ def test_cem_update_by_hand():
     np.testing.assert_allclose(elite, [0.1, 0.2, 0.3])
 
 
-def _problems(variables, ctrls, horizon):
-    goals, trajs = zip(*(goal_for(variables, c, horizon) for c in ctrls))
-    n = len(ctrls)
-    context = jnp.zeros((n, C, L, D))
-    return context, jnp.stack(goals), jnp.stack(trajs)
-
-
 LINE_TARGETS = [[[0.02, 0.006, 0.05]], [[0.01, -0.008, -0.1]], [[0.025, 0.0, 0.0]]]
 WIDE_LINE_PRIOR = ts.Prior((0.015, 0.0, 0.0), (0.01, 0.01, 0.2))
 
@@ -190,7 +148,7 @@ def test_cem_line_finds_known_optimum(stride):
     variables = stub_variables()
     cfg = CEMConfig(num_samples=120, horizon=8, num_elites=5, opt_steps=10, sampler="line",
                     rollout_stride=stride)
-    context, goal, true_traj = _problems(variables, LINE_TARGETS, cfg.horizon)
+    context, goal, true_traj = stub_problems(variables, LINE_TARGETS, cfg.horizon)
     mu0, sigma0 = WIDE_LINE_PRIOR.arrays(1)
     res = cem_plan(variables, context, goal, mu0, sigma0, jax.random.key(0),
                    rollout_fn=stub_rollout, cfg=cfg)
@@ -207,7 +165,7 @@ def test_cem_curve_reaches_goal_pose():
     variables = stub_variables(1)
     cfg = CEMConfig(num_samples=120, horizon=8, num_elites=5, opt_steps=12, sampler="curve")
     target = [[0.015, 0.0, 0.0], [0.015, 0.01, 0.0], [0.01, 0.015, 0.1]]
-    context, goal, true_traj = _problems(variables, [target], cfg.horizon)
+    context, goal, true_traj = stub_problems(variables, [target], cfg.horizon)
     true_yaw = ts.candidate_actions(jnp.asarray(target), 8)[:, 2].sum()
     mu0, sigma0 = ts.Prior((0.015, 0.0, 0.0), (0.008, 0.008, 0.2)).arrays(3)
     res = cem_plan(variables, context, goal, mu0, sigma0, jax.random.key(1),
@@ -242,7 +200,7 @@ def test_plan_sharded_matches_unsharded():
     variables = stub_variables()
     cfg = CEMConfig(num_samples=24, horizon=4, num_elites=3, opt_steps=2, sampler="line")
     ctrls = [[[0.01 + 0.002 * i, 0.001 * i, 0.0]] for i in range(8)]
-    context, goal, _ = _problems(variables, ctrls, cfg.horizon)
+    context, goal, _ = stub_problems(variables, ctrls, cfg.horizon)
     mu0, sigma0 = WIDE_LINE_PRIOR.arrays(1)
     key = jax.random.key(3)
     ref = cem_plan(variables, context, goal, mu0, sigma0, key, rollout_fn=stub_rollout, cfg=cfg)

@@ -1,7 +1,7 @@
 """The authors' CEM extras (docs/protocol.md#cem, docs/protocol.md#planning-problems): the optional motion
 prior, the pluggable score, predefined problem lists, Matterport3D-format poses.
 
-Planner runs use the pose-encoding stub world model of tests/test_cem.py (no world-model compile).
+Planner runs use the pose-encoding stub world model of tests/fixtures_cem.py (no world-model compile).
 """
 
 import argparse
@@ -18,8 +18,7 @@ from rae_nwm_jax.planning import trajectory_samplers as ts
 from rae_nwm_jax.planning.cem import CEMConfig, cem_plan, plan_sharded
 from rae_nwm_jax.planning.motion_prior import MotionPrior, apply_motion_prior, no_backtrack
 from rae_nwm_jax.planning.scores import dino_distance
-
-from test_cem import _problems, stub_rollout, stub_variables
+from fixtures_cem import stub_problems, stub_rollout, stub_variables
 
 # --- motion prior -----------------------------------------------------------------------------
 
@@ -106,7 +105,7 @@ TARGETS = [[[0.02, 0.0, 0.0], [0.015, 0.006, 0.0], [0.01, 0.01, 0.05]],
 @pytest.fixture(scope="module")
 def tiny_problems():
     variables = stub_variables()
-    context, goal, _ = jax.jit(lambda v: _problems(v, TARGETS, TINY["horizon"]))(variables)  # one compile
+    context, goal, _ = jax.jit(lambda v: stub_problems(v, TARGETS, TINY["horizon"]))(variables)  # one compile
     # Started at the targets (per-problem mu0), so the plans keep the second one's backward step.
     return variables, context, goal, jnp.asarray(TARGETS), ts.get_prior("recon").arrays(3)[1]
 

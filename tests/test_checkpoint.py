@@ -12,7 +12,7 @@ from rae_nwm_jax.train.checkpoint import CheckpointError, Checkpointer
 from rae_nwm_jax.train.loop import synthetic_iterator
 from rae_nwm_jax.train.optim import make_optimizer
 from rae_nwm_jax.train.state import create_train_state
-from test_train_step import standin_config, standin_model
+from fixtures_train import standin_config, standin_model
 
 MESHES = {"eight": ({"data": 4, "fsdp": 2}, None), "one": ({"data": 1, "fsdp": 1}, 1)}
 

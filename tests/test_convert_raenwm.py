@@ -15,13 +15,8 @@ from rae_nwm_jax.convert.torch_raenwm import (
 )
 from rae_nwm_jax.model.store import load_world_model
 from rae_nwm_jax.model.world_model import WorldModelConfig
-from rae_nwm_reference.cdit_dh import TorchCDiTDH, randomize_
-
-TINY = dict(in_dim=32, grid=4, hidden=48, depth=2, heads=3, context=2, head_hidden=64, head_depth=1, head_heads=4)
-
-
-def _state_dict(seed=0, **over):
-    return randomize_(TorchCDiTDH(**{**TINY, **over}), seed).state_dict()
+from rae_nwm_reference.cdit_dh import TorchCDiTDH
+from fixtures_torch import CDIT_TINY as TINY, cdit_state_dict
 
 
 def _training_checkpoint(model_sd, ema_sd, compiled=False):
@@ -46,7 +41,7 @@ def _leaf(variables, key):
 
 
 def test_training_checkpoint_ema_vs_model_and_compiled_prefix(tmp_path):
-    model_sd, ema_sd = _state_dict(0), _state_dict(1)
+    model_sd, ema_sd = cdit_state_dict(0), cdit_state_dict(1)
     torch.save(_training_checkpoint(model_sd, ema_sd, compiled=True), tmp_path / "ckpt.pth.tar")
     key = "blocks.1.attn.qkv.weight"
     ema = convert_raenwm(tmp_path / "ckpt.pth.tar")  # default: ema
@@ -58,7 +53,7 @@ def test_training_checkpoint_ema_vs_model_and_compiled_prefix(tmp_path):
 
 
 def test_ema_only_and_bare_state_dict(tmp_path):
-    sd = _state_dict(2)
+    sd = cdit_state_dict(2)
     torch.save({"ema": sd, "args": argparse.Namespace(model="CDiT-B/2")}, tmp_path / "ema_only.pt")
     torch.save(sd, tmp_path / "bare.pt")
     a, b = convert_raenwm(tmp_path / "ema_only.pt"), convert_raenwm(tmp_path / "bare.pt")
@@ -68,7 +63,7 @@ def test_ema_only_and_bare_state_dict(tmp_path):
 
 
 def test_round_trip_is_bit_exact_and_loads_strictly_in_torch(tmp_path):
-    sd = _state_dict(3)
+    sd = cdit_state_dict(3)
     torch.save(sd, tmp_path / "src.pt")
     convert_raenwm_to_dir(tmp_path / "src.pt", tmp_path / "a")
     assert main(["export", "raenwm", str(tmp_path / "a"), str(tmp_path / "exported.pt")]) == 0
@@ -89,7 +84,7 @@ def test_round_trip_is_bit_exact_and_loads_strictly_in_torch(tmp_path):
 
 def test_heads_inference_without_rope_buffers(tmp_path):
     sizes = dict(hidden=64, heads=4, head_hidden=128, head_heads=2)
-    sd = {k: v for k, v in _state_dict(4, **sizes).items() if "feat_rope" not in k}
+    sd = {k: v for k, v in cdit_state_dict(4, **sizes).items() if "feat_rope" not in k}
     torch.save(sd, tmp_path / "bare.pt")
     conv = convert_raenwm(tmp_path / "bare.pt")  # nothing recorded: reference head widths 64 / 128
     assert (conv.cfg.heads, conv.cfg.head_heads) == (1, 1)
@@ -97,13 +92,13 @@ def test_heads_inference_without_rope_buffers(tmp_path):
     assert convert_raenwm(tmp_path / "bare.pt", heads=4, head_heads=2).cfg == WorldModelConfig(**{**TINY, **sizes})
     torch.save({"model": sd, "args": argparse.Namespace(num_heads=8)}, tmp_path / "args.pt")
     assert convert_raenwm(tmp_path / "args.pt").cfg.heads == 8
-    torch.save({k: v for k, v in _state_dict(4).items() if "feat_rope" not in k}, tmp_path / "odd.pt")
+    torch.save({k: v for k, v in cdit_state_dict(4).items() if "feat_rope" not in k}, tmp_path / "odd.pt")
     with pytest.raises(ValueError, match="pass --heads"):  # hidden 48 is no multiple of 64
         convert_raenwm(tmp_path / "odd.pt")
 
 
 def test_bad_checkpoints_fail_with_one_clear_message(tmp_path):
-    sd = _state_dict(5)
+    sd = cdit_state_dict(5)
     del sd["blocks.1.norm3.weight"]
     sd["dyn_gate.1.bias"] = torch.zeros(7)
     sd["blocks.0.extra.weight"] = torch.zeros(2)
@@ -127,7 +122,7 @@ def test_bad_checkpoints_fail_with_one_clear_message(tmp_path):
 
 
 def test_cli_convert_and_export(tmp_path, capsys):
-    sd = _state_dict(6, use_ddt_head=False)
+    sd = cdit_state_dict(6, use_ddt_head=False)
     torch.save(_training_checkpoint(sd, sd, compiled=True), tmp_path / "ckpt.pth.tar")
     assert main(["convert", "raenwm", str(tmp_path / "ckpt.pth.tar"), str(tmp_path / "wm"), "--weights", "model"]) == 0
     assert main(["export", "raenwm", str(tmp_path / "wm"), str(tmp_path / "out.pt")]) == 0
@@ -147,7 +142,7 @@ def test_export_from_training_checkpoint(tmp_path):
     from rae_nwm_jax.train.state import create_train_state
 
     # Convert a reference file, then store it as a training state whose EMA and raw params differ.
-    sd = _state_dict(7)
+    sd = cdit_state_dict(7)
     torch.save(sd, tmp_path / "src.pt")
     conv = convert_raenwm(tmp_path / "src.pt")
     state = create_train_state(conv.variables, optax.adamw(1e-4))
@@ -216,7 +211,7 @@ def test_crafted_checkpoint_is_refused_by_every_loading_path(tmp_path, capsys):
 
     marker = tmp_path / "pwned"
     bad = tmp_path / "crafted.pth.tar"
-    torch.save({"model": _state_dict(), "args": _CreatesFile(marker)}, bad)
+    torch.save({"model": cdit_state_dict(), "args": _CreatesFile(marker)}, bad)
     for load in (lambda: convert_raenwm(bad), lambda: convert_rae_decoder(bad), lambda: api_load(bad)):
         with pytest.raises(UntrustedCheckpointError, match="--trust-checkpoint"):
             load()

@@ -13,8 +13,7 @@ from rae_nwm_jax.data import nwm_format as nf
 from rae_nwm_jax.data import pipeline
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.prepare import split as split_lib
-
-from test_prepare import jpeg, stripes, write_bag, write_recon
+from fixtures_data import jpeg, stripes, write_bag, write_recon
 
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("rosbags")

@@ -9,40 +9,16 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-import transformers
 
 from rae_nwm_jax import cli
 from rae_nwm_jax.encoders import dinov2, latent_stats, resize
 from rae_nwm_jax.api import load_encoder
 from rae_nwm_jax.encoders.dinov2 import Encoder
+from fixtures_torch import make_hf_model
 
 TOL = 1e-4  # max abs difference, float32, the issue's bar for last_hidden_state and RAE tokens
 MEAN = np.array(dinov2.IMAGENET_MEAN, np.float32)
 STD = np.array(dinov2.IMAGENET_STD, np.float32)
-
-
-def make_hf_model(folder, registers: bool, *, hidden=32, layers=1, heads=2, image_size=518, seed=0, **extra):
-    """A randomized transformers DINOv2 model saved to ``folder``; returns the (eval-mode) torch model."""
-    kind = transformers.Dinov2WithRegistersConfig if registers else transformers.Dinov2Config
-    config = kind(hidden_size=hidden, num_hidden_layers=layers, num_attention_heads=heads,
-                  image_size=image_size, patch_size=14, **extra)
-    model = (transformers.Dinov2WithRegistersModel if registers else transformers.Dinov2Model)(config).eval()
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            noise = torch.randn(p.shape, generator=g)
-            if "lambda1" in name:
-                p.copy_(0.5 + noise.abs())
-            elif "norm" in name and name.endswith("weight"):
-                p.copy_(1 + 0.2 * noise)
-            elif name.endswith("bias"):
-                p.copy_(0.1 * noise)
-            elif name.split(".")[-1] in ("cls_token", "mask_token", "register_tokens", "position_embeddings"):
-                p.copy_(noise)
-            else:
-                p.copy_(noise / np.sqrt(np.prod(p.shape[1:])))  # weights: unit-gain activations
-    model.save_pretrained(folder)
-    return model
 
 
 def converted_encoder(tmp_path, model_dir, **kw) -> Encoder:

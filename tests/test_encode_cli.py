@@ -10,7 +10,7 @@ from rae_nwm_jax.api import load_encoder
 from rae_nwm_jax.encoders.dinov2 import encode_image_files
 
 from helpers import count_compilations
-from test_dinov2 import make_hf_model
+from fixtures_torch import make_hf_model
 
 
 @pytest.fixture(scope="module")

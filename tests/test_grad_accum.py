@@ -1,7 +1,7 @@
 """Gradient accumulation (train.grad_accum): k micro-batches give the update of one step on the whole
 global batch, on one device and on a (data=4, fsdp=2) mesh, and each micro-batch keeps the batch sharding.
 
-Uses the stand-in world model of test_train_step (the accumulation does not depend on the network).
+Uses the stand-in world model of fixtures_train (the accumulation does not depend on the network).
 """
 
 import re
@@ -16,7 +16,7 @@ from rae_nwm_jax.train.loop import train
 from rae_nwm_jax.train.optim import make_optimizer
 from rae_nwm_jax.train.state import create_train_state
 from rae_nwm_jax.train.step import make_train_step, make_world_model_loss
-from test_train_step import _toy_batch, standin_config, standin_model
+from fixtures_train import standin_config, standin_model, toy_batch
 
 pytestmark = pytest.mark.cross_program  # compares computations across meshes / programs (tests/test_isa.py)
 
@@ -33,7 +33,7 @@ def _compiled_step(k: int, mesh_cfg: dict):
     state = create_train_state(init_fn(jax.random.PRNGKey(0)), tx)
     abstract = jax.eval_shape(lambda: state)
     state_sh = shd.train_state_shardings(abstract, mesh, {**config["mesh"], **mesh_cfg}, tx)
-    compiled = shd.jit_train_step(step, state_sh, mesh, abstract, shd.abstract_global_batch(_toy_batch(n=BATCH), mesh))
+    compiled = shd.jit_train_step(step, state_sh, mesh, abstract, shd.abstract_global_batch(toy_batch(n=BATCH), mesh))
     return compiled, shd.shard_state(state, state_sh), mesh
 
 
@@ -41,7 +41,7 @@ def _two_steps(k: int, mesh_cfg: dict):
     compiled, state, mesh = _compiled_step(k, mesh_cfg)
     metrics = []
     for seed in (0, 1):  # the second step also goes through the Adam moments of the first
-        state, m = compiled(state, shd.make_global_batch(_toy_batch(n=BATCH, seed=seed), mesh), jax.random.PRNGKey(3))
+        state, m = compiled(state, shd.make_global_batch(toy_batch(n=BATCH, seed=seed), mesh), jax.random.PRNGKey(3))
         metrics.append(jax.device_get(m))
     return jax.device_get(state), metrics
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 import transformers
 from safetensors.numpy import load_file, save_file
-from test_dinov2 import make_hf_model
+from fixtures_torch import make_hf_model
 
 from rae_nwm_jax import cli
 from rae_nwm_jax.convert import hf_dinov2

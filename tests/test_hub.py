@@ -12,9 +12,6 @@ import numpy as np
 import pytest
 import torch
 from huggingface_hub import metadata_load
-from test_convert_raenwm import _state_dict
-from test_dinov2 import make_hf_model
-from test_rae_decoder import _save_torch
 
 from rae_nwm_jax import folders, hub
 from rae_nwm_jax.api import load_encoder, load_world_model
@@ -23,6 +20,7 @@ from rae_nwm_jax.convert.torch_raenwm import convert_raenwm_to_dir
 from rae_nwm_jax.encoders.encoder import Encoder
 from rae_nwm_jax.encoders.rae_decoder import load_rae_decoder
 from rae_nwm_jax.errors import InputError
+from fixtures_torch import cdit_state_dict, make_hf_model, save_torch_decoder
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
 
@@ -58,12 +56,12 @@ def built(tmp_path_factory):
     checkpoint); then folders converted from the cache through hf:// sources."""
     root = tmp_path_factory.mktemp("hub")
     (root / "src").mkdir()
-    torch.save(_state_dict(4), root / "src" / "ckpt.pt")
+    torch.save(cdit_state_dict(4), root / "src" / "ckpt.pt")
     convert_raenwm_to_dir(root / "src" / "ckpt.pt", root / "wm")
     make_hf_model(root / "hf", True, layers=1, image_size=28)
     (root / "hf" / "README.md").write_text("---\nlicense: apache-2.0\ntags:\n- vision\n---\n# tiny DINOv2\n")
     (root / "dec_src").mkdir()
-    _save_torch(root / "dec_src")
+    save_torch_decoder(root / "dec_src")
     assert main(["convert", "rae-decoder", str(root / "dec_src" / "model.pt"), str(root / "dec"), "--config",
                  str(root / "dec_src" / "decoder_config.json"), "--license", "mit"]) == 0
     cache = root / "cache"

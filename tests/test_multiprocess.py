@@ -16,7 +16,7 @@ from rae_nwm_jax.train.distributed import maybe_initialize_distributed
 from rae_nwm_jax.train.loop import synthetic_iterator, train
 from rae_nwm_jax.train.optim import make_optimizer
 from rae_nwm_jax.train.state import create_train_state
-from test_train_step import standin_config, standin_model
+from fixtures_train import standin_config, standin_model
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(TESTS)
@@ -28,7 +28,7 @@ jax.config.update("jax_num_cpu_devices", 2)
 from rae_nwm_jax.train.distributed import maybe_initialize_distributed
 info = maybe_initialize_distributed()
 from rae_nwm_jax.train.loop import train
-from test_train_step import standin_config, standin_model
+from fixtures_train import standin_config, standin_model
 config = standin_config(**{{"train.num_steps": {steps}, "mesh.data": 2, "mesh.fsdp": 2}})
 out = train(config, sys.argv[1], model=standin_model(config))
 with open(f"{{sys.argv[1]}}/process_{{jax.process_index()}}.json", "w") as f:

@@ -10,7 +10,7 @@ from rae_nwm_jax.train import sharding as shd
 from rae_nwm_jax.train.memory import parse_mesh, plan_memory, state_bytes_per_chip
 from rae_nwm_jax.train.optim import make_optimizer
 from rae_nwm_jax.train.state import create_train_state
-from test_train_step import standin_config, standin_model
+from fixtures_train import standin_config, standin_model
 
 # NWM's CDiT sizes (hidden, depth, heads); every preset keeps the paper's DDT head (2048 wide, 2 deep, 16 heads).
 NWM_SIZES = {"cdit_s2": (384, 12, 6), "cdit_b2": (768, 12, 12), "cdit_l2": (1024, 24, 16), "cdit_xl2": (1152, 28, 16)}

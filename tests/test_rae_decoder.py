@@ -18,26 +18,12 @@ from rae_nwm_jax.encoders.rae_decoder import (
     load_rae_decoder,
     mae_sincos_pos_embed,
 )
-from rae_nwm_reference.rae_decoder import TorchRAEDecoder, mae_pos_embed, randomize_
-
-TINY = dict(in_dim=32, hidden=64, depth=2, heads=4, mlp_dim=96, patch=4, grid=4)
-
-
-def _save_torch(tmp_path, tiny=TINY, seed=0, with_stats=True):
-    torch_dec = randomize_(TorchRAEDecoder(**tiny, ln_eps=1e-12), seed).eval()
-    torch.save(torch_dec.reference_state_dict(), tmp_path / "model.pt")
-    # Heads cannot be read off the shapes: the released decoder ships them in decoder_config.json.
-    (tmp_path / "decoder_config.json").write_text(json.dumps({"decoder_num_attention_heads": tiny["heads"]}))
-    g = torch.Generator().manual_seed(seed + 1)
-    d, n = tiny["in_dim"], tiny["grid"]
-    stats = {"mean": torch.randn(d, n, n, generator=g), "var": torch.rand(d, n, n, generator=g) * 2}
-    if with_stats:
-        torch.save(stats, tmp_path / "stat.pt")
-    return torch_dec, stats
+from rae_nwm_reference.rae_decoder import mae_pos_embed
+from fixtures_torch import DECODER_TINY as TINY, save_torch_decoder
 
 
 def _parity(tmp_path, tiny, batch):
-    torch_dec, stats = _save_torch(tmp_path, tiny)
+    torch_dec, stats = save_torch_decoder(tmp_path, tiny)
     conv = convert_rae_decoder(tmp_path / "model.pt", tmp_path / "decoder_config.json", tmp_path / "stat.pt")
     assert conv.ignored_keys == ["mask_token"]
     z = torch.randn(batch, tiny["in_dim"], tiny["grid"], tiny["grid"], generator=torch.Generator().manual_seed(7))
@@ -77,7 +63,7 @@ def test_default_config_is_released_vit_xl():
 
 
 def test_config_json_and_missing_stats(tmp_path):
-    _save_torch(tmp_path, with_stats=False)
+    save_torch_decoder(tmp_path, with_stats=False)
     hf = {"hidden_size": 32, "decoder_hidden_size": 64, "decoder_num_hidden_layers": 2,
           "decoder_num_attention_heads": 4, "decoder_intermediate_size": 96, "patch_size": 4,
           "image_size": 16, "layer_norm_eps": 1e-12, "hidden_act": "gelu"}
@@ -92,7 +78,7 @@ def test_config_json_and_missing_stats(tmp_path):
 
 
 def test_stats_without_mean_and_channels_last_layout(tmp_path):
-    torch_dec, stats = _save_torch(tmp_path, with_stats=False)
+    torch_dec, stats = save_torch_decoder(tmp_path, with_stats=False)
     torch.save({"var": stats["var"][None]}, tmp_path / "stat.pt")  # [1, D, h, w], no mean
     conv = convert_rae_decoder(tmp_path / "model.pt", stats=tmp_path / "stat.pt")
     c = conv.variables["constants"]
@@ -102,7 +88,7 @@ def test_stats_without_mean_and_channels_last_layout(tmp_path):
 
 
 def test_bad_inputs_name_the_problem(tmp_path):
-    torch_dec, _ = _save_torch(tmp_path)
+    torch_dec, _ = save_torch_decoder(tmp_path)
     sd = torch_dec.reference_state_dict()
     del sd["decoder_layers.1.output.dense.bias"]
     sd["decoder_norm.weight"] = torch.zeros(3)
@@ -123,7 +109,7 @@ def test_bad_inputs_name_the_problem(tmp_path):
 def test_convert_save_load_and_cli_decode(tmp_path):
     from rae_nwm_jax.cli import main
 
-    _save_torch(tmp_path)
+    save_torch_decoder(tmp_path)
     out = tmp_path / "dec"
     args = [str(tmp_path / "model.pt"), str(out), "--config", str(tmp_path / "decoder_config.json")]
     assert main(["convert", "rae-decoder", *args, "--stats", str(tmp_path / "stat.pt")]) == 0
@@ -142,7 +128,7 @@ def test_convert_save_load_and_cli_decode(tmp_path):
 
 
 def test_converted_tree_matches_flax_init(tmp_path):
-    _save_torch(tmp_path, with_stats=False)
+    save_torch_decoder(tmp_path, with_stats=False)
     conv = convert_rae_decoder(tmp_path / "model.pt", tmp_path / "decoder_config.json")
     init = jax.eval_shape(lambda key: init_rae_decoder(conv.cfg, key), jax.random.key(0))
     shapes = lambda tree: jax.tree.map(lambda a: tuple(a.shape), tree)

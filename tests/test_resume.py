@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rae_nwm_jax.train.loop import _synthetic_sample, train
-from test_train_step import standin_config, standin_model
+from fixtures_train import standin_config, standin_model
 
 STEPS = 8
 

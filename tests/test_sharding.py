@@ -8,7 +8,7 @@ from jax.sharding import PartitionSpec as P
 from rae_nwm_jax.train import sharding as shd
 from rae_nwm_jax.configs import load_config
 from rae_nwm_jax.train.loop import train
-from test_train_step import standin_config, standin_model
+from fixtures_train import standin_config, standin_model
 
 pytestmark = pytest.mark.cross_program  # compares computations across meshes / programs (tests/test_isa.py)
 
@@ -129,7 +129,7 @@ def test_compiled_train_step_donates_the_state_buffers():
     from rae_nwm_jax.train.optim import make_optimizer
     from rae_nwm_jax.train.state import create_train_state
     from rae_nwm_jax.train.step import make_train_step, make_world_model_loss
-    from test_train_step import _toy_batch
+    from fixtures_train import toy_batch
 
     config = standin_config()
     init_fn, apply_fn, _ = standin_model(config)
@@ -139,9 +139,9 @@ def test_compiled_train_step_donates_the_state_buffers():
     state = create_train_state(init_fn(jax.random.PRNGKey(0)), tx)
     state_sh = shd.train_state_shardings(jax.eval_shape(lambda: state), mesh, RULES, tx)
     state = shd.shard_state(state, state_sh)
-    batch = shd.make_global_batch(_toy_batch(n=8), mesh)
+    batch = shd.make_global_batch(toy_batch(n=8), mesh)
     compiled = shd.jit_train_step(step, state_sh, mesh, jax.eval_shape(lambda: state),
-                                  shd.abstract_global_batch(_toy_batch(n=8), mesh))
+                                  shd.abstract_global_batch(toy_batch(n=8), mesh))
     # memory_analysis is per device: count each leaf's shard on one device
     per_device = sum(x.addressable_shards[0].data.nbytes
                      for x in jax.tree.leaves((state.params, state.opt_state, state.ema_params)))

@@ -1,13 +1,9 @@
 """Train step: optimizer vs PyTorch, EMA, constants, keys, non-finite guard, the loop on the tiny CDiT-DH.
 
-Also home of the stand-in world model the other training tests use: a two-layer Flax MLP with the
-CDiT-DH call signature and a frozen ``constants`` collection. It compiles in a second or two, where
-the tiny CDiT-DH takes tens of seconds on a loaded two-core machine; the machinery under test
-(sharding, checkpoints, resume, multi-process) does not depend on what the network is.
+The stand-in world model these and the other training tests use lives in ``fixtures_train``.
 """
 
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,52 +14,7 @@ from rae_nwm_jax.configs import apply_overrides, load_config
 from rae_nwm_jax.train.optim import ema_update, learning_rate_schedule, make_optimizer
 from rae_nwm_jax.train.state import create_train_state
 from rae_nwm_jax.train.step import flatten_goals, make_train_step, make_world_model_loss
-
-
-class StandIn(nn.Module):
-    """``v = MLP(x_t + mean_c x_cond, Fourier(t, rel_t), y)``; ``constants/W`` plays the frozen Fourier W."""
-
-    hidden: int = 32
-
-    @nn.compact
-    def __call__(self, x_t, t, y, x_cond, rel_t):
-        w = self.variable("constants", "W", lambda: jax.random.normal(jax.random.PRNGKey(7), (8,))).value
-        feats = jnp.concatenate([jnp.sin(t[:, None] * w), jnp.cos(rel_t[:, None] * w), y], axis=-1)
-        h = nn.Dense(self.hidden, name="inp")(x_t + x_cond.mean(axis=1))
-        h = h + nn.Dense(self.hidden, name="cond")(feats)[:, None]
-        return nn.Dense(x_t.shape[-1], name="out")(nn.gelu(h))
-
-
-def standin_model(config):
-    """``(init_fn, apply_fn, None)`` for ``train(..., model=...)``, shaped by ``config["model"]``."""
-    m = config["model"]
-    module = StandIn()
-    length, dim, ctx = m["grid"] ** 2, m["in_dim"], m["context"]
-
-    def init_fn(key):
-        return module.init(key, jnp.zeros((1, length, dim)), jnp.zeros((1,)), jnp.zeros((1, 3)),
-                           jnp.zeros((1, ctx, length, dim)), jnp.zeros((1,)))
-
-    return init_fn, module.apply, None
-
-
-def standin_config(**overrides):
-    """tiny_cpu with small shapes for the stand-in; ``overrides`` as ``{"train.num_steps": 4}``."""
-    config = load_config("tiny_cpu")
-    config["model"].update(grid=2, in_dim=16, context=2)
-    config["train"].update(progress=False, tensorboard=False, checkpoint_every=1000)
-    config["mesh"]["fsdp_min_size"] = 16
-    return apply_overrides(config, [f"{k}={v!r}" for k, v in overrides.items()])
-
-
-def _toy_batch(n=2, g=2, c=2, length=4, dim=16, seed=0):
-    r = np.random.default_rng(seed)
-    return {
-        "context": r.standard_normal((n, c, length, dim), np.float32),
-        "goals": r.standard_normal((n, g, length, dim), np.float32),
-        "actions": r.uniform(-1, 1, (n, g, 3)).astype(np.float32),
-        "rel_t": r.uniform(0, 0.5, (n, g)).astype(np.float32),
-    }
+from fixtures_train import standin_config, standin_model, toy_batch
 
 
 def test_schedule_is_linear_from_lr_to_end_lr():
@@ -113,7 +64,7 @@ def test_ema_update_is_the_exponential_average():
 
 
 def test_flatten_goals_pairs_each_goal_with_its_context():
-    b = _toy_batch(n=3, g=2)
+    b = toy_batch(n=3, g=2)
     f = flatten_goals(jax.tree.map(jnp.asarray, b))
     assert f["x"].shape == (6, 4, 16) and f["x_cond"].shape == (6, 2, 4, 16)
     for obs in range(3):
@@ -136,7 +87,7 @@ def _standin_step(config):
 def test_step_updates_params_not_constants_and_folds_the_step_into_the_key():
     config = standin_config()
     state, step, loss_fn = _standin_step(config)
-    batch = jax.tree.map(jnp.asarray, _toy_batch())
+    batch = jax.tree.map(jnp.asarray, toy_batch())
     key = jax.random.PRNGKey(3)
     assert "W" not in str(jax.tree_util.tree_structure(state.opt_state))  # constants unseen by optax
     new, metrics = step(state, batch, key)
@@ -163,7 +114,7 @@ def test_nonfinite_step_under_skip_updates_no_parameter_and_advances_step_schedu
     config = standin_config()
     assert config["train"]["on_nonfinite"] == "skip"  # the default
     state, step, _ = _standin_step(config)
-    batch = jax.tree.map(jnp.asarray, _toy_batch())
+    batch = jax.tree.map(jnp.asarray, toy_batch())
     key = jax.random.PRNGKey(3)
     s1, _ = step(state, batch, key)
     bad = {**batch, "goals": jnp.full_like(batch["goals"], jnp.nan)}
@@ -189,7 +140,7 @@ def test_dino_reg_objective_regresses_the_goal_tokens_from_the_last_context_fram
     init_fn, apply_fn, _ = standin_model(config)
     variables = init_fn(jax.random.PRNGKey(0))
     loss_fn = jax.jit(make_world_model_loss(apply_fn, config["train"]))
-    batch = jax.tree.map(jnp.asarray, _toy_batch())
+    batch = jax.tree.map(jnp.asarray, toy_batch())
     f = flatten_goals(batch)
     pred = apply_fn(variables, f["x_cond"][:, -1], jnp.ones(4), f["y"], f["x_cond"], f["rel_t"])
     expected = float(jnp.mean((pred - f["x"]) ** 2))
@@ -200,7 +151,7 @@ def test_dino_reg_objective_regresses_the_goal_tokens_from_the_last_context_fram
 
 def test_nonfinite_step_under_stop_leaves_the_state_untouched():
     state, step, _ = _standin_step(standin_config(**{"train.on_nonfinite": "stop"}))
-    batch = jax.tree.map(jnp.asarray, _toy_batch())
+    batch = jax.tree.map(jnp.asarray, toy_batch())
     batch["goals"] = batch["goals"].at[0, 0, 0, 0].set(jnp.nan)
     new, metrics = step(state, batch, jax.random.PRNGKey(0))
     assert int(metrics["finite"]) == 0
