@@ -58,8 +58,8 @@ def test_priors_and_errors():
     assert mu.shape == sigma.shape == (3, 3) and mu[0, 0] == np.float32(0.015)
     with pytest.raises(KeyError, match="known"):
         ts.get_prior("habitat")
-    with pytest.raises(ValueError, match="sampler"):
-        CEMConfig(sampler="spline")
+    with pytest.raises(ValueError, match="unknown CEM trajectory 'spline'"):
+        CEMConfig(trajectory="spline")
     with pytest.raises(ValueError, match="num_elites"):
         CEMConfig(num_elites=1)
     with pytest.raises(ValueError, match="multiple"):
@@ -100,8 +100,8 @@ def test_per_point_prior_file_round_trip_and_errors(tmp_path):
     back = ts.get_prior(str(prior.save(tmp_path / "p.json")))
     assert back == prior
     np.testing.assert_allclose(back.arrays(3)[1][2], (0.005, 0.009, 0.1), rtol=1e-6)
-    with pytest.raises(ValueError, match="3 control points but the sampler uses 1"):
-        prior.arrays(1)  # a 3-point prior under the line sampler
+    with pytest.raises(ValueError, match="3 control points but the trajectory uses 1"):
+        prior.arrays(1)  # a 3-point prior under the line trajectory
     one = ts.get_prior(str(ts.Prior((0.01, 0.0, 0.0), (0.01, 0.01, 0.1)).save(tmp_path / "one.json")))
     assert not one.per_point and one.arrays(1)[0].shape == (1, 3)
     (tmp_path / "bad.json").write_text('{"mu": [[0.01, 0.0, 0.0]], "sigma": [0.01, 0.01, 0.1]}')
@@ -146,7 +146,7 @@ def test_cem_line_finds_known_optimum(stride):
     # The line family has one candidate per final pose, so reaching the goal pins the whole path.
     # Bound: ATE < 0.05 waypoint spacings on paths ~6-13 spacings long (observed ~0.01).
     variables = stub_variables()
-    cfg = CEMConfig(num_samples=120, horizon=8, num_elites=5, opt_steps=10, sampler="line",
+    cfg = CEMConfig(num_samples=120, horizon=8, num_elites=5, opt_steps=10, trajectory="line",
                     rollout_stride=stride)
     context, goal, true_traj = stub_problems(variables, LINE_TARGETS, cfg.horizon)
     mu0, sigma0 = WIDE_LINE_PRIOR.arrays(1)
@@ -163,7 +163,7 @@ def test_cem_line_finds_known_optimum(stride):
 def test_cem_curve_reaches_goal_pose():
     # Curves reaching the same final pose are equally good, so only the final pose is pinned.
     variables = stub_variables(1)
-    cfg = CEMConfig(num_samples=120, horizon=8, num_elites=5, opt_steps=12, sampler="curve")
+    cfg = CEMConfig(num_samples=120, horizon=8, num_elites=5, opt_steps=12, trajectory="curve")
     target = [[0.015, 0.0, 0.0], [0.015, 0.01, 0.0], [0.01, 0.015, 0.1]]
     context, goal, true_traj = stub_problems(variables, [target], cfg.horizon)
     true_yaw = ts.candidate_actions(jnp.asarray(target), 8)[:, 2].sum()
@@ -176,7 +176,7 @@ def test_cem_curve_reaches_goal_pose():
 
 def test_cem_compiles_once_per_shape():
     variables = stub_variables()
-    cfg = CEMConfig(num_samples=16, horizon=4, num_elites=3, opt_steps=2, sampler="curve")
+    cfg = CEMConfig(num_samples=16, horizon=4, num_elites=3, opt_steps=2, trajectory="curve")
     mu0, sigma0 = ts.get_prior("recon").arrays(3)
     context = jnp.zeros((2, C, L, D))
     goal = encode_pose(variables, jnp.zeros((2, 2)), jnp.zeros((2,)))
@@ -198,7 +198,7 @@ def test_plan_sharded_matches_unsharded():
     # equal the first 5 (problem i always uses fold_in(key, i)); that reuses the sharded compile.
     assert jax.device_count() == 8
     variables = stub_variables()
-    cfg = CEMConfig(num_samples=24, horizon=4, num_elites=3, opt_steps=2, sampler="line")
+    cfg = CEMConfig(num_samples=24, horizon=4, num_elites=3, opt_steps=2, trajectory="line")
     ctrls = [[[0.01 + 0.002 * i, 0.001 * i, 0.0]] for i in range(8)]
     context, goal, _ = stub_problems(variables, ctrls, cfg.horizon)
     mu0, sigma0 = WIDE_LINE_PRIOR.arrays(1)
@@ -225,7 +225,7 @@ def test_plan_sharded_matches_unsharded():
 
 def test_cem_plan_shape_errors():
     variables = stub_variables()
-    cfg = CEMConfig(num_samples=8, horizon=4, num_elites=2, sampler="curve")
+    cfg = CEMConfig(num_samples=8, horizon=4, num_elites=2, trajectory="curve")
     mu0, sigma0 = ts.get_prior("default").arrays(1)  # line-shaped prior for a curve sampler
     with pytest.raises(ValueError, match="curve"):
         cem_plan(variables, jnp.zeros((1, C, L, D)), jnp.zeros((1, L, D)), mu0, sigma0,
@@ -251,7 +251,7 @@ def test_cem_with_tiny_world_model():
     model = CDiTDH(wm)
     rollout_fn = WorldModelRollout(model.apply, SamplerConfig(num_steps=2))
     assert rollout_fn == WorldModelRollout(model.apply, SamplerConfig(num_steps=2))  # reuses the compile
-    cfg = CEMConfig(num_samples=4, horizon=2, num_elites=2, opt_steps=1, sampler="line")
+    cfg = CEMConfig(num_samples=4, horizon=2, num_elites=2, opt_steps=1, trajectory="line")
     k = jax.random.split(jax.random.key(1), 2)
     context = jax.random.normal(k[0], (2, wm.context, wm.tokens, wm.in_dim))
     goal = jax.random.normal(k[1], (2, wm.tokens, wm.in_dim))

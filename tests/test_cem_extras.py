@@ -96,7 +96,7 @@ def test_motion_prior_defaults_and_plan_flags():
     assert from_args(PlanJob, parser.parse_args(base)).cem == CEMConfig()
 
 
-TINY = dict(num_samples=12, horizon=4, num_elites=3, opt_steps=1, sampler="curve")
+TINY = dict(num_samples=12, horizon=4, num_elites=3, opt_steps=1, trajectory="curve")
 ON = CEMConfig(**TINY, prior_mix=1.0)
 TARGETS = [[[0.02, 0.0, 0.0], [0.015, 0.006, 0.0], [0.01, 0.01, 0.05]],
            [[0.01, 0.0, 0.0], [-0.01, -0.004, 0.0], [0.01, -0.01, -0.1]]]
@@ -273,7 +273,7 @@ def test_problem_trajectories_load_by_name_and_feed_the_planner(tmp_path, monkey
     monkeypatch.setattr(cem, "plan_sharded", fake_plan)
     monkeypatch.setattr(ep, "trajectory_metrics", lambda pred, gt, *a: {"ate": np.zeros(len(gt))})
     starts = np.array([[1, 5], [0, 1], [1, 9]])
-    run = ep.evaluate_planning({}, trajs, rollout_fn=None, cfg=CEMConfig(horizon=4, sampler="line"),
+    run = ep.evaluate_planning({}, trajs, rollout_fn=None, cfg=CEMConfig(horizon=4, trajectory="line"),
                                prior=ts.get_prior("recon"), key=jax.random.key(0), context=2, batch_size=3, starts=starts)
     np.testing.assert_array_equal(run.starts, starts)
     np.testing.assert_array_equal(asked[0], [trajs[1].tokens[9], trajs[0].tokens[5], trajs[1].tokens[13]])

@@ -39,9 +39,9 @@ def test_flags_reach_nested_configs():
     from rae_nwm_jax.runners.evaluate import PlanJob
 
     argv = ["plan", "--checkpoint", "c", "--cache", "k", "--data", "d", "--dataset", "recon", "--out", "o",
-            "--samples", "16", "--traj-sampler", "line", "--stride", "2", "--max-problems", "3", "--seed", "-1"]
+            "--samples", "16", "--trajectory", "line", "--stride", "2", "--max-problems", "3", "--seed", "-1"]
     job = options.from_args(PlanJob, build_parser(argv).parse_args(argv))
-    assert (job.cem.num_samples, job.cem.sampler, job.cem.rollout_stride) == (16, "line", 2)
+    assert (job.cem.num_samples, job.cem.trajectory, job.cem.rollout_stride) == (16, "line", 2)
     assert job.cem.num_elites == CEMConfig().num_elites and job.max_problems == 3 and job.seed == -1
     from rae_nwm_jax.runners.navigate import NavigateJob
 
@@ -148,18 +148,26 @@ def test_a_non_finite_or_non_positive_shift_or_spacing_is_a_usage_error(command,
     assert e.value.code == 2 and flag in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command,base,old,new", [
-    ("eval", ["--checkpoint", "c", "--data", "d", "--dataset", "recon", "--out", "o"], "--steps", "--sampler-steps"),
-    ("navigate", ["--checkpoint", "c", "--encoder", "e", "--out", "o"], "--steps", "--sampler-steps"),
-    ("distill", ["--teacher", "t", "--workdir", "w"], "--steps", "--student-steps"),
-    ("distill", ["--teacher", "t", "--workdir", "w"], "--num-steps", "--train-steps"),
+PLAN = ["--checkpoint", "c", "--cache", "k", "--data", "d", "--dataset", "recon", "--out", "o"]
+
+
+@pytest.mark.parametrize("command,base,old,new,value,read", [
+    ("eval", ["--checkpoint", "c", "--data", "d", "--dataset", "recon", "--out", "o"], "--steps", "--sampler-steps",
+     "7", lambda job: job.sampler_steps),
+    ("navigate", ["--checkpoint", "c", "--encoder", "e", "--out", "o"], "--steps", "--sampler-steps", "7",
+     lambda job: job.sampler_steps),
+    ("distill", ["--teacher", "t", "--workdir", "w"], "--steps", "--student-steps", "7", lambda job: job.student_steps),
+    ("distill", ["--teacher", "t", "--workdir", "w"], "--num-steps", "--train-steps", "7", lambda job: job.train_steps),
+    ("plan", PLAN, "--traj-sampler", "--trajectory", "line", lambda job: job.cem.trajectory),
+    ("serve", ["--checkpoint", "c", "--encoder", "e"], "--traj-sampler", "--trajectory", "line",
+     lambda job: job.cem.trajectory),
 ])
-def test_renamed_flags_keep_their_old_spelling_with_a_notice(command, base, old, new, capsys):
+def test_renamed_flags_keep_their_old_spelling_with_a_notice(command, base, old, new, value, read, capsys):
     """The sampler's steps are --sampler-steps in every command, distill's two step counts are
-    --student-steps and --train-steps; the old spellings set the same field and name the new flag."""
+    --student-steps and --train-steps, CEM's trajectory parametrisation is --trajectory; the old
+    spellings set the same field and name the new flag."""
     parse = lambda argv: options.from_args(_job_class(command), build_parser(argv).parse_args(argv))  # noqa: E731
-    assert parse([command, *base, old, "7"]) == parse([command, *base, new, "7"])
+    job = parse([command, *base, old, value])
+    assert job == parse([command, *base, new, value]) and str(read(job)) == value
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"{old} is renamed {new}" in err
-    field = {"--sampler-steps": "sampler_steps", "--student-steps": "student_steps", "--train-steps": "train_steps"}
-    assert getattr(parse([command, *base, old, "7"]), field[new]) == 7

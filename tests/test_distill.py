@@ -67,7 +67,7 @@ def test_distill_trains_a_student_that_loads_records_its_sampler_and_plans(tmp_p
     moved = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(wm.variables["params"]),
                                                    jax.tree.leaves(teacher["params"]))]  # fmt: skip
     assert any(moved)  # the student trained away from the teacher it started as
-    cem = CEMConfig(num_samples=4, num_elites=2, horizon=2, sampler="line")
+    cem = CEMConfig(num_samples=4, num_elites=2, horizon=2, trajectory="line")
     ctx = jax.random.normal(jax.random.key(0), (2, wm_cfg.context, wm_cfg.tokens, wm_cfg.in_dim))
     res = cem_plan(wm.variables, ctx, ctx[:, -1], *get_prior("default").arrays(1), jax.random.key(1),
                    rollout_fn=WorldModelRollout(wm.apply_fn, wm.sampler), cfg=cem)

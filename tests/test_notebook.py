@@ -63,3 +63,20 @@ def test_demo_jobs_round_trip_and_variables_override_them(tmp_path):
         notebook_settings({"RAE_NWM_DEMO": str(tmp_path)})
     with pytest.raises(InputError, match="no fields"):
         job_from_dict(EvalJob, {**jobs["eval"], "color": 1})
+
+
+def test_a_demo_jobs_file_with_the_old_field_names_still_loads(tmp_path):
+    """A jobs.json written before the renames (EvalJob.steps, CEMConfig.sampler) reads into today's
+    jobs, with a DeprecationWarning naming each new field."""
+    ev = EvalJob(checkpoint="c", data="d", dataset="miniworld", out="o", cache="k", sampler_steps=12)
+    plan = PlanJob(checkpoint="c", cache="k", data="d", dataset="miniworld", out="p",
+                   cem=CEMConfig(num_samples=48, trajectory="line"))
+    old_eval = {("steps" if k == "sampler_steps" else k): v for k, v in dataclasses.asdict(ev).items()}
+    old_plan = dataclasses.asdict(plan)
+    old_plan["cem"]["sampler"] = old_plan["cem"].pop("trajectory")
+    (tmp_path / "demo" / "eval").mkdir(parents=True)
+    (tmp_path / "demo" / "eval" / "jobs.json").write_text(json.dumps({"eval": old_eval, "plan": old_plan}))
+    with pytest.warns(DeprecationWarning) as record:
+        s = notebook_settings({"RAE_NWM_DEMO": str(tmp_path / "demo"), "RAE_NWM_OUT": str(tmp_path / "nb")})
+    assert {str(w.message).split()[0] for w in record} == {"EvalJob.steps", "CEMConfig.sampler"}
+    assert dataclasses.replace(s.eval_job, out="o") == ev and dataclasses.replace(s.plan_job, out="p") == plan

@@ -117,7 +117,7 @@ def _plan_job(root, out):
     from rae_nwm_jax.runners.evaluate import PlanJob
 
     return PlanJob(checkpoint=str(root / "wm"), cache=str(root / "cache"), data=str(root / "data"), dataset="recon",
-                   out=str(out), cem=CEMConfig(num_samples=4, num_elites=2, horizon=2, sampler="line"),
+                   out=str(out), cem=CEMConfig(num_samples=4, num_elites=2, horizon=2, trajectory="line"),
                    sampler_steps=1, every=2, batch=1, max_problems=3)
 
 

@@ -47,7 +47,7 @@ from rae_nwm_jax.serve.planner import Limits, step_key  # noqa: E402
 
 from helpers import random_variables  # noqa: E402
 
-CEM = CEMConfig(num_samples=6, num_elites=2, horizon=2, sampler="line")
+CEM = CEMConfig(num_samples=6, num_elites=2, horizon=2, trajectory="line")
 # A batched answer against the planner alone: float32 rounding of two different XLA programs (6e-8
 # seen), 1e-5 is far above it and far below a change of plan (CEM's elite choice is discrete: a
 # different choice moves the actions by the candidates' spread, ~0.1).
@@ -561,7 +561,7 @@ def _refuse_building(monkeypatch):
     ("decode_threads", 0, "--decode-threads"), ("limits", Limits(max_samples=1), "--max-samples"),
     ("limits", Limits(max_opt_steps=0), "--max-opt-steps"),
     ("limits", Limits(max_sampler_steps=0), "--max-sampler-steps"),
-    ("cem", CEMConfig(num_samples=300, num_elites=2, horizon=2, sampler="line"), "--samples"),
+    ("cem", CEMConfig(num_samples=300, num_elites=2, horizon=2, trajectory="line"), "--samples"),
 ])
 def test_out_of_range_serve_settings_are_refused_naming_the_flag_before_anything_is_built(
         folders, monkeypatch, field, value, flag):
@@ -606,7 +606,7 @@ def test_prepared_frame_size_is_the_training_configs_data_image_size_else_nwms_2
 # ------------------------------------------------------------------------- the exported planner
 
 
-EXPORT_FLAGS = ["--samples", "6", "--elites", "2", "--horizon", "2", "--traj-sampler", "line", "--sampler-steps", "1",
+EXPORT_FLAGS = ["--samples", "6", "--elites", "2", "--horizon", "2", "--trajectory", "line", "--sampler-steps", "1",
                 "--ignore-normalization"]
 
 
@@ -719,7 +719,7 @@ def test_cli_serve_reports_ready_answers_and_stops_on_sigint(folders, tmp_path):
     chatty log cannot fill a pipe and block it."""
     cmd = [sys.executable, "-m", "rae_nwm_jax.cli", "serve", "--checkpoint", str(folders / "wm"), "--encoder",
            str(folders / "enc"), "--spacing", "0.25", "--samples", "6", "--elites", "2", "--horizon", "2",
-           "--traj-sampler", "line", "--sampler-steps", "1", "--max-batch", "1", "--ignore-normalization",
+           "--trajectory", "line", "--sampler-steps", "1", "--max-batch", "1", "--ignore-normalization",
            "--port", "0"]  # fmt: skip
     out_path, err_path = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
     with open(out_path, "w") as out, open(err_path, "w") as err:

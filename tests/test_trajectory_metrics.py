@@ -110,7 +110,7 @@ def test_evaluate_planning_recovers_straight_paths(tmp_path):
         yaw = np.full(14, yaw0)
         tokens = np.asarray(encode_world_pose(pos.astype(np.float32), yaw.astype(np.float32)))
         trajs.append(Trajectory(f"t{len(trajs)}", tokens, pos, yaw, spacing=1.0))
-    cfg = CEMConfig(num_samples=120, horizon=4, num_elites=10, opt_steps=10, sampler="line")
+    cfg = CEMConfig(num_samples=120, horizon=4, num_elites=10, opt_steps=10, trajectory="line")
     prior = Prior((0.015, 0.0, 0.0), (0.005, 0.005, 0.1))
     run = evaluate_planning({}, trajs, rollout_fn=pose_rollout, cfg=cfg, prior=prior,
                             key=jax.random.key(0), context=2, every=3, batch_size=4)
@@ -151,7 +151,7 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
                              image_size=8, dtype="float32", batch_size=5, progress=False)
     out = tmp_path / "plan"
     assert main(["plan", "--checkpoint", str(tmp_path / "wm"), "--cache", str(tmp_path / "cache"),
-                 "--data", str(data), "--dataset", "recon", "--out", str(out), "--traj-sampler", "line",
+                 "--data", str(data), "--dataset", "recon", "--out", str(out), "--trajectory", "line",
                  "--samples", "4", "--elites", "2", "--horizon", "2", "--sampler-steps", "1",
                  "--every", "2", "--batch", "2", "--max-problems", "3"]) == 0
     assert "| CEM + world model |" in capsys.readouterr().out
@@ -215,7 +215,7 @@ def test_plan_refuses_a_cache_from_another_encoder_than_the_models_training_toke
     save_world_model(tmp_path / "wm", wm, variables, tokens={"normalized": False, "encoder": trained_on})
     data = tmp_path / "data"
     nwm_format.write_synthetic_dataset(data, "recon", 2, 10, image_hw=(12, 16), num_test=1)
-    args = ["--data", str(data), "--dataset", "recon", "--traj-sampler", "line", "--samples", "4", "--elites", "2",
+    args = ["--data", str(data), "--dataset", "recon", "--trajectory", "line", "--samples", "4", "--elites", "2",
             "--horizon", "2", "--sampler-steps", "1", "--every", "2", "--batch", "2", "--max-problems", "1"]
     for name, ident in (("other", {**trained_on, "weights_sha256": "w-b"}), ("copy", {**trained_on, "path": "/b"})):
         token_cache.cache_tokens(data, tmp_path / name, lambda x: np.ones((len(x), 16, 32), np.float32),

@@ -58,7 +58,7 @@ def score_informativeness(variables, trajectories, *, rollout_fn, cfg, prior: ts
                           scorer: Callable | None = None) -> dict:
     """Per-problem and mean statistics (module docstring) on the problems of ``evaluate_planning``.
 
-    ``cfg`` is the planner's ``CEMConfig`` (horizon, rollout stride, trajectory sampler); the logged
+    ``cfg`` is the planner's ``CEMConfig`` (horizon, rollout stride, trajectory); the logged
     actions are scored with the same rollout (one world-model step per ``rollout_stride`` frames).
     ``scorer(problems [K], actions [K, H, 3]) -> [K]`` replaces the world model's score (e.g. an
     oracle that renders each candidate's end pose); ``problems`` index the returned ``starts``.

@@ -1,4 +1,4 @@
-"""CEM planning in token space (docs/protocol.md#cem): samplers, the motion prior, the jitted
+"""CEM planning in token space (docs/protocol.md#cem): trajectory parametrisations, the motion prior, the jitted
 planner, its scores (DINO distance by default), predefined problem lists (``planning.problems``)."""
 
 from rae_nwm_jax.planning.cem import (

@@ -29,6 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.flow.rollout import rollout
 from rae_nwm_jax.flow.samplers import SamplerConfig
+from rae_nwm_jax.options import renamed_fields
 from rae_nwm_jax.planning import trajectory_samplers as ts
 from rae_nwm_jax.planning.motion_prior import MotionPrior
 from rae_nwm_jax.planning.scores import dino_score
@@ -49,15 +50,19 @@ class WorldModelRollout:
         return rollout(self.apply_fn, variables, key, context, actions, frames_per_step, self.sampler)
 
 
+@renamed_fields(sampler="trajectory")
 @dataclasses.dataclass(frozen=True)
 class CEMConfig:
-    """CEM settings. Defaults are the authors' planning script (120 samples, top-3, 1 step)."""
+    """CEM settings. Defaults are the authors' planning script (120 samples, top-3, 1 step).
+
+    ``trajectory`` is the candidates' parametrisation (``trajectory_samplers``), not the world
+    model's ODE sampler (``WorldModelRollout.sampler``)."""
 
     num_samples: int = 120
     horizon: int = 8  # per-step actions; the goal is ``horizon`` frames ahead
     num_elites: int = 3  # NWM uses 5
     opt_steps: int = 1  # the authors' script uses 1; the paper sweeps 1..15
-    sampler: str = "curve"  # "curve" (3 control points) or "line" (1)
+    trajectory: str = "curve"  # "curve" (3 control points) or "line" (1)
     rollout_stride: int = 1  # frames per world-model step; actions are summed per stride
     num_repeat_eval: int = 1  # rollouts averaged per candidate (the world model is stochastic)
     # The authors' optional motion prior (planning.motion_prior); prior_mix 0 turns it off.
@@ -66,7 +71,7 @@ class CEMConfig:
     prior_beta: float = 0.8
 
     def __post_init__(self):
-        ts.num_control_points(self.sampler)  # validates the name
+        ts.num_control_points(self.trajectory)  # validates the name
         self.motion_prior  # validates the prior's values
         if not 2 <= self.num_elites <= self.num_samples:
             raise InvalidInputError(f"CEMConfig: num_elites={self.num_elites} must be in [2, num_samples="
@@ -79,7 +84,7 @@ class CEMConfig:
 
     @property
     def num_control_points(self) -> int:
-        return ts.num_control_points(self.sampler)
+        return ts.num_control_points(self.trajectory)
 
     @property
     def motion_prior(self) -> MotionPrior:
@@ -185,7 +190,7 @@ def _check_inputs(context, goal, mu0, sigma0, cfg: CEMConfig):
     want = (cfg.num_control_points, 3)
     for name, a in (("mu0", mu0), ("sigma0", sigma0)):
         if a.shape[-2:] != want or a.ndim not in (2, 3):
-            raise InvalidInputError(f"cem_plan: {name} has shape {a.shape}; the {cfg.sampler!r} sampler "
+            raise InvalidInputError(f"cem_plan: {name} has shape {a.shape}; the {cfg.trajectory!r} trajectory "
                              f"needs [{want[0]}, 3] or [N, {want[0]}, 3] (see Prior.arrays)")
 
 

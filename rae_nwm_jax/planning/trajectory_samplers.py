@@ -1,4 +1,4 @@
-"""CEM candidate parametrisations: the "curve" and "line" samplers (docs/protocol.md#cem).
+"""CEM candidate parametrisations (``CEMConfig.trajectory``): "curve" and "line" (docs/protocol.md#cem).
 
 A candidate is a ``[P, 3]`` array of control points ``(dx, dy, b)``: ``P = 3`` for "curve",
 ``P = 1`` for "line". It expands to ``H`` per-step actions ``[H, 3]`` = ``(dx, dy, yaw)`` in the
@@ -20,7 +20,8 @@ from rae_nwm_jax.data.actions import normalize_xy, unnormalize_xy
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError, UnknownKeyError
 from rae_nwm_jax.planning.motion_prior import MotionPrior, apply_motion_prior
 
-SAMPLER_CONTROL_POINTS = {"curve": 3, "line": 1}
+# CEMConfig.trajectory -> control points per candidate.
+TRAJECTORIES = {"curve": 3, "line": 1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,8 +48,8 @@ class Prior:
         if mu.ndim == 1:
             return np.tile(mu, (num_control_points, 1)), np.tile(sigma, (num_control_points, 1))
         if mu.shape[0] != num_control_points:
-            raise InvalidInputError(f"the CEM prior has {mu.shape[0]} control points but the sampler uses "
-                                    f"{num_control_points} (a per-point prior is fitted for one sampler: "
+            raise InvalidInputError(f"the CEM prior has {mu.shape[0]} control points but the trajectory uses "
+                                    f"{num_control_points} (a per-point prior is fitted for one trajectory: "
                                     "fit_prior(..., num_control_points=...))")
         return mu, sigma
 
@@ -70,7 +71,7 @@ def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_poi
     A candidate's path is ``cumsum`` of its interpolated steps in the **start** frame
     (:func:`predicted_trajectory`, the authors' ATE), so each logged window of ``horizon`` steps
     (one starting every ``every`` frames) is turned into its increments in its start frame and fitted
-    by least squares with ``num_control_points`` control points (the curve sampler's interpolation);
+    by least squares with ``num_control_points`` control points (the curve trajectory's interpolation);
     ``b`` is what the final yaw needs beyond the fitted steps' heading, over pi. The prior is the mean
     and standard deviation of those fits per control point.
 
@@ -156,12 +157,11 @@ def get_prior(name: str) -> Prior:
     return prior
 
 
-def num_control_points(sampler: str) -> int:
-    """Control points per candidate for ``sampler`` ("curve" -> 3, "line" -> 1)."""
-    if sampler not in SAMPLER_CONTROL_POINTS:
-        raise InvalidInputError(f"unknown trajectory sampler {sampler!r}; choose one of "
-                         f"{sorted(SAMPLER_CONTROL_POINTS)}")
-    return SAMPLER_CONTROL_POINTS[sampler]
+def num_control_points(trajectory: str) -> int:
+    """Control points per candidate of the ``trajectory`` parametrisation ("curve" -> 3, "line" -> 1)."""
+    if trajectory not in TRAJECTORIES:
+        raise InvalidInputError(f"unknown CEM trajectory {trajectory!r}; choose one of {sorted(TRAJECTORIES)}")
+    return TRAJECTORIES[trajectory]
 
 
 def interpolate_align_corners(ctrl, steps: int):

@@ -25,12 +25,13 @@ NORM_HELP = ("go on when the tokens' RAE normalization differs from the one the 
              "(by default an error)")
 TRUST_HELP = ("open a PyTorch checkpoint with the full unpickler, which runs any code the file carries; "
               "by default only tensors and plain containers are read")
+TRAJECTORY_OPTIONS = {"choices": ("curve", "line"), "aliases": ("--traj-sampler",)}
 CEM_FLAGS = {
     "num_samples": ("--samples", "CEM candidates per iteration"),
     "num_elites": ("--elites", "elites kept per iteration"),
     "opt_steps": ("--opt-steps", "CEM iterations"),
     "horizon": ("--horizon", "frames to the goal"),
-    "sampler": ("--traj-sampler", "trajectory parameterisation: curve (3 control points) or line"),
+    "trajectory": ("--trajectory", "CEM's trajectory parametrisation: curve (3 control points) or line (1)"),
     "rollout_stride": ("--stride", "frames per world-model step"),
     "num_repeat_eval": ("--repeats", "rollouts averaged per candidate"),
     "prior_mix": ("--prior-mix", "motion prior weight in [0, 1]; 0 = off (the authors' default)"),
@@ -59,7 +60,7 @@ class PlanJob:
     spacing: float | None = option(None, "metric_waypoint_spacing (m) override", type=positive)
     prior: str | None = option(None, "CEM prior: a name (recon, scand, sacson, default) or a prior .json "
                                                 "(default: the dataset's, else 'default')")
-    cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
+    cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, trajectory=TRAJECTORY_OPTIONS)
     sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)

@@ -11,7 +11,8 @@ from rae_nwm_jax.options import count, option, positive
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult
 from rae_nwm_jax.flow.samplers import METHODS
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRUST_HELP
+from rae_nwm_jax.runners.evaluate import (CEM_FLAGS, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRAJECTORY_OPTIONS,
+                                         TRUST_HELP)
 from rae_nwm_jax.serve.planner import Limits
 
 
@@ -40,7 +41,7 @@ class PlannerOptions:
     dataset: str | None = option(None, "dataset whose metric_waypoint_spacing turns actions into metres")
     spacing: float | None = option(None, "metres per model waypoint unit (overrides --dataset)", type=positive)
     prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
-    cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, sampler={"choices": ("curve", "line")})
+    cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, trajectory=TRAJECTORY_OPTIONS)
     sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
