@@ -21,16 +21,13 @@ import argparse
 import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from rae_nwm_jax.data import nwm_format, pipeline, token_cache  # noqa: E402
+from rae_nwm_jax.data import nwm_format, pipeline, token_cache
 
 
 def write_textured_dataset(root: Path, dataset: str, num_trajs: int, length: int, seed: int = 0) -> None:

@@ -53,7 +53,7 @@ def build_folders(root: Path, size: str) -> tuple[Path, Path]:
                                                                                 jax.random.key(0)))
     config = load_config(preset)
     if size == "tiny":
-        config["model"]["depth"] = 2  # as RESULTS.md section 6 was measured
+        config["model"]["depth"] = 2  # as docs/results.md#serving was measured
     wm = config_from_dict(config, preset)
     rng = np.random.default_rng(0)
     variables = jax.tree.map(lambda s: 0.02 * rng.normal(size=s.shape).astype(np.float32), abstract_variables(wm))

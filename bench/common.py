@@ -1,25 +1,26 @@
-"""Shared pieces of the side-by-side benchmarks: machine line, timing, peaks, FLOP count, models.
+"""Shared pieces of the speed, memory and cost benchmarks: machine line, timing, peaks, FLOP count, models.
 
 Nothing here is a test. Every script prints one table and one ``BENCH_<NAME> {json}`` line that
-starts with the machine description from :func:`machine`.
+starts with the machine description from :func:`machine`. The scripts import this module as
+``common`` (``python bench/<script>.py`` puts bench/ first on the path); the studies in
+``experiments/`` import it as ``bench.common`` (run as modules from the repository root). It needs
+``rae_nwm_jax`` installed (``pip install -e .``); :func:`make_pair` and the torch loops need torch
+and ``rae_nwm_reference`` (``pip install -e '.[test]'``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 import platform
 import statistics
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # run from a checkout without installing
+ROOT = Path(__file__).resolve().parents[1]  # the checkout (cwd of the benchmarks' child processes)
 
 TORCH_THREADS = 2
 
@@ -38,7 +39,7 @@ def preset_sizes(name: str) -> dict:
 
 # The paper's CDiT-B/2 + DDT head, and the tiny CPU model (for CEM on a CPU).
 PAPER = preset_sizes("rae_nwm_b")
-TINY = {**preset_sizes("tiny_cpu"), "depth": 2}  # two blocks, as every RESULTS.md figure was measured
+TINY = {**preset_sizes("tiny_cpu"), "depth": 2}  # two blocks, as docs/results.md's tiny-model figures were measured
 SIZES = {"paper": PAPER, "tiny": TINY}
 
 
@@ -87,56 +88,6 @@ def print_machine(m: dict) -> None:
 
 
 # ------------------------------------------------------------------------------------------ timing
-
-
-def start_demo_bench(demo, single_thread: bool = True):
-    """The start of a bench on a finished demo: XLA's CPU kernels single-threaded as the demo trains
-    (before JAX starts), the machine printed; returns ``(machine, eval job, plan job, seeds)``."""
-    if single_thread:
-        from rae_nwm_jax.demo.training import single_thread_kernels
-
-        single_thread_kernels()
-    m = machine({"demo": str(demo)})
-    print_machine(m)
-    return (m, *demo_jobs(demo))
-
-
-def demo_settings(demo) -> dict:
-    """A finished demo's ``demo`` config section, as its evaluation ran (``eval/stage.json``)."""
-    import json
-
-    return json.loads((Path(demo) / "eval" / "stage.json").read_text())["inputs"]["demo"]
-
-
-def demo_nav_prior(demo) -> str:
-    """The CEM prior file a finished demo's navigation drew from: ``eval/nav_prior.json`` (since ea30dcf
-    navigation keeps the one-spread prior while planning uses the per-point fit, ``eval/prior.json``);
-    a demo from before has only the one, shared file."""
-    ev = Path(demo) / "eval"
-    return str(ev / "nav_prior.json" if (ev / "nav_prior.json").is_file() else ev / "prior.json")
-
-
-def demo_jobs(demo):
-    """A finished demo's recorded open-loop and planning jobs (``eval/jobs.json``) and its seeds."""
-    import json
-
-    from rae_nwm_jax.options import job_from_dict
-    from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob
-
-    demo = Path(demo)
-    jobs = json.loads((demo / "eval" / "jobs.json").read_text())
-    seeds = json.loads((demo / "metrics.json").read_text())["seeds"]
-    return job_from_dict(EvalJob, jobs["eval"]), job_from_dict(PlanJob, jobs["plan"]), seeds
-
-
-def t_interval(xs) -> tuple[float, float]:
-    """Mean and half-width of the two-sided 95 % Student-t interval (NaN half-width below 2 values)."""
-    from rae_nwm_jax.demo.claims import t95
-
-    xs = np.asarray(xs, np.float64)
-    if len(xs) < 2:
-        return float(xs.mean()), float("nan")
-    return float(xs.mean()), float(t95(len(xs) - 1) * xs.std(ddof=1) / np.sqrt(len(xs)))
 
 
 def block(x):
@@ -269,8 +220,8 @@ def matmul_peak(n: int | None = None, repeats: int = 5, with_torch: bool = True)
 def forward_flops(sizes: dict) -> dict[str, float]:
     """Multiply-add FLOPs (2 per MAC) of one CDiT-DH velocity evaluation for ONE sample, by part.
 
-    Counted from the architecture (REFERENCE section 3), matmuls only (norms, RoPE, softmax and
-    the Fourier features are < 0.5 %). With L tokens, D hidden, C context frames, F = SwiGLU hidden:
+    Counted from the architecture (docs/protocol.md#transition-model, #ddt-head), matmuls only (norms,
+    RoPE, softmax and the Fourier features are < 0.5 %). With L tokens, D hidden, C context frames, F = SwiGLU hidden:
       embed      2 (C+1) L D_in D                     (x_embedder on the target and the C context frames)
       per block  2 D 11D (adaLN, global) + 2 L D 3D (qkv) + 4 L^2 D (scores, PV) + 2 L D^2 (proj)
                  + 2 L D^2 (cross q) + 2 CL D 2D (cross k, v on the context) + 4 L (CL+1) D (cross attn)
@@ -278,7 +229,8 @@ def forward_flops(sizes: dict) -> dict[str, float]:
       head       2 L D_in Dh (x_embedder_head) + 2 L D Dh (head_projector)
       head block 2 L Dh 6Dh (per-token adaLN) + 2 L Dh 3Dh + 4 L^2 Dh + 2 L Dh^2 + 2 L Dh 2Fh + 2 L Fh Dh
       final      2 L Dh 2Dh (per-token adaLN) + 2 L Dh D_in
-    Paper size: ~92 G backbone + ~85 G head + 1.5 G embed = ~179 GFLOPs (REFERENCE: ~177).
+    Paper size: ~92 G backbone + ~85 G head + 1.5 G embed = ~179 GFLOPs (a first-principles estimate:
+    ~177; docs/protocol.md#compute-cost).
     """
     g = {**PAPER, "use_ddt_head": True, **sizes}
     din, L, D, C = g["in_dim"], g["grid"] ** 2, g["hidden"], g["context"]

@@ -6,10 +6,12 @@
 #   PYTHON=/path/to/python bash bench/run_gpu.sh
 #
 # Needs a Python with jax[cuda] and this package's dependencies (flax, einops, numpy; fastapi, uvicorn,
-# httpx for the serve stage); torch is not
+# httpx for the serve stage), and this package installed (`pip install -e . --no-deps`: the scripts do
+# not put the checkout on sys.path); torch is not
 # needed (every script runs with --no-torch: random JAX weights, JAX timings only). Each stage has
 # its own timeout so a slow stage cannot eat the device budget; the whole script is sized for
-# ~8 minutes on one H100. Afterwards paste OUT_DIR/summary.md into bench/RESULTS.md (device named).
+# ~8 minutes on one H100. Afterwards record OUT_DIR/summary.md's figures in docs/results.md (device
+# named); bench/README.md lists what each stage measures.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -23,6 +25,8 @@ assert d.platform == "gpu", f"JAX sees {d.platform}, not a GPU"
 print(d.device_kind, "| jax", jax.__version__)
 EOF
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$OUT_DIR/device.txt"
+# The benchmarks import the installed package (-P: not the checkout from the current folder).
+$PY -P -c "import rae_nwm_jax" || { echo "rae_nwm_jax is not installed for $PY: pip install -e . --no-deps" >&2; exit 2; }
 
 run() {  # run NAME TIMEOUT_S ARGS...
   local name=$1 limit=$2; shift 2

@@ -2,7 +2,7 @@
 
 Command (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_prior.py --demo demo_out --out prior_sweep [--seeds 0 1 2] \
+    .venv/bin/python -m experiments.cem_prior.run --demo demo_out --out prior_sweep [--seeds 0 1 2] \
         [--models flow dino_reg] [--cem 48:3:2 96:12:2 ...]
 
 Two priors over the curve sampler's 3 control points ``(dx, dy, b)``, both fitted to the demo's
@@ -19,8 +19,9 @@ training split (normalized units):
 For each prior, on the demo's held-out planning problems (``eval/jobs.json``'s planning job):
 
 1. **Heading oracle** (no world model, no images): CEM at the demo's budget whose score is the exact
-   final-yaw error of a candidate (what the demo's score measures best, bench/RESULTS.md sections
-   13-14), three draw seeds: does knowing the heading move the plan's ATE below the prior mean's?
+   final-yaw error of a candidate (what the demo's score measures best,
+   docs/results.md#oracle-world-models), three draw seeds: does knowing the heading move the plan's
+   ATE below the prior mean's?
 2. **The demo's planning job** with each seed's trained model (``--models``), only the prior
    changed: CEM - prior mean and CEM - random prior sample on ATE and final yaw error, paired over
    problems with each problem averaged over the seeds (``demo.claims.paired``, 95 % t-interval), and
@@ -40,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-import common
+from experiments import common
 
 
 def heading_oracle(trajectories, prior, cem, seeds, every, context):

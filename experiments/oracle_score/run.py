@@ -2,7 +2,7 @@
 
 Command (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_oracle_score.py --demo demo_out [--seeds 0 1 2] [--samples 64]
+    .venv/bin/python -m experiments.oracle_score.run --demo demo_out [--seeds 0 1 2] [--samples 64]
 
 The demo's planning-score diagnosis (``eval.planning_diagnostics.score_informativeness``: prior
 samples per planning problem, each scored as CEM scores it, against its ATE and final yaw error) is
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-import common
+from experiments import common
 from rae_nwm_jax.eval.oracle import oracle_for_problems
 
 

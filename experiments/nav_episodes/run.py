@@ -2,7 +2,7 @@
 
 Command (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_nav_episodes.py --demo demo_out --out nav_episodes --episodes 48 \
+    .venv/bin/python -m experiments.nav_episodes.run --demo demo_out --out nav_episodes --episodes 48 \
         [--batches 2] [--seeds 0 1 2] [--cem demo 96:24:2]
 
 The demo's navigation job (``runners.navigate.run_navigate`` with the demo's ``demo.nav_*`` episodes,
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-import common
+from experiments import common
 
 
 def main():

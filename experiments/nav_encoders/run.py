@@ -2,7 +2,7 @@
 
 Command (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_nav_encoders.py --demo demo_out [--episodes 24] [--seeds 0 1 2]
+    .venv/bin/python -m experiments.nav_encoders.run --demo demo_out [--episodes 24] [--seeds 0 1 2]
 
 The demo's navigation episodes (its ``demo.nav_*`` settings; layouts from seed 10000) are run with
 the two world-model-free policies of ``eval.navigation``, whose only signal is the distance between
@@ -30,19 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-import common
-from common import t_interval
-
-
-def pixel_patches(images, grid: int = 4):
-    """``[B, S, S, 3]`` in [0, 1] -> ``[B, grid * grid, F]``: average-pooled patches minus the frame's mean patch."""
-    b, s = images.shape[0], images.shape[1]
-    p = s // grid
-    pool = 2 if p % 2 == 0 else 1
-    x = np.asarray(images, np.float32)[:, : grid * p, : grid * p]
-    x = x.reshape(b, grid, p // pool, pool, grid, p // pool, pool, 3).mean(axis=(3, 6))
-    tokens = x.transpose(0, 1, 3, 2, 4, 5).reshape(b, grid * grid, -1)
-    return tokens - tokens.mean(axis=1, keepdims=True)
+from experiments import common
+from experiments.common import pixel_patches, t_interval
 
 
 def main():

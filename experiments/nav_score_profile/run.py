@@ -2,7 +2,7 @@
 
 Command (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_nav_score_profile.py --demo demo_out [--episodes 24] [--first-layout 20000]
+    .venv/bin/python -m experiments.nav_score_profile.run --demo demo_out [--episodes 24] [--first-layout 20000]
 
 For each of ``--episodes`` navigation episodes built as the demo builds them (its ``demo.nav_*``
 settings; by default layouts from seed 20000, clear of the demo's 10000-10011, so nothing here is
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-import common
+from experiments import common
 
 
 def main():

@@ -2,7 +2,7 @@
 
 Command (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_nav_oracle.py --demo demo_out [--seeds 0 1 2] [--cem demo 96:24:2 32:12:1:4]
+    .venv/bin/python -m experiments.nav_oracle.run --demo demo_out [--seeds 0 1 2] [--cem demo 96:24:2 32:12:1:4]
 
 The demo's navigation episodes (its ``demo.nav_*`` settings, the same layouts, starts and goals) are
 driven by CEM with an **oracle** world model (``eval.oracle.NavigationOracle``): every step each
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-import common
+from experiments import common
 
 
 

@@ -2,13 +2,13 @@
 
 Command (from the repository root)::
 
-    .venv/bin/python bench/bench_accuracy.py                      # random-weight tiny model, 64 problems
-    .venv/bin/python bench/bench_accuracy.py --size paper --problems 4   # CDiT-B/2 + DDT head (slow on a CPU)
-    .venv/bin/python bench/bench_accuracy.py --model-dir CKPT_DIR        # a converted/trained world model
+    .venv/bin/python -m experiments.sampler_accuracy.run                    # random-weight tiny model, 64 problems
+    .venv/bin/python -m experiments.sampler_accuracy.run --size paper --problems 4   # CDiT-B/2 + DDT (slow on a CPU)
+    .venv/bin/python -m experiments.sampler_accuracy.run --model-dir CKPT_DIR      # a converted/trained world model
 
 Model: by default a **random-weight** CDiT-DH (every tensor random, ``randomize_``: the same weights
-as the PyTorch reference in the other benchmarks), since no trained checkpoint exists here; with
-``--model-dir`` a world-model folder (``model.store.load_world_model``). Inputs are random
+as the PyTorch reference in the benchmarks, ``bench.common.make_pair``; needs torch), since no trained
+checkpoint exists here; with ``--model-dir`` a world-model folder (``model.store.load_world_model``). Inputs are random
 context tokens, actions ``0.1 * N(0, 1)`` and ``rel_t`` in (0, 0.5].
 For each method and step count S the prediction starts from the **same noise** as the reference
 (49-step Euler, the reference sampler), on the shifted grid ``shift(1 - 0.999 i / S)``.
@@ -30,7 +30,7 @@ import argparse
 import functools
 import json
 
-import common
+from bench import common
 
 EULER_STEPS = (2, 3, 4, 6, 8, 10, 12, 16, 20, 24, 32, 49)
 HEUN_STEPS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 24)

@@ -2,7 +2,7 @@
 
 Command (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_demo_steps.py --demo demo_out --out steps_sweep --steps 5000 10000 20000 \
+    .venv/bin/python -m experiments.training_length.run --demo demo_out --out steps_sweep --steps 5000 10000 20000 \
         [--seeds 0 1 2]
 
 For each step count N and seed s, the demo's flow model of seed s is trained again with the demo's
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-import common
+from experiments import common
 
 
 def main():

@@ -2,12 +2,12 @@
 
 Command (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_encoder_ablation.py --demo demo_out --out ablation_pixels [--seeds 0]
+    .venv/bin/python -m experiments.encoder_ablation.run --demo demo_out --out ablation_pixels [--seeds 0]
 
 For each seed, the demo's flow model is trained again, with the demo's recorded training config
 (``train_flow``'s, seed s), on tokens that are **raw pixel patches** instead of the random DINOv2's:
 each frame cut into the same 4x4 grid of 14 px patches, each 2x2 average-pooled to 7x7x3 = 147
-numbers, minus the frame's mean patch (``bench_nav_encoders.pixel_patches``), times one constant
+numbers, minus the frame's mean patch (``experiments.common.pixel_patches``), times one constant
 that gives the training split's tokens unit RMS, as the flow's unit-variance noise expects (unscaled,
 the centred patches have an RMS near 0.1 and the flow model learns nothing: DINO-style distance
 1.00 at every horizon against copy-last's 0.42-0.82); cached with ``data.token_cache.cache_tokens``,
@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-import common
-from bench_nav_encoders import pixel_patches
+from experiments import common
+from experiments.common import pixel_patches
 
 
 def unit_rms_scale(data_root, dataset: str, size: int, frames: int = 512) -> float:

@@ -2,15 +2,15 @@
 
 Command (from the repository root), on a finished demo (its random encoder, render and CEM)::
 
-    .venv/bin/python bench/bench_env_score.py --demo demo_out --out env_score \
+    .venv/bin/python -m experiments.env_score.run --demo demo_out --out env_score \
         --envs OneRoom PickupObjects RoomObjects ThreeRooms [--seeds 0 1 2]
 
 For each environment the demo's explorer collects ``--trajectories`` runs of ``--steps`` frames (the
 demo's collection, reset seeds 0, 1, ...), the demo's encoder caches their tokens, the CEM prior is
 fitted to the first runs and the last ``--problems-from`` runs give the planning problems (a start
 every 8 frames, goal 8 frames ahead, as the demo). No world model is trained: the score is the
-**oracle** of ``bench_oracle_score.py`` (MiniWorld drives each candidate from the logged pose and the
-encoder sees the view at its end), so what is measured is how well "DINO distance of the end view to
+**oracle** of ``experiments/oracle_score`` (MiniWorld drives each candidate from the logged pose and
+the encoder sees the view at its end), so what is measured is how well "DINO distance of the end view to
 the goal view" ranks candidates by their ATE in that scene, and whether CEM under it beats the
 prior mean on ATE, with each draw seed's problems paired. A scene where even the oracle cannot beat
 the prior mean cannot show the claim with any learned model. Prints tables and one
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-import common
+from experiments import common
 from rae_nwm_jax.eval.oracle import oracle_for_problems
 
 

@@ -2,10 +2,10 @@
 
 Commands (from the repository root), on a finished demo::
 
-    .venv/bin/python bench/bench_solvers.py --demo demo_out
-    .venv/bin/python bench/bench_solvers.py --demo demo_out --search euler:8 ab2:8 dpm2m:8 euler:4 \
+    .venv/bin/python -m experiments.solvers.run --demo demo_out
+    .venv/bin/python -m experiments.solvers.run --demo demo_out --search euler:8 ab2:8 dpm2m:8 euler:4 \
         --shifts 0.25 0.35 0.5 0.7 1 1.4 2
-    .venv/bin/python bench/bench_solvers.py --demo demo_out --checkpoint student --label "student " \
+    .venv/bin/python -m experiments.solvers.run --demo demo_out --checkpoint student --label "student " \
         --configs euler:1 euler:2 euler:4 euler:8
 
 A sampler is ``method:steps[:shift]`` (evaluations per prediction = steps, Heun 2x; ``shift``
@@ -46,8 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
-import common
-from common import t_interval
+from experiments import common
+from experiments.common import t_interval
 
 REF = "euler:49"
 
