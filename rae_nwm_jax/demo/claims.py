@@ -3,9 +3,10 @@
 Each claim compares two methods on the same units (evaluation windows or planning problems): the
 per-unit difference is averaged over the seeds first (seed s: the models trained with seed s and
 evaluated with seed s, so both the training run and the sampler's / CEM's draws vary), then its mean
-and t-interval are taken over the units. ``per_seed`` keeps each seed's own mean difference. A claim "holds" when the whole interval is below
-zero (above zero for a higher-is-better metric, a success rate), "fails" when it is on the other
-side, and is "inside the noise" when it contains zero.
+and t-interval are taken over the units. ``per_seed`` keeps each seed's own mean difference. A claim
+"holds" when the whole interval is below zero (above zero for a higher-is-better metric, a success
+rate), "fails" when it is on the other side, and is "inside the noise" when it contains zero (or when
+there is a single unit, which gives no interval).
 """
 
 from __future__ import annotations
