@@ -12,7 +12,10 @@ so an interrupted demo resumes instead of starting over; training resumes from i
 5. ``eval``: open-loop direct prediction and rollouts vs "copy the last context frame" and DINO-Reg;
    CEM planning (ATE/RPE) vs world-model-free plans; closed-loop navigation (SR/SPL) vs random and
    goal-greedy policies.
-6. ``report.md`` with the metrics table, PNG plots and the exact configs used.
+6. ``report.md``: every comparison's verdict with its 95 % interval (``demo.claims``), the metrics
+   tables, PNG plots, the machine the evaluation ran on and the exact configs used.
+
+``rae-nwm demo`` is :func:`rae_nwm_jax.demo.command.run_demo_job`.
 """
 
 from __future__ import annotations
