@@ -95,14 +95,14 @@ def test_fit_prior_recovers_the_control_points_of_logged_windows():
 
 
 def test_per_point_prior_file_round_trip_and_errors(tmp_path):
-    prior = ts.Prior(((0.01, 0.0, 0.0), (0.009, 0.001, 0.0), (0.008, 0.0, 0.1)),
+    prior = ts.ControlPointPrior(((0.01, 0.0, 0.0), (0.009, 0.001, 0.0), (0.008, 0.0, 0.1)),
                      ((0.004, 0.002, 0.1), (0.004, 0.006, 0.1), (0.005, 0.009, 0.1)))
     back = ts.get_prior(str(prior.save(tmp_path / "p.json")))
     assert back == prior
     np.testing.assert_allclose(back.arrays(3)[1][2], (0.005, 0.009, 0.1), rtol=1e-6)
     with pytest.raises(ValueError, match="3 control points but the trajectory uses 1"):
         prior.arrays(1)  # a 3-point prior under the line trajectory
-    one = ts.get_prior(str(ts.Prior((0.01, 0.0, 0.0), (0.01, 0.01, 0.1)).save(tmp_path / "one.json")))
+    one = ts.get_prior(str(ts.ControlPointPrior((0.01, 0.0, 0.0), (0.01, 0.01, 0.1)).save(tmp_path / "one.json")))
     assert not one.per_point and one.arrays(1)[0].shape == (1, 3)
     (tmp_path / "bad.json").write_text('{"mu": [[0.01, 0.0, 0.0]], "sigma": [0.01, 0.01, 0.1]}')
     with pytest.raises(ValueError, match="bad.json: mu and sigma"):
@@ -138,7 +138,7 @@ def test_cem_update_by_hand():
 
 
 LINE_TARGETS = [[[0.02, 0.006, 0.05]], [[0.01, -0.008, -0.1]], [[0.025, 0.0, 0.0]]]
-WIDE_LINE_PRIOR = ts.Prior((0.015, 0.0, 0.0), (0.01, 0.01, 0.2))
+WIDE_LINE_PRIOR = ts.ControlPointPrior((0.015, 0.0, 0.0), (0.01, 0.01, 0.2))
 
 
 @pytest.mark.parametrize("stride", [1, 2])
@@ -167,7 +167,7 @@ def test_cem_curve_reaches_goal_pose():
     target = [[0.015, 0.0, 0.0], [0.015, 0.01, 0.0], [0.01, 0.015, 0.1]]
     context, goal, true_traj = stub_problems(variables, [target], cfg.horizon)
     true_yaw = ts.candidate_actions(jnp.asarray(target), 8)[:, 2].sum()
-    mu0, sigma0 = ts.Prior((0.015, 0.0, 0.0), (0.008, 0.008, 0.2)).arrays(3)
+    mu0, sigma0 = ts.ControlPointPrior((0.015, 0.0, 0.0), (0.008, 0.008, 0.2)).arrays(3)
     res = cem_plan(variables, context, goal, mu0, sigma0, jax.random.key(1),
                    rollout_fn=stub_rollout, cfg=cfg)
     assert np.linalg.norm(res.trajectory[0, -1] - true_traj[0, -1]) < 0.3
@@ -231,7 +231,7 @@ def test_cem_plan_shape_errors():
         cem_plan(variables, jnp.zeros((1, C, L, D)), jnp.zeros((1, L, D)), mu0, sigma0,
                  jax.random.key(0), rollout_fn=stub_rollout, cfg=cfg)
     with pytest.raises(ValueError, match="goal"):
-        cem_plan(variables, jnp.zeros((1, C, L, D)), jnp.zeros((1, L + 1, D)), *ts.PRIORS["default"].arrays(3),
+        cem_plan(variables, jnp.zeros((1, C, L, D)), jnp.zeros((1, L + 1, D)), *ts.DATASET_PRIORS["default"].arrays(3),
                  jax.random.key(0), rollout_fn=stub_rollout, cfg=cfg)
 
 

@@ -225,7 +225,7 @@ def test_planning_recovers_planted_trajectories_better_than_baselines():
     # pose must find the logged curve: ATE well below both world-model-free baselines'.
     from rae_nwm_jax.eval.trajectory_metrics import summarize
 
-    prior = ts.Prior((0.02, 0.0, 0.0), (0.01, 0.01, 0.05))
+    prior = ts.ControlPointPrior((0.02, 0.0, 0.0), (0.01, 0.01, 0.05))
     cem = CEMConfig(num_samples=32, horizon=8, num_elites=4, opt_steps=3)
     trajs = [planted_trajectory(s, prior, cem.horizon)[0] for s in range(4)]
     key = jax.random.key(0)
@@ -242,9 +242,9 @@ def test_planning_recovers_planted_trajectories_better_than_baselines():
 def test_prior_mean_baseline_is_exact_for_a_trajectory_at_the_prior_mean():
     # A logged trajectory that is exactly the prior's mean candidate: the "prior mean" baseline
     # must score ATE = RPE = 0 (abs 1e-4, float32), the random draw must not.
-    prior = ts.Prior((0.02, 0.003, 0.0), (0.01, 0.01, 0.05))
+    prior = ts.ControlPointPrior((0.02, 0.003, 0.0), (0.01, 0.01, 0.05))
     cem = CEMConfig(num_samples=4, horizon=6, num_elites=2)
-    tr = planted_trajectory(0, ts.Prior(prior.mu, (0.0, 0.0, 0.0)), cem.horizon)[0]
+    tr = planted_trajectory(0, ts.ControlPointPrior(prior.mu, (0.0, 0.0, 0.0)), cem.horizon)[0]
     base = pl.planning_baselines([tr], cem, prior, jax.random.key(3), every=100)
     assert base["prior mean"]["ate"][0] < 1e-4 and base["prior mean"]["rpe"][0] < 1e-4
     assert base["prior mean"]["final_yaw_err"][0] < 1e-4

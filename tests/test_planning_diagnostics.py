@@ -7,7 +7,7 @@ import numpy as np
 
 from rae_nwm_jax.eval.planning_diagnostics import score_informativeness
 from rae_nwm_jax.eval.trajectories import Trajectory
-from rae_nwm_jax.planning import CEMConfig, Prior
+from rae_nwm_jax.planning import CEMConfig, ControlPointPrior
 
 
 def heading_rollout(variables, context, actions, frames_per_step, key):
@@ -31,7 +31,7 @@ def test_a_heading_only_world_model_ranks_candidates_by_final_yaw():
     trajs = [_weaving_trajectory()]
     cfg = CEMConfig(num_samples=8, num_elites=2, horizon=8, rollout_stride=4)
     out = score_informativeness(None, trajs, rollout_fn=heading_rollout, cfg=cfg,
-                                prior=Prior((0.015, 0.0, 0.0), (0.005, 0.015, 0.2)), key=jax.random.key(0),
+                                prior=ControlPointPrior((0.015, 0.0, 0.0), (0.005, 0.015, 0.2)), key=jax.random.key(0),
                                 context=1, every=8, samples=16, top=2, batch=64)
     assert out["problems"] == 4  # starts 0, 8, 16, 24 (the goal 8 frames ahead must exist)
     m = out["mean"]
@@ -59,7 +59,7 @@ def test_a_scorer_replaces_the_world_model_row_for_row():
         raise AssertionError("the world model must not run when a scorer is given")
 
     out = score_informativeness(None, trajs, rollout_fn=no_rollout, cfg=cfg, scorer=scorer,
-                                prior=Prior((0.015, 0.0, 0.0), (0.005, 0.015, 0.2)), key=jax.random.key(0),
+                                prior=ControlPointPrior((0.015, 0.0, 0.0), (0.005, 0.015, 0.2)), key=jax.random.key(0),
                                 context=1, every=8, samples=16, top=2)
     (problems, actions), = seen
     assert actions.shape == (4 * 17, 8, 3)  # per-step actions, not strided

@@ -100,7 +100,7 @@ def test_evaluate_planning_recovers_straight_paths(tmp_path):
 
     from rae_nwm_jax.eval.planning import evaluate_planning, write_planning_report
     from rae_nwm_jax.eval.trajectories import Trajectory
-    from rae_nwm_jax.planning import CEMConfig, Prior
+    from rae_nwm_jax.planning import CEMConfig, ControlPointPrior
 
     trajs = []
     for yaw0, p0 in ((0.3, (1.0, -2.0)), (-1.0, (0.0, 3.0))):
@@ -111,7 +111,7 @@ def test_evaluate_planning_recovers_straight_paths(tmp_path):
         tokens = np.asarray(encode_world_pose(pos.astype(np.float32), yaw.astype(np.float32)))
         trajs.append(Trajectory(f"t{len(trajs)}", tokens, pos, yaw, spacing=1.0))
     cfg = CEMConfig(num_samples=120, horizon=4, num_elites=10, opt_steps=10, trajectory="line")
-    prior = Prior((0.015, 0.0, 0.0), (0.005, 0.005, 0.1))
+    prior = ControlPointPrior((0.015, 0.0, 0.0), (0.005, 0.005, 0.1))
     run = evaluate_planning({}, trajs, rollout_fn=pose_rollout, cfg=cfg, prior=prior,
                             key=jax.random.key(0), context=2, every=3, batch_size=4)
     per = run.metrics
@@ -157,7 +157,7 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
     assert "| CEM + world model |" in capsys.readouterr().out
     saved = json.loads((out / "plan_metrics.json").read_text())
     assert saved["problems"] == 3 and saved["cem"]["num_samples"] == 4 and saved["prior"] == {
-        "mu": [0.01367, 0.0, 0.0], "sigma": [0.00117, 0.00625, 0.1]}  # recon's (PRIORS)
+        "mu": [0.01367, 0.0, 0.0], "sigma": [0.00117, 0.00625, 0.1]}  # recon's (DATASET_PRIORS)
     assert set(saved["metrics"]) == {"CEM + world model", "random (prior sample)", "prior mean"}
     assert set(saved["metrics"]["CEM + world model"]) == {"ate", "rpe", "final_pos_err", "final_yaw_err", "score"}
     assert saved["sampler_shift"] is None  # the token shape's default grid

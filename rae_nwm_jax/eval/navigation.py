@@ -176,7 +176,7 @@ def observe(env, pos, yaw, image_size: int) -> np.ndarray:
 # ``poses=[(layout seed, position [2], yaw)]``, the agents' true poses (eval.oracle.NavigationOracle).
 
 
-def cem_policy(rollout_fn, variables, cem: CEMConfig, prior: ts.Prior, spacing: float):
+def cem_policy(rollout_fn, variables, cem: CEMConfig, prior: ts.ControlPointPrior, spacing: float):
     """Re-plan with CEM every step and execute the plan's first action (un-normalized to metres)."""
     mu, sigma = prior.arrays(cem.num_control_points)
 
@@ -188,7 +188,7 @@ def cem_policy(rollout_fn, variables, cem: CEMConfig, prior: ts.Prior, spacing: 
     return act
 
 
-def random_policy(prior: ts.Prior, horizon: int, spacing: float, num_control_points: int = 3):
+def random_policy(prior: ts.ControlPointPrior, horizon: int, spacing: float, num_control_points: int = 3):
     """The first action of one candidate drawn from the CEM prior (no world model)."""
     mu, sigma = prior.arrays(num_control_points)
 

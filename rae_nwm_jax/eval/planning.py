@@ -137,9 +137,9 @@ def load_problem_trajectories(data_root, dataset: str, problems, *, cache, spaci
     return out
 
 
-def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, context: int = 4,
-                      every: int = 8, batch_size: int = 8, max_problems: int | None = None, mesh=None,
-                      starts=None, score: PlanningScore | None = None, journal=None,
+def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.ControlPointPrior, key,
+                      context: int = 4, every: int = 8, batch_size: int = 8, max_problems: int | None = None,
+                      mesh=None, starts=None, score: PlanningScore | None = None, journal=None,
                       progress: bool = True) -> PlanningRun:
     """CEM-plan every problem of ``trajectories`` (or the problems ``starts [M, 2]`` of (trajectory, t))
     toward the frame ``cfg.horizon`` ahead.
@@ -193,7 +193,7 @@ def prior_sample_plans(key, mu0, sigma0, *, horizon: int, motion=None):
     return ts.predicted_trajectory(acts), acts[..., 2].sum(-1)
 
 
-def planning_baselines(trajectories, cfg, prior: ts.Prior, key, *, context: int = 4, every: int = 8,
+def planning_baselines(trajectories, cfg, prior: ts.ControlPointPrior, key, *, context: int = 4, every: int = 8,
                        max_problems: int | None = None, starts=None) -> dict[str, dict[str, np.ndarray]]:
     """World-model-free plans on the problems of :func:`evaluate_planning`, scored the same way.
 
@@ -215,9 +215,9 @@ def baseline_metrics(baseline: dict) -> dict[str, np.ndarray]:
     return {k: a for k, a in baseline.items() if k != "trajectory"}
 
 
-def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, label: str = "CEM + world model",
-                     context: int = 4, every: int = 8, batch_size: int = 8, max_problems: int | None = None,
-                     mesh=None, starts=None, score: PlanningScore | None = None, journal=None
+def compare_planners(variables, trajectories, *, rollout_fn, cfg, prior: ts.ControlPointPrior, key,
+                     label: str = "CEM + world model", context: int = 4, every: int = 8, batch_size: int = 8,
+                     max_problems: int | None = None, mesh=None, starts=None, score: PlanningScore | None = None, journal=None
                      ) -> tuple[dict[str, dict[str, float]], PlanningRun]:
     """CEM with the world model (key ``fold_in(key, 0)``) and both baselines (``fold_in(key, 1)``) on
     the same problems: table rows ``{planner: mean metrics}`` (baselines have no score: NaN) and the

@@ -53,8 +53,8 @@ def world_model_scorer(variables, rollout_fn, contexts, goals, stride: int, key,
     return score
 
 
-def score_informativeness(variables, trajectories, *, rollout_fn, cfg, prior: ts.Prior, key, context: int = 1,
-                          every: int = 8, samples: int = 64, top: int = 3, batch: int = 256,
+def score_informativeness(variables, trajectories, *, rollout_fn, cfg, prior: ts.ControlPointPrior, key,
+                          context: int = 1, every: int = 8, samples: int = 64, top: int = 3, batch: int = 256,
                           scorer: Callable | None = None) -> dict:
     """Per-problem and mean statistics (module docstring) on the problems of ``evaluate_planning``.
 

@@ -13,8 +13,8 @@ from rae_nwm_jax.planning.cem import (
 from rae_nwm_jax.planning.motion_prior import MotionPrior
 from rae_nwm_jax.planning.scores import dino_distance, dino_score
 from rae_nwm_jax.planning.trajectory_samplers import (
-    PRIORS,
-    Prior,
+    DATASET_PRIORS,
+    ControlPointPrior,
     candidate_actions,
     fit_prior,
     get_prior,
@@ -24,9 +24,9 @@ from rae_nwm_jax.planning.trajectory_samplers import (
 __all__ = [
     "CEMConfig",
     "CEMResult",
+    "ControlPointPrior",
+    "DATASET_PRIORS",
     "MotionPrior",
-    "PRIORS",
-    "Prior",
     "WorldModelRollout",
     "candidate_actions",
     "cem_plan",

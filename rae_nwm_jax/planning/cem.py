@@ -191,7 +191,7 @@ def _check_inputs(context, goal, mu0, sigma0, cfg: CEMConfig):
     for name, a in (("mu0", mu0), ("sigma0", sigma0)):
         if a.shape[-2:] != want or a.ndim not in (2, 3):
             raise InvalidInputError(f"cem_plan: {name} has shape {a.shape}; the {cfg.trajectory!r} trajectory "
-                             f"needs [{want[0]}, 3] or [N, {want[0]}, 3] (see Prior.arrays)")
+                             f"needs [{want[0]}, 3] or [N, {want[0]}, 3] (see ControlPointPrior.arrays)")
 
 
 def problem_keys(key, n: int):

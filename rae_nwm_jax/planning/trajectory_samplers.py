@@ -25,8 +25,10 @@ TRAJECTORIES = {"curve": 3, "line": 1}
 
 
 @dataclasses.dataclass(frozen=True)
-class Prior:
-    """Initial CEM Gaussian over the control points ``(dx, dy, b)``, normalized units.
+class ControlPointPrior:
+    """The CEM prior: CEM's initial Gaussian over a candidate's control points ``(dx, dy, b)``,
+    normalized units (``--prior``; named ones in :data:`DATASET_PRIORS`). Not the authors' motion
+    prior (``motion_prior.MotionPrior``), which blends the steps of every candidate.
 
     ``mu`` and ``sigma`` are either one control point (3 numbers, the same at every point: the
     authors' per-dataset priors) or one row of 3 per control point (``[P][3]``, e.g. a
@@ -65,7 +67,7 @@ def control_point_matrix(steps: int, num_control_points: int) -> np.ndarray:
 
 
 def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_points: int = 3,
-              every: int = 1, per_point: bool = True) -> Prior:
+              every: int = 1, per_point: bool = True) -> ControlPointPrior:
     """A per-control-point prior fitted to logged motion, in the convention the planner scores.
 
     A candidate's path is ``cumsum`` of its interpolated steps in the **start** frame
@@ -86,7 +88,7 @@ def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_poi
     and the default turn spread: the first step is as free to turn as the last.
 
     ``trajectories``: objects with ``positions [T, 2]`` (m) and ``yaws [T]`` (rad); ``spacing``: the
-    dataset's metres per waypoint unit. Returns a :class:`Prior` in normalized units: ``mu`` and
+    dataset's metres per waypoint unit. Returns a :class:`ControlPointPrior` in normalized units: ``mu`` and
     ``sigma`` ``[num_control_points][3]``, or 3 numbers each with ``per_point=False`` (a fitted sigma is
     at least 1e-4).
     """
@@ -98,7 +100,7 @@ def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_poi
         steps = np.concatenate([np.asarray(step_deltas(tr.positions, tr.yaws, spacing)) for tr in trajectories
                                 if len(tr.yaws) > 1])
         fwd, spread = float(steps[:, 0].mean()), float(steps[:, 0].std())
-        return Prior((fwd, 0.0, 0.0), (max(spread, 1e-3), fwd, 0.1))
+        return ControlPointPrior((fwd, 0.0, 0.0), (max(spread, 1e-3), fwd, 0.1))
     a = control_point_matrix(horizon, num_control_points)
     ctrl, bias = [], []
     for tr in trajectories:
@@ -118,28 +120,28 @@ def fit_prior(trajectories, spacing: float, *, horizon: int = 8, num_control_poi
     mu = np.concatenate([ctrl.mean(0), np.full((num_control_points, 1), bias.mean())], axis=1)
     sigma = np.concatenate([ctrl.std(0), np.full((num_control_points, 1), bias.std())], axis=1)
     sigma = np.maximum(sigma, 1e-4)
-    return Prior(tuple(map(tuple, mu.tolist())), tuple(map(tuple, sigma.tolist())))
+    return ControlPointPrior(tuple(map(tuple, mu.tolist())), tuple(map(tuple, sigma.tolist())))
 
 
-# Reference planning priors (authors' data_hyperparams_plan.yaml). "default" is this project's
+# Named CEM priors: the authors' per dataset (data_hyperparams_plan.yaml). "default" is this project's
 # generic prior for other datasets: ~0.6 spacings forward per step, broad lateral/turn spread.
-PRIORS = {
-    "recon": Prior((0.01367, 0.0, 0.0), (0.00117, 0.00625, 0.1)),
-    "scand": Prior((0.015, 0.0, 0.0), (0.005, 0.003, 0.1)),
-    "sacson": Prior((0.005, 0.0, 0.0), (0.01, 0.01, 0.1)),
-    "default": Prior((0.01, 0.0, 0.0), (0.01, 0.01, 0.1)),
+DATASET_PRIORS = {
+    "recon": ControlPointPrior((0.01367, 0.0, 0.0), (0.00117, 0.00625, 0.1)),
+    "scand": ControlPointPrior((0.015, 0.0, 0.0), (0.005, 0.003, 0.1)),
+    "sacson": ControlPointPrior((0.005, 0.0, 0.0), (0.01, 0.01, 0.1)),
+    "default": ControlPointPrior((0.01, 0.0, 0.0), (0.01, 0.01, 0.1)),
 }
 
 
-def get_prior(name: str) -> Prior:
-    """A named planning prior (:data:`PRIORS`) or one saved as JSON (``Prior.save``, e.g. a
+def get_prior(name: str) -> ControlPointPrior:
+    """A named CEM prior (:data:`DATASET_PRIORS`) or one saved as JSON (``ControlPointPrior.save``, e.g. a
     :func:`fit_prior` of the training split); anything else is an error listing the names."""
-    if name in PRIORS:
-        return PRIORS[name]
+    if name in DATASET_PRIORS:
+        return DATASET_PRIORS[name]
     path = Path(name)
     if path.suffix != ".json" and not path.is_file():
-        raise UnknownKeyError(f"no CEM prior for dataset {name!r}; known: {sorted(PRIORS)} "
-                              "(use 'default', a prior .json file, or pass a Prior)")
+        raise UnknownKeyError(f"no CEM prior for dataset {name!r}; known: {sorted(DATASET_PRIORS)} "
+                              "(use 'default', a prior .json file, or pass a ControlPointPrior)")
     if not path.is_file():
         raise InputFileNotFoundError(f"CEM prior file {path} does not exist")
     try:
@@ -153,7 +155,7 @@ def get_prior(name: str) -> Prior:
         raise InvalidInputError(f"{path}: mu and sigma must be 3 finite numbers each (or the same number of "
                                 f"rows of 3), sigma >= 0; got mu {rec['mu']}, sigma {rec['sigma']}")
     to_tuple = (lambda a: tuple(a.tolist())) if mu.ndim == 1 else (lambda a: tuple(map(tuple, a.tolist())))
-    prior = Prior(to_tuple(mu), to_tuple(sigma))
+    prior = ControlPointPrior(to_tuple(mu), to_tuple(sigma))
     return prior
 
 

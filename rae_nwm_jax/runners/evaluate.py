@@ -95,7 +95,7 @@ def run_plan(job: PlanJob) -> RunResult:
     from rae_nwm_jax.eval.planning import (compare_planners, load_problem_trajectories, lpips_planning_score,
                                           per_problem, write_planning_report)
     from rae_nwm_jax.eval.trajectories import load_trajectories
-    from rae_nwm_jax.planning import PRIORS, WorldModelRollout, get_prior
+    from rae_nwm_jax.planning import DATASET_PRIORS, WorldModelRollout, get_prior
     from rae_nwm_jax.planning import problems as pl
 
     # The problem list is read (and refused if bad) before the world model is loaded.
@@ -115,7 +115,7 @@ def run_plan(job: PlanJob) -> RunResult:
         check_token_normalization(wm, cache.normalized, f"token cache {job.cache}")
     if not job.ignore_encoder:
         check_encoder(wm, cache.encoder, f"token cache {job.cache}")
-    prior = get_prior(job.prior or (job.dataset if job.dataset in PRIORS else "default"))
+    prior = get_prior(job.prior or (job.dataset if job.dataset in DATASET_PRIORS else "default"))
     if problems is None:
         starts = None
         trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=split_root,

@@ -48,7 +48,7 @@ class NavigateJob:
     policies: tuple[str, ...] = option(POLICIES, "policies to compare", choices=POLICIES)
     draw_seed: int | None = option(None, "seed of the policies' random draws (CEM's candidates, the random walk); "
                                    "default: the first layout seed, --seed", type=int)
-    prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
+    prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.DATASET_PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
                                                                           "horizon", "rollout_stride")})
     sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)

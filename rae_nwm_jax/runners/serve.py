@@ -40,7 +40,7 @@ class PlannerOptions:
     stats: str | None = option(None, "RAE latent statistics for --encoder (default: the folder's stats.npz)")
     dataset: str | None = option(None, "dataset whose metric_waypoint_spacing turns actions into metres")
     spacing: float | None = option(None, "metres per model waypoint unit (overrides --dataset)", type=positive)
-    prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.PRIORS) or a prior .json")
+    prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.DATASET_PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, trajectory=TRAJECTORY_OPTIONS)
     sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)

@@ -40,7 +40,7 @@ from rae_nwm_jax.data.actions import action_to_metric
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.planning.cem import CEMConfig, WorldModelRollout, cem_plan
-from rae_nwm_jax.planning.trajectory_samplers import Prior
+from rae_nwm_jax.planning.trajectory_samplers import ControlPointPrior
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +99,7 @@ class Planner:
     NWM's 224 by default): camera frames are prepared at this size, then resized by the encoder.
     """
 
-    def __init__(self, world_model, encoder, cem: CEMConfig, prior: Prior, spacing: float,
+    def __init__(self, world_model, encoder, cem: CEMConfig, prior: ControlPointPrior, spacing: float,
                  default: PlanSettings | None = None, max_batch: int = 8, sampler: str = "euler",
                  shift: float | None = None, frame_size: int = nwm_format.IMAGE_SIZE):
         cfg = world_model.cfg
