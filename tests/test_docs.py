@@ -1,4 +1,5 @@
-"""Every documentation pointer in the tree resolves, and no file cites notes that are not in it.
+"""Every documentation pointer in the tree resolves, every repository file the docs name exists, and
+no file cites notes that are not in the repository.
 
 A pointer is ``docs/<page>.md`` or ``docs/<page>.md#<anchor>`` anywhere in a tracked text file, and
 a relative link ``](<page>.md#<anchor>)`` / ``](#<anchor>)`` inside ``docs/``. Anchors are GitHub's
@@ -19,6 +20,9 @@ OWN = ("rae_nwm_jax", "tests", "notebooks", "launch", "configs", "rae_nwm_refere
 POINTER = re.compile(r"docs/([A-Za-z0-9_.-]+?\.md)(?:#([A-Za-z0-9_-]+))?")
 LINK = re.compile(r"\]\(([A-Za-z0-9_.-]+\.md)?(?:#([A-Za-z0-9_-]+))?\)")
 OLD_NOTES = re.compile(r"REFERENCE|RESULTS")
+# A repository file a page names (``configs/`` is ``rae_nwm_jax/configs``): it must exist.
+REPO_PATH = re.compile(r"(?<![\w/.])((?:bench|experiments|rae_nwm_jax|rae_nwm_reference|tests|notebooks|launch|configs|docs)"
+                       r"/[A-Za-z0-9_./-]+\.(?:py|md|ipynb|sh|sbatch))")
 OUTSIDE = re.compile(r"REFERENCE\.md|shared/spec")
 
 
@@ -90,6 +94,17 @@ def test_every_cited_docs_anchor_exists(files, pages):
                 bad.append(f"{name}:{line}: docs/{page} does not exist")
             elif anchor and anchor not in pages[page]:
                 bad.append(f"{name}:{line}: docs/{page} has no heading #{anchor}")
+    assert not bad, "\n".join(bad)
+
+
+def test_every_repository_file_the_docs_name_exists():
+    bad = []
+    for page in sorted(DOCS.glob("*.md")):
+        text = page.read_text(encoding="utf-8")
+        for m in REPO_PATH.finditer(text):
+            path = m.group(1)
+            if not ((ROOT / path).exists() or (ROOT / "rae_nwm_jax" / path).exists()):
+                bad.append(f"docs/{page.name}:{text.count(chr(10), 0, m.start()) + 1}: {path}")
     assert not bad, "\n".join(bad)
 
 
