@@ -131,7 +131,7 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
         return WorldModel(conv.cfg, conv.variables, normalized_tokens=True,  # the authors' always are
                           source=f"PyTorch checkpoint {p} ({kind} weights)")
     if store.is_world_model_dir(p):
-        return WorldModel(*store.load_world_model(p), normalized_tokens=store.token_normalization(p),
+        return WorldModel(*store.read_world_model_folder(p), normalized_tokens=store.token_normalization(p),
                           source=f"world-model folder {p}", encoder=store.token_encoder(p))
     from rae_nwm_jax.train.checkpoint import (load_trained_world_model, trained_encoder, trained_sampler,
                                               trained_token_normalization)

@@ -182,7 +182,7 @@ def test_a_damaged_converted_folder_is_an_input_error_naming_it(tmp_path):
     from helpers import random_variables
     from rae_nwm_jax.configs import load_config
     from rae_nwm_jax.errors import InvalidInputError
-    from rae_nwm_jax.model.store import load_world_model, save_world_model
+    from rae_nwm_jax.model.store import read_world_model_folder, save_world_model
     from rae_nwm_jax.model.world_model import config_from_dict
 
     cfg = config_from_dict(load_config("tiny_cpu"))
@@ -191,7 +191,7 @@ def test_a_damaged_converted_folder_is_an_input_error_naming_it(tmp_path):
         with open(f, "r+b") as fh:
             fh.truncate(3)
     with pytest.raises(InvalidInputError, match=r"world-model folder .*wm: its variables/ checkpoint is unreadable"):
-        load_world_model(tmp_path / "wm")
+        read_world_model_folder(tmp_path / "wm")
 
 
 def test_no_readable_checkpoint_is_an_error_not_a_fresh_start(tmp_path):

@@ -13,7 +13,7 @@ from rae_nwm_jax.convert.torch_raenwm import (
     convert_raenwm_to_dir,
     torch_key,
 )
-from rae_nwm_jax.model.store import load_world_model
+from rae_nwm_jax.model.store import read_world_model_folder
 from rae_nwm_jax.model.world_model import WorldModelConfig
 from rae_nwm_reference.cdit_dh import TorchCDiTDH
 from fixtures_torch import CDIT_TINY as TINY, cdit_state_dict
@@ -77,7 +77,7 @@ def test_round_trip_is_bit_exact_and_loads_strictly_in_torch(tmp_path):
             assert torch.equal(exported[k], v), k
     TorchCDiTDH(**TINY).load_state_dict(exported, strict=True)
     convert_raenwm_to_dir(tmp_path / "exported.pt", tmp_path / "b")
-    (cfg_a, va), (cfg_b, vb) = load_world_model(tmp_path / "a"), load_world_model(tmp_path / "b")
+    (cfg_a, va), (cfg_b, vb) = read_world_model_folder(tmp_path / "a"), read_world_model_folder(tmp_path / "b")
     assert cfg_a == cfg_b
     jax.tree.map(np.testing.assert_array_equal, va, vb)
 

@@ -14,7 +14,7 @@ from rae_nwm_jax.encoders import dinov2
 from rae_nwm_jax.encoders.encoder import Encoder, load_converted, save_converted
 from rae_nwm_jax.encoders.rae_decoder import RAEDecoderConfig, init_rae_decoder, load_rae_decoder, save_rae_decoder
 from rae_nwm_jax.errors import InputError
-from rae_nwm_jax.model.store import load_world_model, save_world_model
+from rae_nwm_jax.model.store import read_world_model_folder, save_world_model
 from rae_nwm_jax.model.world_model import WorldModelConfig
 
 from helpers import random_variables
@@ -50,7 +50,7 @@ def test_each_kind_round_trips_with_its_marker(three):
     root, arrays = three
     assert {k: folders.folder_kind(root / k) for k in ("wm", "dec", "enc")} == {
         "wm": "world_model", "dec": "rae_decoder", "enc": "encoder"}
-    cfg, variables = load_world_model(root / "wm")
+    cfg, variables = read_world_model_folder(root / "wm")
     assert cfg == WM and json.loads((root / "wm" / "config.json").read_text())["source"] == "test"
     _same(variables, arrays["wm"])
     _same(load_rae_decoder(root / "dec")[1], arrays["dec"])
@@ -64,14 +64,14 @@ def test_folders_from_before_the_marker_still_read(three, tmp_path):
         shutil.copytree(root / name, tmp_path / name)
         (tmp_path / name / folders.MARKER).unlink()
     (tmp_path / "enc" / "rae_nwm_encoder.json").write_text('{"format": "rae_nwm_jax.dinov2", "version": 1}\n')
-    _same(load_world_model(tmp_path / "wm")[1], arrays["wm"])  # told apart by config.json's "model" section
+    _same(read_world_model_folder(tmp_path / "wm")[1], arrays["wm"])  # told apart by config.json's "model" section
     _same(load_rae_decoder(tmp_path / "dec")[1], arrays["dec"])
     _same(Encoder.load(tmp_path / "enc", image_size=None).params, arrays["enc"])
 
 
 @pytest.mark.parametrize("load, folder, is_a, command", [
-    (load_world_model, "dec", "converted RAE decoder", "convert raenwm"),
-    (load_world_model, "enc", "converted DINOv2 encoder", "convert raenwm"),
+    (read_world_model_folder, "dec", "converted RAE decoder", "convert raenwm"),
+    (read_world_model_folder, "enc", "converted DINOv2 encoder", "convert raenwm"),
     (load_rae_decoder, "wm", "world-model", "convert rae-decoder"),
     (lambda p: Encoder.load(p), "dec", "", "convert dinov2"),
 ])
@@ -86,9 +86,9 @@ def test_missing_arrays_and_broken_marker_are_clear_errors(three, tmp_path):
     shutil.copytree(root / "wm", tmp_path / "wm")
     shutil.rmtree(tmp_path / "wm" / "variables")
     with pytest.raises(FileNotFoundError, match="has no variables/ checkpoint"):
-        load_world_model(tmp_path / "wm")
+        read_world_model_folder(tmp_path / "wm")
     (tmp_path / "wm" / folders.MARKER).write_text('{"kind": "tokenizer"}')
     with pytest.raises(InputError, match="unknown folder kind 'tokenizer'"):
-        load_world_model(tmp_path / "wm")
+        read_world_model_folder(tmp_path / "wm")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_rae_decoder(tmp_path / "nothing")

@@ -1,4 +1,5 @@
-"""The world-model folder (``rae_nwm_jax.folders``, kind ``world_model``), what ``load_world_model`` reads.
+"""The world-model folder (``rae_nwm_jax.folders``, kind ``world_model``): :func:`save_world_model` writes it,
+:func:`read_world_model_folder` reads it (``rae_nwm_jax.load_world_model`` reads it among other sources).
 
 ``config.json`` holds ``{"model": WorldModelConfig fields, ...}`` (writers may add provenance, e.g.
 the converter's source and notes); ``variables/`` is an orbax checkpoint of ``{"params", "constants"}``.
@@ -43,7 +44,7 @@ def save_world_model(out_dir: str | Path, cfg: WorldModelConfig, variables: dict
                        variables, provenance)
 
 
-def load_world_model(ckpt_dir: str | Path) -> tuple[WorldModelConfig, dict]:
+def read_world_model_folder(ckpt_dir: str | Path) -> tuple[WorldModelConfig, dict]:
     """Read a folder written by :func:`save_world_model` (a path, repo id or ``hf://`` path) ->
     ``(cfg, {"params", "constants"})`` (numpy leaves)."""
     d = check_folder(resolve(ckpt_dir, "world model"), "world_model")
