@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from rae_nwm_jax.data import nwm_format as nf
-from rae_nwm_jax.data.errors import BadInputLog, DataError
+from rae_nwm_jax.data.bad_input import BadInputLog, DataError
 
 
 def _column_image(w, h):

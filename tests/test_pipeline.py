@@ -8,7 +8,7 @@ import pytest
 
 from rae_nwm_jax.data import nwm_format as nf
 from rae_nwm_jax.data import pipeline
-from rae_nwm_jax.data.errors import DataError
+from rae_nwm_jax.data.bad_input import DataError
 
 CFG = pipeline.SamplingConfig(context=4, goals_per_obs=4, max_horizon=8, image_size=16)
 LENGTHS = {"alpha": 20, "beta": 16}  # records per trajectory: T - H - C + 1 = 9 and 5

@@ -11,7 +11,7 @@ import pytest
 
 from rae_nwm_jax.data import nwm_format as nf
 from rae_nwm_jax.data import pipeline, token_cache
-from rae_nwm_jax.data.errors import DataError
+from rae_nwm_jax.data.bad_input import DataError
 from rae_nwm_jax.errors import InvalidInputError
 
 SIZE = 16

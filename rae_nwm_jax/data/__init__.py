@@ -3,7 +3,7 @@
 ``nwm_format`` reads trajectories and preprocesses frames, ``actions`` turns poses into the model's
 actions, ``pipeline`` samples training/evaluation batches with grain, ``token_cache`` stores encoder
 tokens so training never decodes JPEGs, ``miniworld`` collects simulated trajectories, and
-``errors`` holds the bad-input policy ("error" or counted "skip").
+``bad_input`` holds the bad-input policy ("error" or counted "skip").
 
 ``spacing_for(name)`` gives a dataset's ``metric_waypoint_spacing`` (m), the unit of its actions.
 """

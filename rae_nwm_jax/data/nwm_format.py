@@ -37,7 +37,7 @@ import numpy as np
 from PIL import Image
 
 from rae_nwm_jax.data import frames
-from rae_nwm_jax.data.errors import BadInputLog, DataError
+from rae_nwm_jax.data.bad_input import BadInputLog, DataError
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError, UnknownKeyError
 
 

@@ -31,7 +31,7 @@ import numpy as np
 from rae_nwm_jax.data import actions as actions_lib
 from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data import token_cache as token_cache_lib
-from rae_nwm_jax.data.errors import BadInputLog, DataError
+from rae_nwm_jax.data.bad_input import BadInputLog, DataError
 from rae_nwm_jax.errors import InvalidInputError
 
 

@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rae_nwm_jax.data import nwm_format
-from rae_nwm_jax.data.errors import BadInputLog, DataError
+from rae_nwm_jax.data.bad_input import BadInputLog, DataError
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 INDEX = "index.json"

@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rae_nwm_jax.data import nwm_format
-from rae_nwm_jax.data.errors import DataError
+from rae_nwm_jax.data.bad_input import DataError
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 from rae_nwm_jax.eval.trajectories import Trajectory, load_trajectories
 

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from rae_nwm_jax.data import nwm_format
-from rae_nwm_jax.data.errors import DataError
+from rae_nwm_jax.data.bad_input import DataError
 from rae_nwm_jax.errors import InvalidInputError
 
 EncodeFn = Callable[[np.ndarray], np.ndarray]  # images [B, H, W, 3] in [0, 1] -> tokens [B, L, D]

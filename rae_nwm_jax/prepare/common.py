@@ -25,7 +25,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from rae_nwm_jax.data import nwm_format
-from rae_nwm_jax.data.errors import BadInputLog, DataError
+from rae_nwm_jax.data.bad_input import BadInputLog, DataError
 from rae_nwm_jax.errors import InputError, InvalidInputError
 
 FORWARD_EPS = 1e-5  # metres along the heading; NoMaD's is_backwards threshold

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rae_nwm_jax.data.errors import DataError
+from rae_nwm_jax.data.bad_input import DataError
 from rae_nwm_jax.errors import InputFileNotFoundError
 from rae_nwm_jax.prepare import images
 from rae_nwm_jax.prepare.common import Cutter, Frame, Output, Summary, check_names, is_hidden, require
