@@ -8,8 +8,8 @@ Command (from the repository root)::
 
 Model: by default a **random-weight** CDiT-DH (every tensor random, ``randomize_``: the same weights
 as the PyTorch reference in the benchmarks, ``bench.common.make_pair``; needs torch), since no trained
-checkpoint exists here; with ``--model-dir`` a world-model folder (``model.store.load_world_model``). Inputs are random
-context tokens, actions ``0.1 * N(0, 1)`` and ``rel_t`` in (0, 0.5].
+checkpoint exists here; with ``--model-dir`` a world-model folder
+(``model.store.read_world_model_folder``). Inputs are random context tokens, actions ``0.1 * N(0, 1)`` and ``rel_t`` in (0, 0.5].
 For each method and step count S the prediction starts from the **same noise** as the reference
 (49-step Euler, the reference sampler), on the shifted grid ``shift(1 - 0.999 i / S)``.
 Columns: ``evals`` (velocity evaluations: S for Euler, 2S for Heun), ``dino_to_ref`` (mean DINO
@@ -66,9 +66,9 @@ def main(argv=None) -> None:
     from rae_nwm_jax.planning.scores import dino_distance
 
     if a.model_dir:
-        from rae_nwm_jax.model.store import load_world_model
+        from rae_nwm_jax.model.store import read_world_model_folder
 
-        cfg, variables = load_world_model(a.model_dir)
+        cfg, variables = read_world_model_folder(a.model_dir)
         variables = jax.tree.map(jnp.asarray, variables)
         sizes = {k: getattr(cfg, k) for k in common.PAPER}
         source = f"world model folder {a.model_dir}"
