@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from rae_nwm_jax import cli
 from rae_nwm_jax.encoders import dinov2, latent_stats, resize
 from rae_nwm_jax.api import load_encoder
-from rae_nwm_jax.encoders.dinov2 import Encoder
+from rae_nwm_jax.encoders.encoder import Encoder
 from fixtures_torch import make_hf_model
 
 TOL = 1e-4  # max abs difference, float32, the bar for last_hidden_state and RAE tokens

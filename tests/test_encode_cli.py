@@ -7,7 +7,7 @@ from PIL import Image
 from rae_nwm_jax import cli
 from rae_nwm_jax.encoders import latent_stats
 from rae_nwm_jax.api import load_encoder
-from rae_nwm_jax.encoders.dinov2 import encode_image_files
+from rae_nwm_jax.encoders.encoder import encode_image_files
 
 from helpers import count_compilations
 from fixtures_torch import make_hf_model

@@ -13,7 +13,7 @@ from rae_nwm_jax import cli
 from rae_nwm_jax.convert import hf_dinov2
 from rae_nwm_jax.encoders import dinov2
 from rae_nwm_jax.api import load_encoder
-from rae_nwm_jax.encoders.dinov2 import Encoder
+from rae_nwm_jax.encoders.encoder import Encoder, load_converted, save_converted
 
 CONFIGS = {
     "dinov2": (False, {}),
@@ -153,7 +153,7 @@ def test_converted_folder_round_trip_with_stats(tmp_path):
     torch.save({"var": torch.from_numpy(var)}, tmp_path / "stat.pt")
     assert cli.main(["convert", "dinov2", str(tmp_path / "hf"), str(tmp_path / "out"), "--stats", str(tmp_path / "stat.pt")]) == 0
     _, direct = hf_dinov2.load_hf_params(tmp_path / "hf")
-    cfg, restored = dinov2.load_converted(tmp_path / "out")
+    cfg, restored = load_converted(tmp_path / "out")
     a, b = flat(direct), flat(restored)
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     assert cfg == dinov2.load_hf_config(tmp_path / "hf")
@@ -169,6 +169,6 @@ def test_converted_checkpoint_with_a_wrong_shape(tmp_path):
     make_hf_model(tmp_path / "hf", False, image_size=56)
     _, params = hf_dinov2.load_hf_params(tmp_path / "hf")
     params["layer_0"]["mlp"]["fc1"]["kernel"] = params["layer_0"]["mlp"]["fc1"]["kernel"][:, :64]
-    dinov2.save_converted(tmp_path / "out", (tmp_path / "hf" / "config.json").read_text(), params)
+    save_converted(tmp_path / "out", (tmp_path / "hf" / "config.json").read_text(), params)
     with pytest.raises(ValueError, match=r"layer_0/mlp/fc1/kernel: \(32, 64\) != expected \(32, 128\)"):
         load_encoder(tmp_path / "out")

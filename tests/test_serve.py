@@ -63,14 +63,15 @@ def folders(tmp_path_factory):
 
     from rae_nwm_jax.configs import load_config
     from rae_nwm_jax.encoders import dinov2
+    from rae_nwm_jax.encoders.encoder import save_converted
     from rae_nwm_jax.model.store import save_world_model
     from rae_nwm_jax.model.world_model import config_from_dict
 
     root = tmp_path_factory.mktemp("serve")
     hf = Dinov2WithRegistersConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
                                    patch_size=2, image_size=8, num_register_tokens=0)  # fmt: skip
-    dinov2.save_converted(root / "enc", hf.to_json_string(), dinov2.init_params(dinov2.DinoV2Config.from_hf(hf),
-                                                                                jax.random.key(0)))
+    save_converted(root / "enc", hf.to_json_string(), dinov2.init_params(dinov2.DinoV2Config.from_hf(hf),
+                                                                         jax.random.key(0)))
     wm = config_from_dict(load_config("tiny_cpu"), "tiny_cpu")
     save_world_model(root / "wm", wm, random_variables(wm, scale=0.1))
     return root

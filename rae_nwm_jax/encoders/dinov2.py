@@ -283,16 +283,3 @@ def _flatten(tree: dict, prefix: tuple = ()) -> dict:
         else:
             out[prefix + (k,)] = v
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Preprocessing and the jitted entry point.
-
-
-def __getattr__(name: str):
-    # The encoder wrapper and its folder format moved to encoders.encoder; old imports keep working.
-    if name in ("Encoder", "encode_images", "encode_image_files", "preprocess", "save_converted", "load_converted"):
-        from rae_nwm_jax.encoders import encoder
-
-        return getattr(encoder, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
