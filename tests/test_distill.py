@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rae_nwm_jax.flow import path
+from rae_nwm_jax.flow import path, reflow
 from rae_nwm_jax.flow.samplers import SamplerConfig, time_grid
 
 from helpers import random_variables
@@ -27,11 +27,11 @@ def test_reflow_regresses_the_straight_path_to_the_teachers_answer():
         return jnp.broadcast_to(variables["v"], x_t.shape)
 
     for key in (0, 1):
-        loss = path.reflow_loss(net, {"v": jnp.zeros((1, l, d))}, {"v": c}, jax.random.key(key), x_cond, y, rel_t,
-                                teacher_sampler=teacher, student_steps=2)  # fmt: skip
+        loss = reflow.reflow_loss(net, {"v": jnp.zeros((1, l, d))}, {"v": c}, jax.random.key(key), x_cond, y, rel_t,
+                                  teacher_sampler=teacher, student_steps=2)  # fmt: skip
         assert float(loss) == pytest.approx((1 - t_end) ** 2 * float(jnp.mean(c**2)), rel=1e-5)
-    exact = path.reflow_loss(net, {"v": (1 - t_end) * c}, {"v": c}, jax.random.key(0), x_cond, y, rel_t,
-                             teacher_sampler=teacher, student_steps=2)  # fmt: skip
+    exact = reflow.reflow_loss(net, {"v": (1 - t_end) * c}, {"v": c}, jax.random.key(0), x_cond, y, rel_t,
+                               teacher_sampler=teacher, student_steps=2)  # fmt: skip
     assert float(exact) < 1e-10
 
 
@@ -72,3 +72,4 @@ def test_distill_trains_a_student_that_loads_records_its_sampler_and_plans(tmp_p
     res = cem_plan(wm.variables, ctx, ctx[:, -1], *get_prior("default").arrays(1), jax.random.key(1),
                    rollout_fn=WorldModelRollout(wm.apply_fn, wm.sampler), cfg=cem)
     assert res.actions.shape == (2, 2, 3) and np.isfinite(np.asarray(res.score)).all()
+

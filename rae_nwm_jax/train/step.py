@@ -181,7 +181,7 @@ def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossF
 
     ``train.objective``: ``"flow"`` (Eq. 5, times per ``train.time_sampling``/``train.time_shift``),
     ``"dino_reg"`` (supplement C) or ``"reflow"`` (distillation from the teacher kept in
-    ``constants["teacher"]``, settings in ``train.distill``: ``flow.path.reflow_loss``). With ``condition_fn(variables, t, y, rel_t) -> GlobalCondition``
+    ``constants["teacher"]``, settings in ``train.distill``: ``flow.reflow.reflow_loss``). With ``condition_fn(variables, t, y, rel_t) -> GlobalCondition``
     (CDiT-DH's ``condition`` method) ``aux`` carries ``gate_metrics`` at training-distributed times.
     ``key``: one key, or one per observation (``observation_keys``); the flow and reflow objectives
     draw each observation's noise and times from its own key.
@@ -192,7 +192,7 @@ def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossF
     if objective not in ("flow", "dino_reg", "reflow"):
         raise ValueError(f"train.objective must be 'flow', 'dino_reg' or 'reflow', got {objective!r}")
     if objective == "reflow":
-        from rae_nwm_jax.flow.path import reflow_loss
+        from rae_nwm_jax.flow.reflow import reflow_loss
         from rae_nwm_jax.flow.samplers import SamplerConfig
 
         distill = train_cfg["distill"]
