@@ -166,14 +166,14 @@ def test_torcheval_fid_formula():
 
 
 def test_cem_lpips_score_is_the_authors(lpips_files, tmp_path):
-    """planning.scores.LpipsScore vs the authors' planning_eval.py path written in torch on the same
+    """eval.planning.LpipsScore vs the authors' planning_eval.py path written in torch on the same
     decoded frames: decode_latent_to_img (nan_to_num, bicubic to the goal size, clamp) then LPIPS to
     the logged goal image; tolerance 1e-5 absolute (float32). The goal tokens play no part."""
     import jax
     import jax.numpy as jnp
 
     from rae_nwm_jax.encoders.rae_decoder import RAEDecoderConfig, decode_unclamped, init_rae_decoder
-    from rae_nwm_jax.planning.scores import LpipsScore
+    from rae_nwm_jax.eval.planning import LpipsScore
 
     model, home = lpips_files
     weights = tmp_path / "weights"

@@ -168,8 +168,10 @@ class _Decoded:
         return out
 
 
-def _gt_loader(trajs, wins, offset: int):
-    """``size -> frames uint8 [N, size, size, 3]`` at ``t + offset`` per window (None if not on disk)."""
+def truth_frame_loader(trajs, wins, offset: int):
+    """The logged frames ``offset`` ahead of windows ``wins`` (``(trajectory index, t)`` pairs into
+    ``trajs``), read lazily: ``load(size) -> uint8 [N, size, size, 3]`` (``nwm_format.load_frame``),
+    or None when a trajectory has no frames on disk."""
 
     def load(size):
         if any(trajs[i].frames_dir is None for i, _ in wins):
@@ -248,7 +250,7 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
                            rel_time(h), cfg.sampler)[: len(idx)]
             dists[idx] = np.asarray(dino_distance(pred, gt[idx]))
             if dec is not None:
-                dec.add(np.asarray(pred), gt[idx], _gt_loader(trajs, [wins[j] for j in idx], h))
+                dec.add(np.asarray(pred), gt[idx], truth_frame_loader(trajs, [wins[j] for j in idx], h))
         results["direct"][h] = {"seconds": h / FPS, "dino": _mean_std(dists, cfg.per_window),
                                 "copy_last": _mean_std(dino_distance(ctx[:, -1], gt), cfg.per_window),
                                 **(dec.summary() if dec is not None else {})}
@@ -290,7 +292,7 @@ def _evaluate_rollout(apply_fn, variables, trajs, wins, r, fps, cfg, key, make_d
         for s, d in decs.items():
             if d is not None:
                 d.add(np.asarray(pred[:, s - 1]), fut[idx, s - 1],
-                      _gt_loader(trajs, [wins[j] for j in idx], s * per))
+                      truth_frame_loader(trajs, [wins[j] for j in idx], s * per))
     copy = np.asarray(dino_distance(ctx[:, -1:], fut))  # [N, steps]
     out = {s * per: {"seconds": s * per / FPS, "dino": _mean_std(dists[:, s - 1], cfg.per_window),
                      "copy_last": _mean_std(copy[:, s - 1], cfg.per_window), **(decs[s].summary() if decs[s] is not None else {})}

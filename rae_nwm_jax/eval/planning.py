@@ -14,6 +14,7 @@ it names), passed to each as ``starts``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -74,9 +75,9 @@ class PlanningScore(NamedTuple):
 def goal_images(trajectories, starts, horizon: int, size: int = 224) -> dict:
     """``{"goal_image": [B, size, size, 3]}`` in [0, 1]: the logged frame ``horizon`` ahead of each
     start, read as the open-loop evaluation reads its truth frames (the LPIPS score's goal)."""
-    from rae_nwm_jax.eval.open_loop import _gt_loader
+    from rae_nwm_jax.eval.open_loop import truth_frame_loader
 
-    frames = _gt_loader(trajectories, starts, horizon)(size)
+    frames = truth_frame_loader(trajectories, starts, horizon)(size)
     if frames is None:
         name = next(trajectories[j].name for j, _ in starts if trajectories[j].frames_dir is None)
         raise InvalidInputError(f"the LPIPS planning score needs the goal frames on disk; trajectory {name} "
@@ -84,12 +85,38 @@ def goal_images(trajectories, starts, horizon: int, size: int = 224) -> dict:
     return {"goal_image": frames.astype(np.float32) / 255.0}
 
 
+@dataclasses.dataclass(frozen=True)
+class LpipsScore:
+    """The authors' ``--score_type lpips`` (``planning_eval.py``): decode the final predicted tokens
+    with the RAE decoder, ``nan_to_num``, resize to the goal image (torch bicubic, no antialias),
+    clamp to [0, 1], and take LPIPS (AlexNet) to the **logged goal image** (not a decoded goal).
+
+    ``score_variables = {"decoder": RAE decoder variables, "lpips": eval.nets.lpips params}``;
+    ``score_input = {"goal_image": [S, S, 3] in [0, 1]}`` per problem (``goal_images``). Hashable
+    (frozen), so equal instances share the compiled planner.
+    """
+
+    decoder: object  # encoders.rae_decoder.RAEDecoderConfig
+
+    def __call__(self, score_variables, final, goal, score_input):
+        del goal  # the tokens' goal; LPIPS compares with the goal image
+        from rae_nwm_jax.encoders.rae_decoder import decode_unclamped
+        from rae_nwm_jax.encoders.resize import resize_bicubic
+        from rae_nwm_jax.eval.nets.lpips import lpips_distance
+
+        images = jnp.nan_to_num(decode_unclamped(self.decoder, score_variables["decoder"], final))
+        target = score_input["goal_image"]
+        if images.shape[1:3] != target.shape[:2]:
+            images = resize_bicubic(images, target.shape[:2])
+        images = jnp.clip(images, 0.0, 1.0)
+        return lpips_distance(score_variables["lpips"], images, jnp.broadcast_to(target, images.shape))
+
+
 def lpips_planning_score(decoder_dir, pixel_weights, size: int = 224) -> PlanningScore:
-    """The authors' LPIPS planning score (``planning.scores.LpipsScore``) from an RAE decoder folder
+    """The authors' LPIPS planning score (:class:`LpipsScore`) from an RAE decoder folder
     and a ``--pixel-weights`` folder holding the LPIPS (AlexNet) files."""
     from rae_nwm_jax.encoders.rae_decoder import load_rae_decoder
     from rae_nwm_jax.eval.pixel_metrics import lpips_params
-    from rae_nwm_jax.planning.scores import LpipsScore
 
     dec_cfg, dec_vars = load_rae_decoder(decoder_dir)
     return PlanningScore(LpipsScore(dec_cfg), {"decoder": dec_vars, "lpips": lpips_params(pixel_weights)},

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax.numpy as jnp
 
 from rae_nwm_jax.errors import InvalidInputError
@@ -39,30 +37,3 @@ def dino_score(score_variables, final, goal, score_input):
     """
     del score_variables, score_input
     return dino_distance(final, goal)
-
-
-@dataclasses.dataclass(frozen=True)
-class LpipsScore:
-    """The authors' ``--score_type lpips`` (``planning_eval.py``): decode the final predicted tokens
-    with the RAE decoder, ``nan_to_num``, resize to the goal image (torch bicubic, no antialias),
-    clamp to [0, 1], and take LPIPS (AlexNet) to the **logged goal image** (not a decoded goal).
-
-    ``score_variables = {"decoder": RAE decoder variables, "lpips": eval.nets.lpips params}``;
-    ``score_input = {"goal_image": [S, S, 3] in [0, 1]}`` per problem (``goal_images``). Hashable
-    (frozen), so equal instances share the compiled planner.
-    """
-
-    decoder: object  # encoders.rae_decoder.RAEDecoderConfig
-
-    def __call__(self, score_variables, final, goal, score_input):
-        del goal  # the tokens' goal; LPIPS compares with the goal image
-        from rae_nwm_jax.encoders.rae_decoder import decode_unclamped
-        from rae_nwm_jax.encoders.resize import resize_bicubic
-        from rae_nwm_jax.eval.nets.lpips import lpips_distance
-
-        images = jnp.nan_to_num(decode_unclamped(self.decoder, score_variables["decoder"], final))
-        target = score_input["goal_image"]
-        if images.shape[1:3] != target.shape[:2]:
-            images = resize_bicubic(images, target.shape[:2])
-        images = jnp.clip(images, 0.0, 1.0)
-        return lpips_distance(score_variables["lpips"], images, jnp.broadcast_to(target, images.shape))
