@@ -73,3 +73,28 @@ def test_distill_trains_a_student_that_loads_records_its_sampler_and_plans(tmp_p
                    rollout_fn=WorldModelRollout(wm.apply_fn, wm.sampler), cfg=cem)
     assert res.actions.shape == (2, 2, 3) and np.isfinite(np.asarray(res.score)).all()
 
+
+def test_the_reflow_objective_takes_its_teacher_from_the_caller():
+    """The training loop never loads a model itself: a reflow config without the teacher's weights is
+    refused naming the commands that load them, a teacher of another architecture is refused, and
+    distillation_teacher (what rae-nwm train / distill pass in) reads nothing for other objectives."""
+    from rae_nwm_jax.configs import apply_overrides, load_config
+    from rae_nwm_jax.errors import ConfigError
+    from rae_nwm_jax.model.world_model import config_from_dict
+    from rae_nwm_jax.runners.train import distillation_teacher
+    from rae_nwm_jax.train.loop import build_world_model
+
+    config = apply_overrides(load_config("tiny_cpu"), ["model.depth=1"])
+    assert distillation_teacher(config) is None
+    config["train"].update(objective="reflow", distill={"teacher": "nowhere", "teacher_sampler": "euler",
+                                                        "teacher_steps": 1, "student_steps": 1})
+    with pytest.raises(ConfigError, match="rae-nwm distill"):
+        build_world_model(config)
+    cfg = config_from_dict(config)
+    teacher = random_variables(cfg, scale=0.1)
+    init_fn = build_world_model(config, (cfg, teacher))[0]
+    variables = init_fn(jax.random.key(0))
+    assert variables["params"] is teacher["params"] and variables["constants"]["teacher"] is teacher["params"]
+    other = config_from_dict(apply_overrides(config, ["model.depth=2"]))
+    with pytest.raises(ConfigError, match="the student has the teacher's architecture"):
+        build_world_model(config, (other, teacher))

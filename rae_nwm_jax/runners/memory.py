@@ -43,12 +43,14 @@ def run_plan_memory(job: PlanMemoryJob) -> RunResult:
     import json
 
     from rae_nwm_jax.configs import apply_overrides, load_config
+    from rae_nwm_jax.runners.train import distillation_teacher
     from rae_nwm_jax.train.memory import plan_memory
 
     config = apply_overrides(load_config(job.config), job.overrides)
     name = Path(job.config).stem
     plan = plan_memory(config, mesh, job.micro_batch, grad_accum=job.grad_accum, name=name,
-                       compile_depth=job.compile_depth, state_only=job.state_only)
+                       compile_depth=job.compile_depth, state_only=job.state_only,
+                       teacher=distillation_teacher(config))
     paths = []
     if job.json:
         Path(job.json).write_text(json.dumps(plan.as_dict(), indent=1) + "\n")

@@ -50,7 +50,7 @@ def run_train(job: TrainJob) -> RunResult:
 
         check_output_dir(workdir, "workdir", 1 << 20)
     logging.getLogger("rae_nwm_jax").info("distributed: %s; workdir %s", dist, workdir)
-    out = train(config, workdir)
+    out = train(config, workdir, teacher=distillation_teacher(config))
     if out["status"] == "nonfinite":
         good = sorted(int(p.name) for p in Path(workdir, "checkpoints").glob("*") if p.name.isdigit())
         where = f"{workdir}/checkpoints/{good[-1]} is the last good state" if good else "no checkpoint was written before it"
@@ -60,10 +60,23 @@ def run_train(job: TrainJob) -> RunResult:
     return RunResult(results, [Path(workdir)], f"{workdir}: {out['status']} at step {out['step']}")
 
 
+def distillation_teacher(config: dict) -> tuple | None:
+    """``(WorldModelConfig, variables)`` of a reflow config's ``train.distill.teacher`` (any source
+    ``load_world_model`` reads; ``train.distill.weights``, default ``ema``), else None: what
+    ``train.loop.train(..., teacher=...)`` starts the student from."""
+    if config["train"].get("objective") != "reflow":
+        return None
+    from rae_nwm_jax.api import load_world_model
+
+    distill = config["train"]["distill"]
+    wm = load_world_model(distill["teacher"], weights=distill.get("weights", "ema"))
+    return wm.cfg, wm.variables
+
+
 @renamed_fields(steps="student_steps", num_steps="train_steps")
 @dataclasses.dataclass(frozen=True)
 class DistillJob:
-    """``rae-nwm distill``: a few-step student of a world model by reflow (``flow.path.reflow_loss``),
+    """``rae-nwm distill``: a few-step student of a world model by reflow (``flow.reflow.reflow_loss``),
     trained through the same loop as ``train`` (sharded, resumable, orbax checkpoints); the student
     starts as the teacher and records its sampler in its config, so every command loads it as any
     world model (pass ``--sampler-steps`` equal to its ``--student-steps``)."""

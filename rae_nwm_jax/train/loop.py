@@ -147,9 +147,13 @@ def make_data_iterator(config: dict, split: str = "train"):
 # ------------------------------------------------------------------------------------------ model
 
 
-def build_world_model(config: dict) -> tuple[Callable, Callable, Callable]:
+def build_world_model(config: dict, teacher: tuple | None = None) -> tuple[Callable, Callable, Callable]:
     """CDiT-DH as ``(init_fn(key) -> variables, apply_fn(variables, x_t, t, y, x_cond, rel_t) -> v,
-    condition_fn(variables, t, y, rel_t) -> GlobalCondition)``."""
+    condition_fn(variables, t, y, rel_t) -> GlobalCondition)``.
+
+    ``teacher``: ``(WorldModelConfig, {"params", "constants"})`` of ``train.distill.teacher``, needed
+    by the ``reflow`` objective (the student starts as the teacher); the caller loads it
+    (``runners.train.distillation_teacher``), so training never reads model folders itself."""
     from rae_nwm_jax.model.world_model import CDiTDH, config_from_dict, init_world_model
 
     cfg = config_from_dict(config)
@@ -162,15 +166,18 @@ def build_world_model(config: dict) -> tuple[Callable, Callable, Callable]:
         return init_world_model(cfg, key)
 
     if config["train"].get("objective") == "reflow":  # distillation: the student starts as the teacher
-        from rae_nwm_jax.api import load_world_model
         from rae_nwm_jax.errors import ConfigError
 
-        distill = config["train"]["distill"]
-        teacher = load_world_model(distill["teacher"], weights=distill.get("weights", "ema"))
-        if teacher.cfg != cfg:
-            raise ConfigError(f"train.distill.teacher {distill['teacher']} is a {teacher.cfg}, not this config's "
+        where = config["train"]["distill"]["teacher"]
+        if teacher is None:
+            raise ConfigError(f"train.objective 'reflow' starts from the teacher's weights ({where}): run it with "
+                              "`rae-nwm distill` or `rae-nwm train`, which load train.distill.teacher, or pass "
+                              "train(..., teacher=(cfg, variables))")  # fmt: skip
+        teacher_cfg, variables = teacher
+        if teacher_cfg != cfg:
+            raise ConfigError(f"train.distill.teacher {where} is a {teacher_cfg}, not this config's "
                               f"model {cfg}: the student has the teacher's architecture")  # fmt: skip
-        params, constants = teacher.variables["params"], teacher.variables["constants"]
+        params, constants = variables["params"], variables["constants"]
 
         def init_fn(key):  # noqa: F811 -- the teacher's weights, and a frozen copy among the constants
             return {"params": params, "constants": {**constants, "teacher": params}}
@@ -268,11 +275,13 @@ def _check_grad_accum(tcfg: dict, mesh) -> None:
                                 "is split over every shard; change train.global_batch, train.grad_accum or the mesh")
 
 
-def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Callable | None = None,
-          devices=None, hooks: Iterable[Callable] = (), eval_fn: Callable | None = None) -> dict:
+def train(config: dict, workdir: str, *, model: tuple | None = None, teacher: tuple | None = None,
+          data_fn: Callable | None = None, devices=None, hooks: Iterable[Callable] = (),
+          eval_fn: Callable | None = None) -> dict:
     """Train (or resume) per ``config``, writing checkpoints and metrics under ``workdir``.
 
     ``model``: optional ``(init_fn, apply_fn, condition_fn or None)`` replacing CDiT-DH (tests use stand-ins).
+    ``teacher``: the reflow objective's teacher ``(cfg, variables)`` (:func:`build_world_model`).
     ``data_fn(config, split) -> grain iterator``: optional replacement of ``make_data_iterator``.
     ``devices``: devices for the mesh (default all). ``hooks``: ``hook(step, metrics)`` called after
     each step on every process. ``eval_fn(state) -> dict`` overrides the default EMA eval.
@@ -284,7 +293,8 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, data_fn: Ca
     """
     check_train_config(config)
     with _workdir_lock(workdir):
-        return _train(config, workdir, model=model, data_fn=data_fn, devices=devices, hooks=hooks, eval_fn=eval_fn)
+        return _train(config, workdir, model=model, teacher=teacher, data_fn=data_fn, devices=devices, hooks=hooks,
+                      eval_fn=eval_fn)
 
 
 @contextlib.contextmanager
@@ -308,7 +318,7 @@ def _workdir_lock(workdir: str):
         yield
 
 
-def _train(config: dict, workdir: str, *, model, data_fn, devices, hooks, eval_fn) -> dict:
+def _train(config: dict, workdir: str, *, model, teacher, data_fn, devices, hooks, eval_fn) -> dict:
     config = resolve_epochs(config)
     if config["data"].get("source") == "nwm" and config["data"].get("token_cache"):
         from rae_nwm_jax.data.token_cache import TokenCache
@@ -320,7 +330,7 @@ def _train(config: dict, workdir: str, *, model, data_fn, devices, hooks, eval_f
     tcfg, mcfg = config["train"], config["mesh"]
     mesh = shd.make_mesh(mcfg, devices)
     _check_grad_accum(tcfg, mesh)
-    init_fn, apply_fn, condition_fn = model or build_world_model(config)
+    init_fn, apply_fn, condition_fn = model or build_world_model(config, teacher)
     optimizer = make_optimizer(tcfg)
     loss_fn = make_world_model_loss(apply_fn, tcfg, condition_fn)
     step_fn = make_train_step(loss_fn, optimizer, tcfg)

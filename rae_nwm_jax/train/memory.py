@@ -136,7 +136,7 @@ def abstract_batch(config: dict, observations: int, mesh) -> dict:
     return {k: jax.ShapeDtypeStruct(s, np.float32, sharding=shd.batch_sharding(mesh, len(s))) for k, s in shapes.items()}
 
 
-def _compiled_memory(config: dict, mesh, model) -> dict:
+def _compiled_memory(config: dict, mesh, model, teacher) -> dict:
     """XLA's per-device memory analysis of ``config``'s compiled train step on ``mesh``."""
     from rae_nwm_jax.train.loop import build_world_model
     from rae_nwm_jax.train.optim import make_optimizer
@@ -144,7 +144,7 @@ def _compiled_memory(config: dict, mesh, model) -> dict:
     from rae_nwm_jax.train.step import make_train_step, make_world_model_loss
 
     tcfg = config["train"]
-    init_fn, apply_fn, condition_fn = model or build_world_model(config)
+    init_fn, apply_fn, condition_fn = model or build_world_model(config, teacher)
     optimizer = make_optimizer(tcfg)
     step = make_train_step(make_world_model_loss(apply_fn, tcfg, condition_fn), optimizer, tcfg)
     abstract = jax.eval_shape(lambda k: create_train_state(init_fn(k), optimizer), jax.random.PRNGKey(0))
@@ -157,7 +157,7 @@ def _compiled_memory(config: dict, mesh, model) -> dict:
 
 def plan_memory(config: dict, mesh_cfg: dict, micro_batch: int, *, grad_accum: int = 1, name: str = "config",
                 compile_depth: int | None = None, state_only: bool = False, model: tuple | None = None,
-                devices=None) -> MemoryPlan:
+                teacher: tuple | None = None, devices=None) -> MemoryPlan:
     """Per-chip memory of one train step of ``config`` on a ``mesh_cfg = {"data", "fsdp"}`` mesh with
     ``micro_batch`` observations per chip per micro-batch (global batch = micro_batch x chips x
     grad_accum). Nothing full-size is materialised: the state is abstract.
@@ -166,6 +166,7 @@ def plan_memory(config: dict, mesh_cfg: dict, micro_batch: int, *, grad_accum: i
     ``d + 1`` and extrapolates XLA's figures linearly to ``D`` (every backbone block adds the same
     state and activations); the state bytes are always exact at depth ``D``. ``state_only`` skips
     compiling (``xla`` is empty). ``model``: ``(init_fn, apply_fn, condition_fn)`` replacing CDiT-DH.
+    ``teacher``: a reflow config's teacher ``(cfg, variables)`` (``loop.build_world_model``).
     """
     from rae_nwm_jax.train.loop import build_world_model
     from rae_nwm_jax.train.optim import make_optimizer
@@ -178,17 +179,17 @@ def plan_memory(config: dict, mesh_cfg: dict, micro_batch: int, *, grad_accum: i
     config["train"].update(grad_accum=grad_accum, global_batch=micro_batch * n * grad_accum)
     mesh = shd.make_mesh(config["mesh"], devices)
     depth = int(config["model"]["depth"])
-    init_fn = (model or build_world_model(config))[0]
+    init_fn = (model or build_world_model(config, teacher))[0]
     optimizer = make_optimizer(config["train"])
     abstract = jax.eval_shape(lambda k: create_train_state(init_fn(k), optimizer), jax.random.PRNGKey(0))
     state = state_bytes_per_chip(abstract, shd.train_state_shardings(abstract, mesh, config["mesh"], optimizer))
     xla, depths = {}, ()
     if not state_only and (compile_depth is None or compile_depth >= depth):
-        xla, depths = _compiled_memory(config, mesh, model), (depth,)
+        xla, depths = _compiled_memory(config, mesh, model, teacher), (depth,)
     elif not state_only:
         if compile_depth < 1:
             raise InvalidInputError(f"--compile-depth {compile_depth}: must be >= 1")
-        lo, hi = (_compiled_memory({**config, "model": {**config["model"], "depth": d}}, mesh, model)
+        lo, hi = (_compiled_memory({**config, "model": {**config["model"], "depth": d}}, mesh, model, teacher)
                   for d in (compile_depth, compile_depth + 1))
         xla = {k: lo[k] + (depth - compile_depth) * (hi[k] - lo[k]) for k in lo}
         depths = (compile_depth, compile_depth + 1)
