@@ -21,20 +21,21 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _xp(*arrays):
-    """jax.numpy when any input is a JAX array (or tracer), else numpy."""
+def array_module(*arrays):
+    """jax.numpy when any input is a JAX array (or tracer), else numpy: the functions here (and
+    ``data.actions``) answer in the kind of array they are given."""
     return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
 
 
 def wrap_angle(angle):
     """Wrap radians to ``[-pi, pi)``."""
-    xp = _xp(angle)
+    xp = array_module(angle)
     return xp.mod(angle + np.pi, 2 * np.pi) - np.pi
 
 
 def rotate(xy, yaw):
     """Rotate vectors ``xy [..., 2]`` counter-clockwise by ``yaw [...]`` radians."""
-    xp = _xp(xy, yaw)
+    xp = array_module(xy, yaw)
     c, s = xp.cos(yaw), xp.sin(yaw)
     return xp.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], axis=-1)
 
@@ -48,7 +49,7 @@ def relative_pose(pos_from, yaw_from, pos_to, yaw_to):
     Args: positions ``[..., 2]``, yaws ``[...]`` in radians, in the same world frame.
     Returns: ``[..., 3]`` = ``(dx, dy, dyaw)``.
     """
-    xp = _xp(pos_from, yaw_from, pos_to, yaw_to)
+    xp = array_module(pos_from, yaw_from, pos_to, yaw_to)
     dxy = rotate(xp.asarray(pos_to) - pos_from, -xp.asarray(yaw_from))
     return xp.concatenate([dxy, wrap_angle(xp.asarray(yaw_to) - yaw_from)[..., None]], axis=-1)
 
@@ -67,7 +68,7 @@ def compose(a, b):
 
     Args: ``a, b [..., 3]`` actions. Returns ``[..., 3]``.
     """
-    xp = _xp(a, b)
+    xp = array_module(a, b)
     xy = a[..., :2] + rotate(b[..., :2], a[..., 2])
     return xp.concatenate([xy, wrap_angle(a[..., 2] + b[..., 2])[..., None]], axis=-1)
 
@@ -78,7 +79,7 @@ def accumulate_steps(steps):
     Args: ``steps [..., k, 3]`` (each in the previous step's frame).
     Returns: ``[..., k, 3]``; entry j is ``steps_0 ∘ ... ∘ steps_j``.
     """
-    xp = _xp(steps)
+    xp = array_module(steps)
     yaw_after = xp.cumsum(steps[..., 2], axis=-1)
     # Step j's translation is expressed in the heading reached after steps 0..j-1.
     heading_before = yaw_after - steps[..., 2]

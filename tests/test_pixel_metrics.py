@@ -7,6 +7,7 @@ import importlib.util
 import numpy as np
 import pytest
 
+from rae_nwm_jax.api import load_encoder
 from rae_nwm_jax.eval import pixel_metrics as pm
 
 
@@ -119,7 +120,7 @@ def test_image_dino_metric_is_the_authors(tmp_path):
     import torch.nn.functional as F
 
     model = _dinov2_folder(tmp_path / "dino")
-    fn = pm.dino_image_metric(tmp_path / "dino")
+    fn = pm.dino_image_metric(tmp_path / "dino", load_encoder)
     rng = np.random.default_rng(0)
     pred, gt = rng.uniform(size=(2, 2, 256, 256, 3)).astype(np.float32)
     gt[1] = pred[1]
@@ -139,9 +140,9 @@ def test_image_dino_metric_is_the_authors(tmp_path):
     assert got[0] > 1e-3 and abs(got[1]) < 1e-5
     _dinov2_folder(tmp_path / "reg", registers=4)
     with pytest.raises(ValueError, match="without registers"):
-        pm.dino_image_metric(tmp_path / "reg")
+        pm.dino_image_metric(tmp_path / "reg", load_encoder)
     with pytest.raises(pm.MissingWeightsError, match="facebook/dinov2-base"):
-        pm.dino_image_metric(tmp_path / "nothing")
+        pm.dino_image_metric(tmp_path / "nothing", load_encoder)
 
 
 def test_images_are_compared_after_the_authors_png_round_trip():

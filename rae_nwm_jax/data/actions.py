@@ -32,7 +32,7 @@ def unnormalize_xy(xy):
 
 
 def _with_xy(action, xy):
-    xp = geometry._xp(action, xy)
+    xp = geometry.array_module(action, xy)
     return xp.concatenate([xy, action[..., 2:3]], axis=-1)
 
 
@@ -66,7 +66,7 @@ def goal_actions(positions, yaws, t: int, goal_times, spacing: float) -> np.ndar
 
 def rel_time(offsets):
     """Horizon conditioning ``rel_t = k / 128`` for frame offsets ``k [...]`` (docs/protocol.md#actions)."""
-    xp = geometry._xp(offsets)
+    xp = geometry.array_module(offsets)
     return xp.asarray(offsets, xp.float32) / REL_T_SCALE
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import importlib
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -202,9 +203,11 @@ def pytorch_fid_features(torch_home, device: str = "cpu"):
     return fn
 
 
-def dino_image_metric(model_dir):
+def dino_image_metric(model_dir, load_encoder: Callable):
     """The authors' image-space DINO distance (their ``evaluate.py`` ``DINOMetric``), in JAX:
-    ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]``.
+    ``fn(pred, gt [B, H, W, 3] in [0, 1]) -> [B]``. ``load_encoder(folder, image_size=None)`` reads
+    the Hugging Face DINOv2 folder ``model_dir`` into an ``Encoder``: ``rae_nwm_jax.load_encoder``,
+    passed in by the caller (the conversion it needs sits above the evaluation).
 
     Both images are resized to 224 with antialiased bicubic (torch's, exactly), ImageNet-normalized,
     encoded by DINOv2 ViT-B/14 *without* registers, and compared on its patch tokens after the final
@@ -213,7 +216,6 @@ def dino_image_metric(model_dir):
     """
     import jax.numpy as jnp
 
-    from rae_nwm_jax.api import load_encoder
     from rae_nwm_jax.encoders.resize import resize_bicubic
     from rae_nwm_jax.planning.scores import dino_distance
 
@@ -243,7 +245,7 @@ def fid(pred_features, gt_features) -> float:
     return torcheval_fid(gt_features, pred_features)
 
 
-def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
+def load_metrics(weights_dir, names=METRICS, device: str = "cpu", load_encoder: Callable | None = None):
     """``(image_metrics, feature_fns)`` for ``open_loop.evaluate_prediction`` from one folder.
 
     Layout of ``weights_dir``: ``torch/hub/checkpoints/{alexnet-owt-7be5be79,
@@ -251,7 +253,8 @@ def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
     ``lpips/weights/v0.1/alex.pth`` (from the lpips package), ``dreamsim/`` (a dreamsim
     cache_dir), ``dinov2_vitb14/`` (a Hugging Face facebook/dinov2-base folder) and
     ``torch/hub/checkpoints/dpt_large_384.pt`` (MiDaS DPT_Large, for ``depth_l1``). ``device``
-    is the torch device of the one PyTorch metric, fid_pytorch_fid.
+    is the torch device of the one PyTorch metric, fid_pytorch_fid. ``load_encoder``: what
+    ``dino_image`` reads its DINOv2 with (:func:`dino_image_metric`); needed only for that metric.
     """
     root = Path(weights_dir)
     unknown = set(names) - set(METRICS)
@@ -267,7 +270,9 @@ def load_metrics(weights_dir, names=METRICS, device: str = "cpu"):
     if "fid_pytorch_fid" in names:
         feature_fns["fid_pytorch_fid"] = pytorch_fid_features(root / "torch", device)
     if "dino_image" in names:
-        image_metrics["dino_image"] = dino_image_metric(root / DINO_METRIC_DIR)
+        if load_encoder is None:
+            raise TypeError("load_metrics: the dino_image metric needs load_encoder (rae_nwm_jax.load_encoder)")
+        image_metrics["dino_image"] = dino_image_metric(root / DINO_METRIC_DIR, load_encoder)
     if "depth_l1" in names:
         from rae_nwm_jax.eval.nets.midas import midas_depth_metric
 

@@ -145,11 +145,12 @@ def run_plan(job: PlanJob) -> RunResult:
                                   f"{len(run.starts)} problems", run=run, meta=meta)
     journal.finish()
     objects = {"run": run, "trajectories": trajs, "world_model": wm}
-    return RunResult({"metrics": rows, **meta}, list(paths.values()), _text(paths), objects)
+    return RunResult({"metrics": rows, **meta}, list(paths.values()), report_text(paths), objects)
 
 
-def _text(paths) -> str:
-    """What a runner prints: its markdown report and the files it wrote."""
+def report_text(paths: dict) -> str:
+    """What a report-writing runner (plan, eval, navigate, probe) prints: its markdown report
+    (``paths["md"]``) and the files it wrote."""
     return paths["md"].read_text() + "\nwrote " + ", ".join(map(str, paths.values()))
 
 
@@ -225,9 +226,10 @@ def run_eval(job: EvalJob) -> RunResult:
         decode_fn = lambda z: decode(dec_cfg, dec_vars, z)  # noqa: E731
     image_metrics = feature_fns = None
     if job.pixel_weights:
+        from rae_nwm_jax.api import load_encoder
         from rae_nwm_jax.eval.pixel_metrics import load_metrics
 
-        image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics)
+        image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics, load_encoder=load_encoder)
     from rae_nwm_jax.api import check_encoder, check_token_normalization
     from rae_nwm_jax.data.token_cache import TokenCache, encoder_identity
     from rae_nwm_jax.hub import resolve
@@ -260,4 +262,4 @@ def run_eval(job: EvalJob) -> RunResult:
     paths = ol.write_prediction_report(res, job.out, title=f"Open-loop prediction, {job.dataset} {job.split} "
                                        "(DINO distance, token space)")
     journal.finish()
-    return RunResult(res, list(paths.values()), _text(paths), {"world_model": wm, "trajectories": trajs})
+    return RunResult(res, list(paths.values()), report_text(paths), {"world_model": wm, "trajectories": trajs})

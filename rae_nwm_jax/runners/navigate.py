@@ -12,7 +12,8 @@ from rae_nwm_jax.runners import RunResult, runner
 from rae_nwm_jax.errors import UnknownKeyError
 from rae_nwm_jax.flow.samplers import METHODS
 from rae_nwm_jax.options import positive
-from rae_nwm_jax.runners.evaluate import CEM_FLAGS, ENCODER_HELP, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRUST_HELP, _text
+from rae_nwm_jax.runners.evaluate import (CEM_FLAGS, ENCODER_HELP, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP,
+                                         TRUST_HELP, report_text)
 
 POLICIES = ("cem", "random", "greedy")
 POLICY_LABELS = {"cem": "CEM + world model", "random": "random walk", "greedy": "goal-greedy (no world model)"}
@@ -91,4 +92,4 @@ def run_navigate(job: NavigateJob) -> RunResult:
     report["draw_seed"] = draw_seed
     report["prior"] = {"source": job.prior, **dataclasses.asdict(prior)}  # what CEM and the random walk drew from
     paths = nav.write_report(report, job.out)
-    return RunResult(report, list(paths.values()), _text(paths))
+    return RunResult(report, list(paths.values()), report_text(paths))

@@ -15,7 +15,7 @@ from rae_nwm_jax.eval.probe import (
 from rae_nwm_jax.eval.probe_features import AUTHORS_DATASETS, ENCODERS
 from rae_nwm_jax.options import option, positive
 from rae_nwm_jax.runners import RunResult, runner
-from rae_nwm_jax.runners.evaluate import _text
+from rae_nwm_jax.runners.evaluate import report_text
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,4 +67,4 @@ def run_probe(job: ProbeJob) -> RunResult:
                                  split_root=job.split_root, spacing=job.spacing, seed=job.seed,
                                  encode_batch=job.encode_batch)
     res = {str(k): {"r2": v, "training": {c: f.summary() for c, f in fits[k].items()}} for k, v in results.items()}
-    return RunResult(res, list(paths.values()), _text(paths), {"fits": fits})
+    return RunResult(res, list(paths.values()), report_text(paths), {"fits": fits})
