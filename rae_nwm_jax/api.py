@@ -116,7 +116,7 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
     ``weights``: ``"ema"`` (default, what inference uses) or ``"model"`` / ``"params"`` for the raw
     trained parameters; ignored for world-model folders, which hold one set.
     ``trust_checkpoint``: open a PyTorch file with the full unpickler, which can run code the file
-    carries (``convert.torch_io``); by default only tensors and plain containers are read.
+    carries (``rae_nwm_jax.torch_io``); by default only tensors and plain containers are read.
     """
     p = resolve(path, "world model")
     if not p.exists():

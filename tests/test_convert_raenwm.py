@@ -206,7 +206,7 @@ def test_crafted_checkpoint_is_refused_by_every_loading_path(tmp_path, capsys):
     `convert raenwm`, `convert rae-decoder`, `load_world_model(file)` (so eval/plan/navigate/export)
     and the CLI (exit 2, naming --trust-checkpoint); the file is never created."""
     from rae_nwm_jax.api import load_world_model as api_load
-    from rae_nwm_jax.convert.torch_io import UntrustedCheckpointError
+    from rae_nwm_jax.torch_io import UntrustedCheckpointError
     from rae_nwm_jax.convert.torch_rae_decoder import convert_rae_decoder
 
     marker = tmp_path / "pwned"

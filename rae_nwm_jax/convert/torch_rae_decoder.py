@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from rae_nwm_jax.convert.provenance import UNMEASURED, label, provenance
-from rae_nwm_jax.convert.torch_io import load_torch_file, to_numpy
+from rae_nwm_jax.torch_io import load_torch_file, to_numpy
 from rae_nwm_jax.encoders.latent_stats import load_stats, to_token_layout
 from rae_nwm_jax.encoders.rae_decoder import RAEDecoderConfig, save_rae_decoder
 from rae_nwm_jax.errors import InvalidInputError
@@ -197,7 +197,7 @@ def convert_rae_decoder(
     """Read ``model.pt`` (+ optional ``decoder_config.json`` and ``stat.pt``) into Flax variables;
     each a local path or a Hub ``hf://`` path (``rae_nwm_jax.hub``).
 
-    ``trust``: open ``src`` with the full unpickler (``convert.torch_io``); off by default."""
+    ``trust``: open ``src`` with the full unpickler (``rae_nwm_jax.torch_io``); off by default."""
     src = resolve(src, "RAE decoder")
     config_json = resolve(config_json, "decoder config") if config_json else None
     stats = resolve(stats, "RAE latent statistics") if stats else None

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from rae_nwm_jax.convert.provenance import UNMEASURED, label, provenance
-from rae_nwm_jax.convert.torch_io import load_torch_file, to_numpy
+from rae_nwm_jax.torch_io import load_torch_file, to_numpy
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.hub import locate, resolve
 from rae_nwm_jax.model.store import save_world_model
@@ -112,7 +112,7 @@ def read_state_dict(src: str | Path, weights: str | None = None, trust: bool = F
     Accepts the reference training checkpoint (``{"model", "ema", "opt", "args", ...}``; ``weights``
     picks ``"ema"`` or ``"model"``, default ``ema`` when present) or a bare ``state_dict``; strips
     ``_orig_mod.`` (torch.compile) and ``module.`` (DDP) prefixes. ``trust``: open ``src`` with the
-    full unpickler (``convert.torch_io``); off by default.
+    full unpickler (``rae_nwm_jax.torch_io``); off by default.
     """
     obj = load_torch_file(src, "RAE-NWM checkpoint", trust=trust)
     notes: list[str] = []

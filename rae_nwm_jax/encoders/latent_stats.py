@@ -112,7 +112,7 @@ def _load_torch_stats(path: Path) -> dict:
         raise InvalidInputError(
             f"reading {path} needs torch (pip install torch), or save the statistics as .npz with keys mean, var"
         ) from e
-    from rae_nwm_jax.convert.torch_io import UntrustedCheckpointError, load_torch_file
+    from rae_nwm_jax.torch_io import UntrustedCheckpointError, load_torch_file
 
     try:
         stats = load_torch_file(path, "latent statistics")

@@ -297,7 +297,7 @@ def find_checkpoint(path) -> Path:
 def load_midas(path, cfg: MidasConfig = DPT_LARGE) -> dict:
     """MiDaS's ``dpt_large_384.pt`` (user supplied; see ``find_checkpoint``; read tensors-only) ->
     ``{"params": ...}``. A ``{"model", "optimizer"}`` file is unwrapped, as MiDaS's ``BaseModel.load``."""
-    from rae_nwm_jax.convert.torch_io import load_torch_file
+    from rae_nwm_jax.torch_io import load_torch_file
 
     file = find_checkpoint(path)
     state = load_torch_file(file, "MiDaS DPT_Large checkpoint")
@@ -384,7 +384,7 @@ def converted_shapes(cfg: MidasConfig) -> dict:
 def convert_state_dict(state, cfg: MidasConfig = DPT_LARGE, where: str = "state dict") -> dict:
     """A MiDaS DPT state dict (torch tensors or arrays) -> ``{"params": ...}``; every missing,
     unexpected or mis-shaped key is named in one error."""
-    from rae_nwm_jax.convert.torch_io import to_numpy
+    from rae_nwm_jax.torch_io import to_numpy
 
     if not isinstance(state, dict):
         raise InvalidInputError(f"{where}: expected a MiDaS state dict (key -> tensor), got {type(state).__name__}")

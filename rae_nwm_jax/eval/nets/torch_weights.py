@@ -6,7 +6,7 @@ key: ``params/<mod>/kernel`` <- ``<mod>.weight`` (conv ``[O, I, kh, kw]`` -> ``[
 ``batch_stats/<mod>/{mean,var}`` <- ``<mod>.running_{mean,var}``. The key set the model needs is
 read from its own variable shapes; a file missing any of them, holding a key that is neither
 needed nor known-unused, or holding a tensor of the wrong shape is refused with every offender
-named. Files are read with ``convert.torch_io.load_torch_file`` (tensors only, no code).
+named. Files are read with ``rae_nwm_jax.torch_io.load_torch_file`` (tensors only, no code).
 
     inception_v3_google-0cc3c7bd.pth  torchvision Inception-v3; AuxLogits.*, fc.* and
                                       num_batches_tracked are known and unused (fc = identity)
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from rae_nwm_jax.convert.torch_io import load_torch_file, to_numpy
+from rae_nwm_jax.torch_io import load_torch_file, to_numpy
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 
 INCEPTION_FILE = "inception_v3_google-0cc3c7bd.pth"
