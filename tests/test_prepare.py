@@ -270,7 +270,7 @@ def test_prepared_data_flows_through_cache_train_eval_plan(prepared, tmp_path):
     assert os.listdir(tmp_path / "run" / "checkpoints")
     common = ["--checkpoint", tmp_path / "run", "--cache", tmp_path / "cache", "--data", data]
     assert run("eval", *common, "--dataset", "recon", "--out", tmp_path / "ev", "--horizons", "4", "--rollouts", "1",
-               "--window-frames", "4", "--max-windows", "2", "--steps", "1") == 0
+               "--window-frames", "4", "--max-windows", "2", "--sampler-steps", "1") == 0
     ev = json.loads((tmp_path / "ev" / "open_loop.json").read_text())
     assert ev["windows"]["direct 4"] == 2 and math.isfinite(ev["direct"]["4"]["dino"]["mean"])
     assert run("plan", *common, "--dataset", "mybot", "--spacing", "0.25", "--out", tmp_path / "pl", "--samples", "4",
