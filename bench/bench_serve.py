@@ -39,6 +39,7 @@ def build_folders(root: Path, size: str) -> tuple[Path, Path]:
 
     from rae_nwm_jax.configs import load_config
     from rae_nwm_jax.encoders import dinov2
+    from rae_nwm_jax.encoders.encoder import save_converted
     from rae_nwm_jax.model.store import save_world_model
     from rae_nwm_jax.model.world_model import abstract_variables, config_from_dict
 
@@ -49,8 +50,8 @@ def build_folders(root: Path, size: str) -> tuple[Path, Path]:
     else:
         hf = Dinov2WithRegistersConfig(image_size=224)  # ViT-B/14, 4 registers
         preset = "rae_nwm_b"
-    dinov2.save_converted(root / "enc", hf.to_json_string(), dinov2.init_params(dinov2.DinoV2Config.from_hf(hf),
-                                                                                jax.random.key(0)))
+    save_converted(root / "enc", hf.to_json_string(), dinov2.init_params(dinov2.DinoV2Config.from_hf(hf),
+                                                                         jax.random.key(0)))
     config = load_config(preset)
     if size == "tiny":
         config["model"]["depth"] = 2  # as docs/results.md#serving was measured

@@ -71,12 +71,16 @@ def test_a_training_whose_disk_fills_stops_in_one_line_and_resumes(tmp_path):
         work = disk / "w"
         res = subprocess.run([*cmd, "--workdir", str(work)], capture_output=True, text=True, env=env, timeout=600)
         assert res.returncode == 2, res.stderr[-3000:]
+        # The error is the last line and no traceback or late report comes with it. At most one
+        # other line may precede it: orbax's own advice when a save waited long for the one before
+        # ("consider checkpointing less frequently", seen on a loaded machine).
         lines = res.stderr.strip().splitlines()
-        assert len(lines) == 1 and "rae-nwm train: error: the disk holding" in lines[0] and "is full" in lines[0], \
+        assert len(lines) <= 2 and "Traceback" not in res.stderr and "Exception ignored" not in res.stderr, \
             res.stderr[:3000]
+        assert "rae-nwm train: error: the disk holding" in lines[-1] and "is full" in lines[-1], res.stderr[:3000]
         kept = sorted(int(p.name) for p in (work / "checkpoints").iterdir() if p.name.isdigit())
         assert kept and kept[-1] < 8, kept
-        assert f"the checkpoints of steps {kept} are intact and a rerun resumes from step {kept[-1]}" in lines[0]
+        assert f"the checkpoints of steps {kept} are intact and a rerun resumes from step {kept[-1]}" in lines[-1]
         subprocess.run(["mount", "-o", "remount,size=64m", str(disk)], check=True)
         res = subprocess.run([*cmd, "--workdir", str(work)], capture_output=True, text=True, env=env, timeout=600)
         assert res.returncode == 0, res.stderr[-3000:]

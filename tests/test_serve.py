@@ -262,7 +262,7 @@ def test_bad_requests_get_4xx_and_the_good_session_goes_on(server, planner):
 
 
 def test_bounded_load_every_request_answered(server):
-    """3 clients x 4 steps each, on loopback: every request answered with 200 (figures: bench/)."""
+    """3 clients x 4 steps each, on loopback: every request answered with 200 (figures: docs/results.md#serving)."""
     url, _ = server
     rng = np.random.default_rng(3)
     images = [png(rng) for _ in range(4)]

@@ -75,7 +75,7 @@ def main():
             job = NavigateJob(checkpoint=str(flow), encoder=str(demo / "encoder" / "dinov2"), out=str(sub),
                               nav=dataclasses.replace(nav_cfg, seed=first), prior=common.demo_nav_prior(demo),
                               cem=cem,
-                              steps=d["nav_sampler_steps"], draw_seed=s,
+                              sampler_steps=d["nav_sampler_steps"], draw_seed=s,
                               policies=("cem", "random", "greedy") if is_demo else ("cem",))
             t0 = time.perf_counter()
             if (sub / "navigation.json").exists():  # a finished run under --out

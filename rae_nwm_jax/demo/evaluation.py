@@ -127,7 +127,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
                             window_frames=max(*horizons, d["rollout_steps"]), max_windows=d["eval_windows"],
                             batch_size=8, per_window=True)
     # Seed s: the models trained with seed s, evaluated with seed s (the sampler's and CEM's draws).
-    models = {FLOW: (flows, dict(sampler="euler", steps=d["sampler_steps"])), REG: (regs, dict(sampler="dino_reg"))}
+    models = {FLOW: (flows, dict(sampler="euler", sampler_steps=d["sampler_steps"])), REG: (regs, dict(sampler="dino_reg"))}
     ol_seeds, plans, jobs = {FLOW: {}, REG: {}}, {FLOW: {}, REG: {}}, {}
     cem = CEMConfig(num_samples=d["plan_samples"], horizon=d["plan_horizon"], opt_steps=d["plan_iterations"],
                     num_elites=d["plan_elites"], rollout_stride=d["plan_stride"])
@@ -141,7 +141,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
             jobs.setdefault("eval", dataclasses.asdict(job))  # the first seed's flow model: the notebook reruns it
             sub = "planning" if (name, s) == (FLOW, seeds[0]) else f"planning_{st.name}"
             job = PlanJob(checkpoint=str(st.dir), out=str(ev.dir / sub), prior=prior_file, cem=cem,
-                          sampler=sampler["sampler"], sampler_steps=sampler.get("steps"), every=d["plan_every"],
+                          sampler=sampler["sampler"], sampler_steps=sampler.get("sampler_steps"), every=d["plan_every"],
                           batch=8, max_problems=d["plan_problems"], seed=s, problems="all", **split)
             jobs.setdefault("plan", dataclasses.asdict(job))
             plans[name][s] = timed(f"planning ({name}, seed {s})", run_plan, job).results
@@ -164,7 +164,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
         sub = "navigation" if s == seeds[0] else f"navigation_{flows[s].name}"
         nav[s] = timed(f"navigation (seed {s})", run_navigate, NavigateJob(
             checkpoint=str(flows[s].dir), encoder=str(encoder_dir), out=str(ev.dir / sub), nav=nav_cfg,
-            prior=nav_prior_file, cem=nav_cem, steps=d["nav_sampler_steps"], draw_seed=s)).results
+            prior=nav_prior_file, cem=nav_cem, sampler_steps=d["nav_sampler_steps"], draw_seed=s)).results
     shutil.copy(ev.dir / "navigation" / "navigation_strip.png", ev.dir / "navigation_strip.png")
     figures["navigation"] = "navigation_strip.png"
     # The diagnosis runs after every navigation: its oracle renders MiniWorld on a worker thread, and each

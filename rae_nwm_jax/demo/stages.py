@@ -91,12 +91,13 @@ def make_encoder(out: Path, d: dict, encoder_dir: str | None) -> tuple[Path, boo
     from transformers import Dinov2WithRegistersConfig
 
     from rae_nwm_jax.encoders import dinov2
+    from rae_nwm_jax.encoders.encoder import save_converted
 
     st = Stage(out, "encoder", {"random_encoder": d["random_encoder"], "seed": d["seed"]})
     if not st.done:
         hf = Dinov2WithRegistersConfig(**d["random_encoder"])
         params = dinov2.init_params(dinov2.DinoV2Config.from_hf(hf), jax.random.key(d["seed"]))
-        dinov2.save_converted(st.dir / "dinov2", hf.to_json_string(), params)
+        save_converted(st.dir / "dinov2", hf.to_json_string(), params)
         st.finish()
     progress("encoder: a RANDOMLY INITIALISED small DINOv2 with registers (no pretrained weights were given; "
          "pass --encoder DIR with a converted or Hugging Face DINOv2 for real features)")
