@@ -162,7 +162,7 @@ def test_an_eval_stopped_late_keeps_its_finished_horizons_and_a_rerun_resumes_th
     from rae_nwm_jax.runners.evaluate import EvalJob, run_eval
 
     job = lambda out: EvalJob(checkpoint=str(tiny_plan_inputs / "wm"), data=str(tiny_plan_inputs / "data"),  # noqa: E731
-                              dataset="recon", cache=str(tiny_plan_inputs / "cache"), out=str(out), steps=1,
+                              dataset="recon", cache=str(tiny_plan_inputs / "cache"), out=str(out), sampler_steps=1,
                               prediction=open_loop.PredictionConfig(horizons=(1, 2), rollout_lengths=(2,),
                                                                     window_frames=2, stride=2, batch_size=2))
     whole = run_eval(job(tmp_path / "whole"))
