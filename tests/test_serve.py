@@ -604,6 +604,31 @@ def test_prepared_frame_size_is_the_training_configs_data_image_size_else_nwms_2
     assert frame_size_for(str(folders / "wm")) == 224
 
 
+def test_serve_refuses_an_encoder_other_than_the_one_the_models_training_tokens_came_from(folders, tmp_path):
+    """A world model records the encoder of its training tokens; serving (or exporting) it with
+    another encoder of the same width would plan on meaningless tokens: refused naming what
+    differs, before anything compiles; --ignore-encoder goes on; the same encoder copied elsewhere
+    is accepted."""
+    import shutil
+
+    from rae_nwm_jax.api import EncoderMismatch
+    from rae_nwm_jax.data.token_cache import encoder_identity
+    from rae_nwm_jax.model.store import save_world_model
+    from rae_nwm_jax.model.world_model import config_from_dict
+    from rae_nwm_jax.configs import load_config
+
+    wm = config_from_dict(load_config("tiny_cpu"), "tiny_cpu")
+    trained_on = {**encoder_identity(folders / "enc"), "weights_sha256": "another encoder's weights"}
+    save_world_model(tmp_path / "wm", wm, random_variables(wm, scale=0.1), tokens={"encoder": trained_on})
+    with pytest.raises(EncoderMismatch, match=r"weights_sha256 differs.*--ignore-encoder"):
+        build_planner(job(folders, checkpoint=str(tmp_path / "wm")))
+    assert build_planner(job(folders, checkpoint=str(tmp_path / "wm"), ignore_encoder=True)).frame_size == 224
+    shutil.copytree(folders / "enc", tmp_path / "enc_copy")
+    save_world_model(tmp_path / "wm2", wm, random_variables(wm, scale=0.1),
+                     tokens={"encoder": encoder_identity(folders / "enc")})
+    build_planner(job(folders, checkpoint=str(tmp_path / "wm2"), encoder=str(tmp_path / "enc_copy")))
+
+
 # ------------------------------------------------------------------------- the exported planner
 
 

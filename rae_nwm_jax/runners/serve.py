@@ -9,9 +9,9 @@ import math
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.options import count, option, positive
 from rae_nwm_jax.planning.cem import CEMConfig
-from rae_nwm_jax.runners import RunResult
+from rae_nwm_jax.runners import RunResult, runner
 from rae_nwm_jax.flow.samplers import METHODS
-from rae_nwm_jax.runners.evaluate import (CEM_FLAGS, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRAJECTORY_OPTIONS,
+from rae_nwm_jax.runners.evaluate import (CEM_FLAGS, ENCODER_HELP, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRAJECTORY_OPTIONS,
                                          TRUST_HELP)
 from rae_nwm_jax.serve.planner import Limits
 
@@ -49,6 +49,7 @@ class PlannerOptions:
     weights: str = option("ema", "ema | params (workdir) | model (PyTorch checkpoint)")
     trust_checkpoint: bool = option(False, TRUST_HELP)
     ignore_normalization: bool = option(False, NORM_HELP)
+    ignore_encoder: bool = option(False, ENCODER_HELP)
 
     def check(self) -> None:
         """Refuse out-of-range settings (``InvalidInputError`` naming the flag and the range), before
@@ -165,7 +166,7 @@ def build_planner(job: PlannerOptions):
     """The :class:`Planner` a job describes: the world model, the encoder at the model's grid, the
     dataset's waypoint spacing, the prior, the CEM settings and the frame size of the model's
     training frames (:func:`frame_size_for`)."""
-    from rae_nwm_jax.api import check_token_normalization, encoder_for, load_world_model
+    from rae_nwm_jax.api import check_encoder, check_token_normalization, encoder_for, load_world_model
     from rae_nwm_jax.data.nwm_format import spacing_for
     from rae_nwm_jax.planning.trajectory_samplers import get_prior
     from rae_nwm_jax.serve.planner import PlanSettings, Planner
@@ -179,6 +180,11 @@ def build_planner(job: PlannerOptions):
     encoder = encoder_for(wm, job.encoder, stats=job.stats)
     if not job.ignore_normalization:
         check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
+    if not job.ignore_encoder:
+        from rae_nwm_jax.data.token_cache import encoder_identity
+        from rae_nwm_jax.hub import resolve
+
+        check_encoder(wm, encoder_identity(resolve(job.encoder, "encoder"), job.stats), f"encoder {job.encoder}")
     sampler = wm.sampler_for(job.sampler, job.sampler_steps, job.sampler_shift)
     default = PlanSettings(job.cem.num_samples, job.cem.opt_steps, sampler.num_steps)
     return Planner(wm, encoder, job.cem, get_prior(job.prior), spacing, default, job.max_batch, sampler.method,
@@ -218,6 +224,7 @@ def listen_socket(host: str, port: int):
     return sock
 
 
+@runner
 def run_serve(job: ServeJob) -> RunResult:
     """Check the flags, bind the port (before anything is compiled), build and warm the planner,
     then serve until SIGINT / SIGTERM; prints the ready line once the server accepts requests."""
@@ -266,6 +273,7 @@ def run_serve(job: ServeJob) -> RunResult:
     return RunResult(app.state.metrics.summary(0), [], "rae-nwm serve: stopped")
 
 
+@runner
 def run_export_planner(job: ExportPlannerJob) -> RunResult:
     from rae_nwm_jax.serve.export import export_planner
 
