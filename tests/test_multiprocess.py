@@ -64,7 +64,6 @@ def test_single_process_without_cluster_environment(monkeypatch):
     assert maybe_initialize_distributed() == {"mode": "single-process", "process_index": 0, "process_count": 1}
 
 
-@pytest.mark.cross_program
 @pytest.mark.slow  # three JAX processes
 def test_two_processes_agree_with_one(tmp_path):
     """Global batch 8 split 4 + 4 over two hosts x 2 CPU devices (data=2, fsdp=2) vs one device:

@@ -44,7 +44,6 @@ def _assert_same_state(a, b):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=0)
 
 
-@pytest.mark.cross_program
 def test_sigterm_saves_and_resume_continues_the_sequence(tmp_path, uninterrupted):
     """SIGTERM after step 3 -> checkpoint 3, clean return; the resumed run's losses 4..8 and final
     params / Adam state / EMA equal the uninterrupted run's (same program, same data order and keys;
@@ -68,7 +67,6 @@ def _records(workdir, name="metrics.jsonl"):
     return [json.loads(line)["step"] for line in open(workdir / name)]
 
 
-@pytest.mark.cross_program
 def test_crash_resumes_from_the_last_periodic_checkpoint(tmp_path, uninterrupted, capsys):
     """A kill after step 5's metrics were written but before its checkpoint (the last one is 4): the
     resume says where it starts, replays 5..8 exactly, and metrics.jsonl then holds each step once
