@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from rae_nwm_jax.errors import InputError
@@ -124,6 +125,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from rae_nwm_jax import kernels, options
 
+    # transformers serves only configuration classes here; its "PyTorch was not found" advice is noise.
+    os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(argv).parse_args(argv)
     module, _, runner, _ = COMMANDS[args.chosen]

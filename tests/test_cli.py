@@ -62,6 +62,24 @@ def test_help_imports_no_runner_and_no_jax():
     assert "plan" in out.stdout and "LOADED []" in out.stdout, out.stdout[-500:] + out.stderr[-500:]
 
 
+def test_no_transformers_advice_without_torch():
+    """In a venv without torch (the user's: torch is a test extra), a command that reaches transformers
+    (here ``import transformers`` after ``params``, as reading an encoder's config does) prints no
+    "[transformers] PyTorch was not found" advice; the same import without the CLI prints it."""
+    import os
+    import subprocess
+
+    block = "import sys\nsys.modules['torch'] = None  # find_spec('torch') is None, import torch fails\n"
+    with_cli = block + ("from rae_nwm_jax.cli import main\nrc = main(['params', '--config', 'tiny_cpu'])\n"
+                        "import transformers\nsys.exit(rc)\n")
+    env = {k: v for k, v in os.environ.items() if k != "TRANSFORMERS_NO_ADVISORY_WARNINGS"}
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+            for code in (with_cli, block + "import transformers\n")]
+    assert runs[0].returncode == 0 and "world model tiny_cpu" in runs[0].stdout, runs[0].stderr[-2000:]
+    assert "[transformers]" not in runs[0].stdout + runs[0].stderr
+    assert "[transformers] PyTorch was not found" in runs[1].stdout + runs[1].stderr  # the blocking works
+
+
 def test_train_and_params_user_errors_exit_2_without_a_traceback(tmp_path, capsys):
     # Moved from test_install.py (the same CLI in-process): a --set typo and an unknown preset.
     from rae_nwm_jax.cli import main
