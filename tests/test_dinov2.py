@@ -198,3 +198,36 @@ def test_bad_images_give_clear_errors(tmp_path):
         enc.encode(np.zeros((1, 56, 56, 3), np.uint8))
     with pytest.raises(ValueError, match="mode 'tokens'"):
         enc.encode(random_images(1, 56, 56), mode="tokens")
+
+
+@pytest.mark.parametrize("n", [16, 8, 37])
+def test_position_table_resampled_as_torch_hub_dinov2_for_the_authors_metric(n):
+    """The authors' image DINO metric and probe CLS encoder are torch.hub's dinov2_vitb14, which
+    resamples its 518 px (37x37) table with scale factor (n + 0.1) / 37 and no antialias
+    (facebookresearch/dinov2's interpolate_pos_encoding, re-stated in rae_nwm_reference.dinov2_hub);
+    torch_hub_config gives the same table to float32 rounding (its weights to 2e-6, as the size-based
+    matrices above; the table of N(0, 1) rows to 1e-5: torch sums the 4x4 taps at once, this resamples
+    rows then columns), and a table unlike transformers' (size n), which the world model's encoder keeps."""
+    import jax.numpy as jnp
+    import torch
+
+    from rae_nwm_jax.encoders import dinov2
+    from rae_nwm_jax.encoders.resize import resample_position_embeddings
+    from rae_nwm_reference.dinov2_hub import interpolate_pos_encoding
+
+    table = np.random.default_rng(n).standard_normal((1, 1 + 37 * 37, 24)).astype(np.float32)
+    cfg = dinov2.torch_hub_config(dinov2.DinoV2Config(model_type="dinov2"))
+    assert cfg.pos_interpolation_offset == 0.1 and not cfg.antialias_pos_embed
+    hub = np.asarray(resample_position_embeddings(jnp.asarray(table), (n, n), cfg.antialias_pos_embed,
+                                                  cfg.pos_interpolation_offset))
+    want = interpolate_pos_encoding(torch.from_numpy(table), n).numpy()
+    np.testing.assert_allclose(hub, want, atol=1e-5, rtol=0)
+    if n != 37:  # the sampling positions themselves: torch's response to each unit impulse
+        eye = torch.eye(37).reshape(1, 1, 37, 37)
+        ref = torch.nn.functional.interpolate(eye, scale_factor=((n + 0.1) / 37, 1.0), mode="bicubic")[0, 0]
+        np.testing.assert_allclose(resize.bicubic_matrix(37, n, 1.0 / ((n + 0.1) / 37)), ref.numpy(), atol=2e-6)
+    hf = np.asarray(resample_position_embeddings(jnp.asarray(table), (n, n), False))
+    if n != 37:
+        assert np.abs(hub - hf).max() > 1e-2  # the two resamplings are not the same table
+    registers = dinov2.DinoV2Config(model_type="dinov2_with_registers")
+    assert registers.antialias_pos_embed and not dinov2.torch_hub_config(registers).antialias_pos_embed

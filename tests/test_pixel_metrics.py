@@ -101,8 +101,9 @@ def test_fid_of_shifted_features_is_the_squared_shift():
 def _dinov2_folder(path, registers=0):
     import transformers
 
+    # A 518 px position table (37x37), as facebook/dinov2-base's: scoring at 224 px resamples it.
     kw = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, patch_size=14,
-              image_size=224)
+              image_size=518)
     if registers:
         model = transformers.Dinov2WithRegistersModel(
             transformers.Dinov2WithRegistersConfig(num_register_tokens=registers, **kw))
@@ -115,11 +116,18 @@ def _dinov2_folder(path, registers=0):
 def test_image_dino_metric_is_the_authors(tmp_path):
     # Against the authors' evaluate.py DINOMetric written out in torch on the same random-weight
     # DINOv2 without registers: antialiased bicubic to 224, ImageNet mean/std, patch tokens after the
-    # final LayerNorm with affine, mean over tokens of 1 - cos. Tolerance 1e-4 (float32, two frameworks).
+    # final LayerNorm with affine, mean over tokens of 1 - cos. Their network is torch.hub's
+    # dinov2_vitb14, whose 37x37 position table is resampled to 16x16 by facebookresearch/dinov2's
+    # interpolate_pos_encoding (rae_nwm_reference.dinov2_hub), not by transformers' own: the reference
+    # runs the transformers model with that table. Tolerance 1e-4 (float32, two frameworks).
     import torch
     import torch.nn.functional as F
 
+    from rae_nwm_reference.dinov2_hub import interpolate_pos_encoding
+
     model = _dinov2_folder(tmp_path / "dino")
+    table = model.embeddings.position_embeddings.detach()
+    model.embeddings.interpolate_pos_encoding = lambda emb, h, w: interpolate_pos_encoding(table, h // 14)
     fn = pm.dino_image_metric(tmp_path / "dino", load_encoder)
     rng = np.random.default_rng(0)
     pred, gt = rng.uniform(size=(2, 2, 256, 256, 3)).astype(np.float32)

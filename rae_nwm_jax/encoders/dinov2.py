@@ -61,6 +61,10 @@ class DinoV2Config:
     use_mask_token: bool = True
     num_channels: int = 3
     model_type: str = "dinov2"
+    # How the position table is resampled to another patch grid (encoders.resize.resample_position_embeddings):
+    # None as transformers (the world model's encoder: RAE runs transformers' DINOv2), 0.1 as the
+    # torch.hub models of facebookresearch/dinov2 (the authors' image DINO metric and probe CLS encoder).
+    pos_interpolation_offset: float | None = None
 
     def __post_init__(self):
         if self.model_type not in ("dinov2", "dinov2_with_registers"):
@@ -72,8 +76,9 @@ class DinoV2Config:
 
     @property
     def antialias_pos_embed(self) -> bool:
-        """transformers resamples the position table with antialias only for the registers variant."""
-        return self.model_type == "dinov2_with_registers"
+        """transformers resamples the position table with antialias only for the registers variant
+        (torch.hub's models never do: ``pos_interpolation_offset`` set)."""
+        return self.model_type == "dinov2_with_registers" and self.pos_interpolation_offset is None
 
     @property
     def mlp_hidden(self) -> int:
@@ -107,6 +112,16 @@ class DinoV2Config:
             num_channels=c.get("num_channels", 3),
             model_type=model_type,
         )
+
+
+TORCH_HUB_POS_OFFSET = 0.1  # facebookresearch/dinov2's hub models: interpolate_offset=0.1, no antialias
+
+
+def torch_hub_config(cfg: DinoV2Config) -> DinoV2Config:
+    """``cfg`` resampling its position table as facebookresearch/dinov2's ``torch.hub`` models do
+    (``dinov2_vitb14`` and its siblings, which the authors' image DINO metric and probe CLS encoder
+    load), instead of as transformers does: the same weights, another table at 224 px."""
+    return dataclasses.replace(cfg, pos_interpolation_offset=TORCH_HUB_POS_OFFSET)
 
 
 def load_hf_config(folder: str | Path) -> DinoV2Config:
@@ -165,7 +180,7 @@ class _Embeddings(nn.Module):
         pos = self.param("position_embeddings", _trunc_init, (1, 1 + cfg.pos_grid**2, d))
         x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, d)), x], axis=1)
         # Positions go to [CLS, patches] before the registers are inserted; registers get none.
-        x = x + resample_position_embeddings(pos, (h, w), cfg.antialias_pos_embed)
+        x = x + resample_position_embeddings(pos, (h, w), cfg.antialias_pos_embed, cfg.pos_interpolation_offset)
         if cfg.num_register_tokens:
             reg = self.param("register_tokens", nn.initializers.zeros, (1, cfg.num_register_tokens, d))
             x = jnp.concatenate([x[:, :1], jnp.broadcast_to(reg, (b, *reg.shape[1:])), x[:, 1:]], axis=1)

@@ -20,15 +20,18 @@ def _keys_cubic(x: np.ndarray, a: float) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=64)
-def bicubic_matrix(in_size: int, out_size: int) -> np.ndarray:
+def bicubic_matrix(in_size: int, out_size: int, step: float | None = None) -> np.ndarray:
     """``[out, in]`` weights of torch bicubic resizing without antialias.
 
-    Half-pixel centres (``src = (i + 0.5) * in/out - 0.5``), four taps, Keys a=-0.75, indices
-    clamped at the borders.
+    Half-pixel centres (``src = (i + 0.5) * step - 0.5``), four taps, Keys a=-0.75, indices
+    clamped at the borders. ``step`` is ``in / out`` when torch is given an output size; when it is
+    given a ``scale_factor`` instead, torch samples at ``step = 1 / scale_factor`` (which differs
+    from ``in / out`` when the factor is not exactly ``out / in``, e.g. torch.hub DINOv2's
+    ``(16 + 0.1) / 37``).
     """
-    # Positions as torch's CPU kernel gets them (float32 scale, one fused multiply-add): other
+    # Positions as torch's CPU kernel gets them (float32 step, one fused multiply-add): other
     # roundings move weights by ~1e-5 at a few hundred pixels.
-    scale = np.float32(in_size / out_size)
+    scale = np.float32(in_size / out_size if step is None else step)
     src = (np.float64(scale) * (np.arange(out_size) + 0.5) - 0.5).astype(np.float32)
     base = np.floor(src)
     t = src - base
@@ -72,16 +75,27 @@ def resize_bicubic(x: jnp.ndarray, size: tuple[int, int], antialias: bool = Fals
 
 
 def resample_position_embeddings(
-    pos: jnp.ndarray, grid: tuple[int, int], antialias: bool
+    pos: jnp.ndarray, grid: tuple[int, int], antialias: bool, offset: float | None = None
 ) -> jnp.ndarray:
     """Position table ``[1, 1+g*g, D]`` -> ``[1, 1+h*w, D]`` for a ``grid = (h, w)`` patch grid.
 
-    Like transformers: the CLS row is kept, the patch rows are resized bicubically in float32, and
-    the table is used as is when ``(h, w) == (g, g)``.
+    The CLS row is kept, the patch rows are resized bicubically in float32, and the table is used as
+    is when ``(h, w) == (g, g)``. ``offset=None``: as transformers' DINOv2 (torch ``interpolate`` to
+    the grid's size, with ``antialias``). ``offset=0.1``: as facebookresearch/dinov2's
+    ``interpolate_pos_encoding`` (the ``torch.hub`` models): torch is given the scale factor
+    ``(h + offset) / g`` (per axis) instead of a size, so it samples every ``g / (h + offset)``
+    rows (up to ~0.2 cells from transformers' at the last row for 37 -> 16), without antialias
+    (docs/protocol.md#image-dino).
     """
     g = int(round((pos.shape[1] - 1) ** 0.5))
     if tuple(grid) == (g, g):
         return pos
     patch = einops.rearrange(pos[:, 1:].astype(jnp.float32), "1 (h w) d -> 1 h w d", h=g, w=g)
-    patch = resize_bicubic(patch, grid, antialias=antialias).astype(pos.dtype)
+    if offset is None:
+        patch = resize_bicubic(patch, grid, antialias=antialias)
+    else:  # torch computes 1 / scale_factor in double and samples with it in float32
+        mh, mw = (jnp.asarray(bicubic_matrix(g, n, 1.0 / ((n + offset) / g))) for n in grid)
+        hi = jax.lax.Precision.HIGHEST
+        patch = jnp.einsum("pw,bowc->bopc", mw, jnp.einsum("oh,bhwc->bowc", mh, patch, precision=hi), precision=hi)
+    patch = patch.astype(pos.dtype)
     return jnp.concatenate([pos[:, :1], einops.rearrange(patch, "1 h w d -> 1 (h w) d")], axis=1)

@@ -210,12 +210,15 @@ def dino_image_metric(model_dir, load_encoder: Callable):
     passed in by the caller (the conversion it needs sits above the evaluation).
 
     Both images are resized to 224 with antialiased bicubic (torch's, exactly), ImageNet-normalized,
-    encoded by DINOv2 ViT-B/14 *without* registers, and compared on its patch tokens after the final
+    encoded by DINOv2 ViT-B/14 *without* registers, its position table resampled from 37x37 to 16x16
+    as ``torch.hub``'s ``dinov2_vitb14`` does (``encoders.dinov2.torch_hub_config``: scale factor
+    ``16.1 / 37``, not transformers' size 16), and compared on its patch tokens after the final
     LayerNorm with its affine (``x_norm_patchtokens``): per token ``1 - cos``, averaged over tokens.
     This is not the token-space ``dino`` of the model's own RAE-normalized latents.
     """
     import jax.numpy as jnp
 
+    from rae_nwm_jax.encoders.dinov2 import torch_hub_config
     from rae_nwm_jax.encoders.resize import resize_bicubic
     from rae_nwm_jax.planning.scores import dino_distance
 
@@ -225,6 +228,7 @@ def dino_image_metric(model_dir, load_encoder: Callable):
                                   "DINOv2 folder; save facebook/dinov2-base (ViT-B/14, no registers) there on a "
                                   "machine with internet (nothing is downloaded here)")
     encoder = load_encoder(folder, image_size=None)
+    encoder.cfg = torch_hub_config(encoder.cfg)  # the authors load torch.hub's dinov2_vitb14
     if encoder.cfg.num_register_tokens:
         raise InvalidInputError(f"{folder} is a DINOv2 with {encoder.cfg.num_register_tokens} registers; the authors' "
                                 "image DINO metric uses ViT-B/14 without registers (facebook/dinov2-base)")

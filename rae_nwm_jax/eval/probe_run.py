@@ -136,9 +136,11 @@ def run_probe(data_root, out_dir, *, datasets: Sequence[str] = AUTHORS_DATASETS,
         raise InvalidInputError("--encoder-dir serves --encoder cls only")
     cls_encoder = None
     if encoder == "cls" and encoder_dir is not None:
+        from rae_nwm_jax.encoders.dinov2 import torch_hub_config
         from rae_nwm_jax.encoders.encoder import Encoder
 
         cls_encoder = Encoder.load(encoder_dir)
+        cls_encoder.cfg = torch_hub_config(cls_encoder.cfg)  # the authors load torch.hub's dinov2_vitb14
     split = {s: load_probe_split(data_root, datasets, s, encoder=encoder, cache=cache, cls_encoder=cls_encoder,
                                  split_root=split_root, spacing=spacing, batch_size=encode_batch, progress=progress)
              for s in ("train", "test")}
