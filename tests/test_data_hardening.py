@@ -101,6 +101,28 @@ def test_recon_accepts_position_of_two_or_three_columns_and_yaw_of_one_column(tm
     assert traj.yaws.shape == (10,)
 
 
+def test_a_mean_step_far_from_the_registered_spacing_is_warned_naming_the_measured_value(tmp_path, capsys):
+    """RECON logs stepping 0.137 m per frame against recon's registered 0.25 m (45 % below, over the 25 %
+    tolerance): a warning line and summary field suggesting data.spacings / --spacing with 0.137; the
+    same logs in a folder of their own name are a dataset of one's own, told to give that spacing."""
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    _write_arrays(raw / "slow.hdf5", np.stack([0.137 * np.arange(10), np.zeros(10)], 1), np.zeros(10), 10)
+    assert _exit_code(["prepare", "recon", raw, tmp_path / "data" / "recon", "--min-length", "2"]) == 0
+    out = capsys.readouterr().out
+    s = json.loads((tmp_path / "data" / "recon" / "prepare_summary.json").read_text())
+    assert s["mean_step_m"] == pytest.approx(0.137) and s["registered_spacing_m"] == 0.25
+    assert s["spacing_warning"] in out.splitlines()
+    assert s["spacing_warning"].startswith("warning: the mean step between frames, 0.137 m, is 45% below recon's")
+    assert "--set \"data.spacings={'recon': 0.137}\"" in s["spacing_warning"] and "--spacing 0.137" in out
+    assert _exit_code(["prepare", "recon", raw, tmp_path / "data" / "mybot", "--min-length", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "warning" not in out and "--set \"data.spacings={'mybot': 0.137}\"" in out
+    _write_arrays(raw / "slow.hdf5", np.stack([0.22 * np.arange(10), np.zeros(10)], 1), np.zeros(10), 10)
+    assert _exit_code(["prepare", "recon", raw, tmp_path / "data2" / "recon", "--min-length", "2"]) == 0
+    assert json.loads((tmp_path / "data2" / "recon" / "prepare_summary.json").read_text())["spacing_warning"] is None
+
+
 def test_recon_bad_shape_under_on_bad_input_error_exits_2_naming_file_and_key(tmp_path, capsys):
     raw = _recon_folder(tmp_path)
     _write_arrays(raw / "onecol.hdf5", np.zeros((10, 1)), np.zeros(10), 10)

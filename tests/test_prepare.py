@@ -84,6 +84,10 @@ def test_ros1_bag_frames_poses_splits_and_summary(prepared):
     assert summary["written"] == 3 and summary["frames_written"] == sum(map(len, PIECES.values()))
     assert summary["dropped_too_short"] == 1 and summary["frames_stopped_or_reversing"] == STOPPED
     assert summary["mean_step_m"] == pytest.approx(0.25, rel=0.02)
+    # The drive's 0.25 m per frame is 31 % below SCAND's registered 0.36 m: warned, with the measured value.
+    assert summary["registered_spacing_m"] == 0.36
+    assert "31% below scand's registered metric_waypoint_spacing 0.36 m" in summary["spacing_warning"]
+    assert "--set \"data.spacings={'scand': 0.25" in summary["spacing_warning"]
 
 
 def test_ros2_mcap_bag_raw_bgr_images_auto_topics_and_yaw_offset(prepared):
@@ -91,6 +95,7 @@ def test_ros2_mcap_bag_raw_bgr_images_auto_topics_and_yaw_offset(prepared):
     _check_trajectories(prepared / "mybot", "drive2_run2", 0.5, (32, 24), 0)
     summary = json.loads((prepared / "mybot" / "prepare_summary.json").read_text())
     assert summary["defects"] == {"corrupt_image": 1, "odometry_gap": 1}
+    assert summary["registered_spacing_m"] is None and summary["spacing_warning"] is None  # a dataset of one's own
     assert "/front/image_raw at t=9.210 s" in summary["defect_examples"]["corrupt_image"][0]
 
 
@@ -113,7 +118,10 @@ def test_resume_skips_finished_work_and_rewrites_nothing(prepared, bags, tmp_pat
     assert not (out / ".prepare" / "tmp").exists()
     capsys.readouterr()
     assert cli.main([*argv[:-1], "5"]) == 2  # another --min-length would cut other trajectories: refused
-    assert "prepared with other settings" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    # Only the key that differs, with both values; not the two whole settings.
+    assert "prepared with other settings (min_length was 9, now 5; recorded in" in err
+    assert "image_topics" not in err and "max_gap" not in err
 
 
 def test_bad_raw_input_errors_name_the_file_and_the_message(bags, tmp_path, capsys):

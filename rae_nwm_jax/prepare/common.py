@@ -32,6 +32,11 @@ FORWARD_EPS = 1e-5  # metres along the heading; NoMaD's is_backwards threshold
 WORK_DIR = ".prepare"
 SOURCES = "sources"  # <out>/.prepare/sources/<source>.json: {"source": path, "trajectories": [names]}
 SUMMARY = "prepare_summary.json"
+# How far (relative) the measured mean step may sit from the dataset's registered spacing before the
+# summary warns. The registered values are the authors' constants and a few percent between them is
+# normal (SCAND's published 0.36 and 0.38 m differ by 5 %); a step a quarter off scales every action
+# the model sees by a quarter against what that spacing means: another robot, speed or frame rate.
+SPACING_TOLERANCE = 0.25
 
 
 class Frame(NamedTuple):
@@ -55,7 +60,10 @@ class Summary:
     naming the file and the message; under "skip" it is counted with up to 5 examples.
     """
 
-    def __init__(self, policy: str = "skip"):
+    def __init__(self, policy: str = "skip", dataset: str | None = None):
+        """``dataset``: the output folder's name, the name training and evaluation look its spacing up by
+        (its registered ``metric_waypoint_spacing``, if any, is checked against the measured mean step)."""
+        self.dataset = dataset
         self.log = BadInputLog(policy)
         self.written: list[str] = []
         self.present: list[str] = []
@@ -76,12 +84,34 @@ class Summary:
         """Mean distance between consecutive written frames (m): the data's ``metric_waypoint_spacing``."""
         return self.step_sum / self.step_count if self.step_count else None
 
+    @property
+    def registered_spacing(self) -> float | None:
+        """The dataset's registered ``metric_waypoint_spacing`` (m), None for a dataset of one's own."""
+        spec = nwm_format.DATASETS.get(self.dataset)
+        return None if spec is None else spec.metric_waypoint_spacing
+
+    def spacing_warning(self) -> str | None:
+        """A warning when the mean step is more than :data:`SPACING_TOLERANCE` away from the registered
+        spacing (the actions would be scaled by the wrong metres per unit), else None."""
+        step, known = self.mean_step, self.registered_spacing
+        if step is None or known is None or abs(step - known) <= SPACING_TOLERANCE * known:
+            return None
+        off = abs(step - known) / known
+        return (f"warning: the mean step between frames, {step:.3f} m, is {off:.0%} "
+                f"{'below' if step < known else 'above'} {self.dataset}'s registered metric_waypoint_spacing "
+                f"{known} m (more than {SPACING_TOLERANCE:.0%}); training and evaluation divide this data's "
+                f"actions by {known} m. If it is not the authors' {self.dataset} data (another robot, speed or "
+                f"frame rate), give the measured spacing: --set \"data.spacings={{'{self.dataset}': {step:.3f}}}\" "
+                f"for train, --spacing {step:.3f} for eval, plan and serve (or prepare it into a folder of its own "
+                "name, a dataset of your own)")
+
     def results(self) -> dict:
         return {
             "written": len(self.written), "frames_written": self.frames_written, "already_present": len(self.present),
             "dropped_too_short": len(self.too_short), "frames_stopped_or_reversing": self.frames_stopped,
             "defects": dict(self.log.counts), "defect_examples": dict(self.log.examples),
             "sources": dict(self.sources), "hidden_files_skipped": self.hidden, "mean_step_m": self.mean_step,
+            "registered_spacing_m": self.registered_spacing, "spacing_warning": self.spacing_warning(),
             "trajectories": self.written,
         }  # fmt: skip
 
@@ -99,10 +129,17 @@ class Summary:
             lines.append(f"dropped {self.frames_stopped} frames where the robot stood still or backed up")
         if self.log.total:
             lines.append(self.log.report())
-        if self.mean_step is not None:
+        if self.mean_step is not None and self.registered_spacing is None:
+            name = self.dataset or "NAME"
             lines.append(f"mean step between frames: {self.mean_step:.3f} m (this data's metric_waypoint_spacing; "
-                         "a dataset not in rae_nwm_jax.data.nwm_format.DATASETS needs it, e.g. "
-                         f"--set \"data.spacings={{'NAME': {self.mean_step:.3f}}}\")")
+                         f"{name!r} is a dataset of your own, not in rae_nwm_jax.data.nwm_format.DATASETS, so it "
+                         f"needs it: --set \"data.spacings={{'{name}': {self.mean_step:.3f}}}\" for train, "
+                         f"--spacing {self.mean_step:.3f} for eval, plan and serve)")
+        elif self.mean_step is not None:
+            lines.append(f"mean step between frames: {self.mean_step:.3f} m ({self.dataset}'s registered "
+                         f"metric_waypoint_spacing: {self.registered_spacing} m)")
+            if self.spacing_warning():
+                lines.append(self.spacing_warning())
         return "\n".join(lines)
 
 
@@ -116,10 +153,13 @@ class Output:
         self.records = self.root / WORK_DIR / SOURCES
         saved = self.root / WORK_DIR / "settings.json"
         settings = json.loads(json.dumps(settings))  # tuples -> lists, as read back
-        if saved.is_file() and json.loads(saved.read_text()) != settings:
-            raise InvalidInputError(f"{self.root} was prepared with other settings ({saved}: "
-                                    f"{saved.read_text().strip()}, now {json.dumps(settings)}); finished "
-                                    "trajectories would not be redone: use a new output folder or delete this one")
+        before = json.loads(saved.read_text()) if saved.is_file() else settings
+        if before != settings:
+            differ = "; ".join(f"{k} was {json.dumps(before.get(k, '(unset)'))}, now {json.dumps(settings.get(k, '(unset)'))}"
+                               for k in sorted(set(before) | set(settings)) if before.get(k) != settings.get(k))
+            raise InvalidInputError(f"{self.root} was prepared with other settings ({differ}; recorded in {saved}): "
+                                    "finished trajectories would not be redone: run with the recorded settings, use "
+                                    "a new output folder or delete this one")
         if self.tmp.is_dir():  # pieces of an interrupted run: never renamed, so never finished
             shutil.rmtree(self.tmp)
         self.tmp.mkdir(parents=True)

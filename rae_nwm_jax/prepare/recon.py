@@ -95,7 +95,7 @@ def prepare_recon(raw_dir, out, *, min_length: int = 8, policy: str = "skip", ma
     files, hidden = find_files(raw_dir)
     sources = [(p.name.split(".")[0], p) for p in files[:max_files]]
     check_names(sources)
-    output, summary = Output(out, {"source": "recon", "min_length": min_length}), Summary(policy)
+    output, summary = Output(out, {"source": "recon", "min_length": min_length}), Summary(policy, Path(out).name)
     summary.hidden = [p.name for p in hidden]
     for base, path in tqdm(sources, desc="prepare recon", unit="file", disable=not progress):
         done = output.source_done(base)

@@ -274,7 +274,7 @@ def prepare_bags(bags, out, dataset: str, *, image_topics=None, odom_topics=None
     check_names(sources)
     settings = {"source": "rosbag", "dataset": dataset, **dataclasses.asdict(profile), "rate": rate,
                 "max_gap": max_gap, "min_length": min_length}
-    output, summary = Output(out, settings), Summary(policy)
+    output, summary = Output(out, settings), Summary(policy, Path(out).name)
     summary.hidden = [str(p) for p in hidden]
     for base, path in tqdm(sources, desc=f"prepare {dataset}", unit="bag", disable=not progress):
         done = output.source_done(base)
