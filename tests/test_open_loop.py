@@ -99,6 +99,30 @@ def test_oracle_model_scores_zero_at_every_horizon_and_copy_matches_baseline():
         assert m["dino"]["mean"] == pytest.approx(m["copy_last"]["mean"], abs=1e-6)
 
 
+def test_logs_shorter_than_the_windows_are_refused_with_what_fits_and_the_flags():
+    """Trajectories of 20 and 14 frames against the authors' 64-frame windows: the error names the
+    longest length, the context, the horizons and rollouts that fit and the flags; the suggested
+    settings then evaluate."""
+    trajs = [pose_trajectory(0, 20), pose_trajectory(1, 14)]
+    with pytest.raises(ValueError) as e:
+        ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), ol.PredictionConfig(sampler=REG))
+    msg = str(e.value)
+    assert "no horizon fits the test trajectories" in msg and "context (4 frames) + --window-frames 64" in msg
+    assert "no trajectory has 68 frames (the longest of the 2 trajectories has 20)" in msg
+    assert "at most 16 frames, e.g. horizons [4, 8, 16], rollouts [16]" in msg
+    assert "--window-frames 16 --horizons 4 8 16 --rollouts 16" in msg and "--horizons, --rollouts and" in msg
+    fits = ol.PredictionConfig(horizons=(4, 8, 16), rollout_lengths=(16,), window_frames=16, sampler=REG)
+    res = ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), fits)
+    assert res["windows"] == {"direct 4": 1, "direct 8": 1, "direct 16": 1, "rollout_4fps": 1} and not res["skipped"]
+    # Without shared windows (window_frames None) each horizon needs only its own frames; a 1 fps
+    # rollout's suggestion is a multiple of 4 frames.
+    each = ol.PredictionConfig(horizons=(32,), rollout_lengths=(24,), rollout_fps=(1,), window_frames=None,
+                               sampler=REG)
+    with pytest.raises(ValueError, match=r"context \(4 frames\) \+ its own horizon .* no trajectory has 28 frames"
+                                         r".* e.g. horizons \[1, 2, 4, 8, 16\], rollouts \[16\]"):
+        ol.evaluate_prediction(copy_apply, {}, [pose_trajectory(0, 21)], jax.random.key(0), each)
+
+
 def test_decoded_metrics_equal_token_metrics_for_an_exact_decoder():
     # decode: tokens [B, 4, D] as a 2x2 "image" with D channels; encode: its exact inverse, so the
     # re-encoded DINO distance must equal the token-space one (abs 1e-6).
@@ -138,10 +162,14 @@ def test_cached_tokens_equal_encoded_frames(tiny_setup):
         load_trajectories(tiny_setup / "data", "recon")
 
 
-def test_eval_cli_end_to_end(tiny_setup, capsys):
+def test_eval_cli_end_to_end(tiny_setup, capsys, monkeypatch):
     # With a decoder, the encoder to re-encode its frames and a DINOv2 without registers (random weights
-    # of the right kinds): the token-space distance and the authors' image DINO under distinct names.
+    # of the right kinds): the token-space distance and the authors' image DINO under distinct names;
+    # direct predictions are scored the authors' time-mode way, rollout steps their rollout way.
     import transformers
+
+    real_saved, modes = ol.saved_prediction, set()
+    monkeypatch.setattr(ol, "saved_prediction", lambda x, size, mode="time": (modes.add(mode), real_saved(x, size, mode))[1])
 
     from rae_nwm_jax.cli import main
     from rae_nwm_jax.encoders.rae_decoder import RAEDecoderConfig, init_rae_decoder, save_rae_decoder
@@ -171,8 +199,11 @@ def test_eval_cli_end_to_end(tiny_setup, capsys):
     assert {"dino", "dino_decoded", "dino_image"} <= set(m) and m["dino_image"]["n"] == n
     assert 0 < m["dino_image"]["mean"] < 2
     md = (out / "open_loop.md").read_text()
-    for row in ("direct 1s", "direct 2s", "rollout_4fps 1s", "rollout_4fps 2s"):
+    # Rollout rows also carry the authors' name of the step (evaluate.py's frame{i}, counted from 0).
+    for row in ("direct 1s", "direct 2s", "rollout_4fps 1s (frame3)", "rollout_4fps 2s (frame7)"):
         assert f"| {row} |" in md
+    assert [res["rollout_4fps"][str(k)]["authors_key"] for k in (1, 4, 8)] == ["frame0", "frame3", "frame7"]
+    assert modes == {"time", "rollout"}
     assert "| dino (tokens) | dino (tokens) std | copy last (tokens) | dino_decoded | dino_image |" in md
     assert "token space" in md and "image-space DINO" in md
     # The authors' default windows need 64 future frames: these 20-frame trajectories have none.

@@ -173,3 +173,24 @@ def test_images_are_compared_after_the_authors_png_round_trip():
     x = ((x - 0.5) / 0.5) * 0.5 + 0.5
     want = (x.clamp(0, 1).numpy().transpose(0, 2, 3, 1) * 255).astype(np.uint8).astype(np.float32) / 255
     np.testing.assert_array_equal(saved_truth(frames), want)
+
+
+def test_rollout_predictions_are_scored_as_the_authors_save_and_resize_them():
+    # Authors' infer.py generate_rollout saves each decoded step at its own size (256 px) as a PNG
+    # (`(x * 255).astype(uint8)` after clamping); evaluate.py resizes a prediction of another size
+    # than the logged frame with torch bicubic WITH antialias to 224, in float. Tolerance: float32
+    # resize arithmetic (torch's kernel against the matrices), 5e-6; the direct mode's path differs.
+    import torch
+    import torch.nn.functional as F
+
+    from rae_nwm_jax.eval.open_loop import saved_prediction
+
+    rng = np.random.default_rng(2)
+    pred = rng.uniform(-0.1, 1.1, size=(2, 256, 256, 3)).astype(np.float32)
+    png = torch.from_numpy((np.clip(pred, 0, 1) * 255).astype(np.uint8).astype(np.float32).transpose(0, 3, 1, 2) / 255)
+    want = F.interpolate(png, size=(224, 224), mode="bicubic", align_corners=False, antialias=True)
+    got = saved_prediction(pred, 224, mode="rollout")
+    np.testing.assert_allclose(got, want.numpy().transpose(0, 2, 3, 1), atol=5e-6, rtol=0)
+    assert np.abs(got - saved_prediction(pred, 224)).max() > 0.05  # not the direct-prediction path
+    with pytest.raises(ValueError, match="'time' or 'rollout'"):
+        saved_prediction(pred, 224, mode="other")

@@ -110,15 +110,27 @@ def rollout_report_steps(length: int, fps: int) -> list[int]:
     return sorted({i + 1 for i in range(min(4, steps))} | {i + 1 for i in range(4, steps, 4)} | {steps})
 
 
-def saved_prediction(images, size: int) -> np.ndarray:
-    """Decoded frames as the authors score them (``infer.py``): resized to ``size`` (torch bicubic,
-    no antialias) when they differ, clamped, stored as a uint8 PNG (``x * 255`` truncated), read back."""
+def saved_prediction(images, size: int, mode: str = "time") -> np.ndarray:
+    """Decoded frames ``[B, H, W, 3]`` in [0, 1] as the authors score them, at ``size``.
+
+    ``mode="time"`` (direct prediction, their ``infer.py`` ``generate_time``): resized to ``size``
+    (torch bicubic, no antialias) when they differ, clamped, stored as a uint8 PNG (``x * 255``
+    truncated), read back. ``mode="rollout"`` (``generate_rollout``): the decode is clamped and
+    stored as a PNG at its own size (256 px for the RAE decoder), read back, and resized to ``size``
+    with torch bicubic **with** antialias when scored (their ``evaluate.py`` resizes a prediction
+    of another size than the logged frame that way), not re-quantized after that resize.
+    """
     from rae_nwm_jax.encoders.resize import resize_bicubic
 
+    if mode not in ("time", "rollout"):
+        raise InvalidInputError(f"saved_prediction: mode must be 'time' or 'rollout', got {mode!r}")
     x = np.asarray(images, np.float32)
-    if x.shape[1:3] != (size, size):
+    if mode == "time" and x.shape[1:3] != (size, size):
         x = np.asarray(resize_bicubic(jnp.asarray(x), (size, size)))
-    return (np.clip(np.nan_to_num(x), 0.0, 1.0) * 255).astype(np.uint8).astype(np.float32) / 255.0
+    x = (np.clip(np.nan_to_num(x), 0.0, 1.0) * 255).astype(np.uint8).astype(np.float32) / 255.0
+    if mode == "rollout" and x.shape[1:3] != (size, size):
+        x = np.asarray(resize_bicubic(jnp.asarray(x), (size, size), antialias=True))
+    return x
 
 
 def saved_truth(frames_u8) -> np.ndarray:
@@ -134,8 +146,9 @@ class _Decoded:
     ``dino_decoded`` reads the decoder's output as it is; image metrics compare it with the real
     frame at ``metric_size`` after both pass the authors' PNG round trip."""
 
-    def __init__(self, decode_fn, encode_fn, image_metrics, feature_fns, metric_size: int = 224):
-        self.metric_size = metric_size
+    def __init__(self, decode_fn, encode_fn, image_metrics, feature_fns, metric_size: int = 224,
+                 mode: str = "time"):
+        self.metric_size, self.mode = metric_size, mode  # mode: saved_prediction's (direct or rollout)
         self.decode_fn, self.encode_fn = decode_fn, encode_fn
         self.image_metrics, self.feature_fns = image_metrics or {}, feature_fns or {}
         self.values: dict[str, list] = {"dino_decoded": []}
@@ -150,7 +163,7 @@ class _Decoded:
         frames = load_gt_frames(self.metric_size)
         if frames is None:
             return
-        images, gt_images = saved_prediction(images, self.metric_size), saved_truth(frames)
+        images, gt_images = saved_prediction(images, self.metric_size, self.mode), saved_truth(frames)
         for name, fn in self.image_metrics.items():
             self.values.setdefault(name, []).append(np.asarray(fn(images, gt_images)))
         for name, fn in self.feature_fns.items():
@@ -210,8 +223,8 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
     """
     if decode_fn is not None and encode_fn is None:
         raise InvalidInputError("evaluate_prediction: decode_fn needs encode_fn to re-encode the decoded frames")
-    make_dec = None if decode_fn is None else (lambda: _Decoded(decode_fn, encode_fn, image_metrics, feature_fns,
-                                                                cfg.metric_size))
+    make_dec = None if decode_fn is None else (lambda mode="time": _Decoded(decode_fn, encode_fn, image_metrics,
+                                                                            feature_fns, cfg.metric_size, mode))
     c, bs = cfg.context, cfg.batch_size
     longest = max((*cfg.horizons, *cfg.rollout_lengths), default=0)
     if cfg.window_frames is not None and cfg.window_frames < longest:
@@ -228,6 +241,9 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
         wins = windows(trajs, c, need, stride=cfg.stride, max_windows=cfg.max_windows)
         return wins, need
 
+    modes = (*cfg.horizons, *cfg.rollout_lengths)
+    if modes and not any(windows_for(n)[0] for n in modes):
+        raise InvalidInputError(_nothing_fits(trajs, cfg))
     results: dict = {"direct": {}, "skipped": [], "windows": {}}
     for hi, h in enumerate(cfg.horizons):
         wins, need = windows_for(h)
@@ -272,10 +288,33 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
     return results
 
 
+def _nothing_fits(trajs, cfg: PredictionConfig) -> str:
+    """Why no horizon or rollout of ``cfg`` has a window on ``trajs``, what would fit, and the flags to change."""
+    c, longest = cfg.context, max((len(tr) for tr in trajs), default=0)
+    room = longest - c  # future frames a window on the longest trajectory can hold after its context
+    need = f"--window-frames {cfg.window_frames}" if cfg.window_frames is not None else "its own horizon"
+    least = cfg.window_frames if cfg.window_frames is not None else min((*cfg.horizons, *cfg.rollout_lengths))
+    text = (f"no horizon fits the test trajectories: every window needs the context ({c} frames) + {need} "
+            f"(horizons {list(cfg.horizons)}, rollouts {list(cfg.rollout_lengths)}) and no trajectory has {c + least} "
+            f"frames (the longest of the {len(trajs)} trajectories has {longest})")
+    if room < 1:
+        return text + ", which leaves no future frame after the context: evaluate longer trajectories"
+    step = FPS if 1 in cfg.rollout_fps else 1  # a 1 fps rollout composes 4 frames per step
+    horizons = [h for h in cfg.horizons if h <= room] or [h for h in (1, 2, 4, 8, 16, 32, 64) if h <= room]
+    rollouts = [r for r in cfg.rollout_lengths if r <= room] or ([room - room % step] if room >= step else [])
+    frames = max([*horizons, *rollouts])
+    return (text + f". What fits: horizons and rollouts of at most {room} frames, e.g. horizons {horizons}, rollouts "
+            f"{rollouts}. Set them with --horizons, --rollouts and --window-frames (future frames every window "
+            f"needs, the same windows for every horizon), e.g. rae-nwm eval ... --window-frames {frames} --horizons "
+            f"{' '.join(map(str, horizons))}" + (f" --rollouts {' '.join(map(str, rollouts))}" if rollouts else ""))
+
+
 def _evaluate_rollout(apply_fn, variables, trajs, wins, r, fps, cfg, key, make_dec):
     """One sequential rollout over ``r`` frames per window at ``fps`` (1 fps: the 4 per-frame actions of
-    each step composed in SE(2), as the authors' ``generate_rollout``); metrics at the reported steps.
-    Entries are keyed by frames ahead."""
+    each step composed in SE(2), as the authors' ``generate_rollout``); metrics at the reported steps,
+    decoded frames scored as the authors score rollouts (``saved_prediction(mode="rollout")``).
+    Entries are keyed by frames ahead (1, 2, ...); each also carries ``"authors_key"``, the name of
+    that step in the authors' ``evaluate.py`` logs (``frame{i}``, the rollout step counted from 0)."""
     c, bs, per = cfg.context, cfg.batch_size, FPS // fps
     ctx, fut, acts = _gather(trajs, wins, c, r)
     if per > 1:
@@ -284,7 +323,7 @@ def _evaluate_rollout(apply_fn, variables, trajs, wins, r, fps, cfg, key, make_d
     steps = fut.shape[1]
     dists = np.zeros((len(wins), steps), np.float32)
     report = rollout_report_steps(r, fps)
-    decs = {s: make_dec() if make_dec else None for s in report}
+    decs = {s: make_dec("rollout") if make_dec else None for s in report}
     for b, (idx, pad) in enumerate(_batches(len(wins), bs)):
         pred = rollout(apply_fn, variables, jax.random.fold_in(key, b), jnp.asarray(ctx[pad]),
                        jnp.asarray(acts[pad]), per, cfg.sampler)[: len(idx)]
@@ -294,7 +333,8 @@ def _evaluate_rollout(apply_fn, variables, trajs, wins, r, fps, cfg, key, make_d
                 d.add(np.asarray(pred[:, s - 1]), fut[idx, s - 1],
                       truth_frame_loader(trajs, [wins[j] for j in idx], s * per))
     copy = np.asarray(dino_distance(ctx[:, -1:], fut))  # [N, steps]
-    out = {s * per: {"seconds": s * per / FPS, "dino": _mean_std(dists[:, s - 1], cfg.per_window),
+    out = {s * per: {"seconds": s * per / FPS, "authors_key": f"frame{s - 1}",
+                     "dino": _mean_std(dists[:, s - 1], cfg.per_window),
                      "copy_last": _mean_std(copy[:, s - 1], cfg.per_window), **(decs[s].summary() if decs[s] is not None else {})}
            for s in report}
     out["per_step_dino_mean"] = dists.mean(axis=0).tolist()
@@ -322,7 +362,7 @@ def prediction_rows(results: dict) -> dict[str, dict[str, float]]:
                    "copy last (tokens)": m["copy_last"]["mean"]}
             row.update({name: v.get("mean", v.get("value")) for name, v in m.items()
                         if isinstance(v, dict) and name not in ("dino", "copy_last")})
-            rows[f"{mode} {m['seconds']:g}s"] = row
+            rows[f"{mode} {m['seconds']:g}s" + (f" ({m['authors_key']})" if "authors_key" in m else "")] = row
     cols = list(dict.fromkeys(c for r in rows.values() for c in r))
     return {k: {c: r.get(c, float("nan")) for c in cols} for k, r in rows.items()}
 
@@ -391,11 +431,14 @@ def plot_prediction(results: dict, out_dir) -> list[Path]:
 
 def write_prediction_report(results: dict, out_dir, *, title: str) -> dict[str, Path]:
     """``open_loop.{json,md}`` (everything; the :func:`prediction_rows` table) and the PNG curves of
-    :func:`plot_prediction`."""
+    :func:`plot_prediction`. The header says what the tokens are from ``results["tokens_normalized"]``
+    (True: RAE-normalized, False: raw; absent or None: nothing is said)."""
     rows = prediction_rows(results)
     if not rows:
         raise InvalidInputError("no horizon fits the test trajectories: " + "; ".join(results["skipped"]))
-    intro = ("dino (tokens): the distance in the model's RAE-normalized token space; dino_decoded: the same "
+    space = {True: " in the RAE-normalized token space", False: " in the raw (un-normalized) token space"}
+    intro = (f"dino (tokens): the distance between predicted and logged tokens"
+             f"{space.get(results.get('tokens_normalized'), '')}; dino_decoded: the same "
              "on re-encoded decoded frames; dino_image: the authors' image-space DINO (ViT-B/14 without "
              "registers) between decoded and real frames at 224 px.")
     paths = plots.write_report(out_dir, "open_loop", results, rows, title=title,
