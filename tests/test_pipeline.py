@@ -162,6 +162,26 @@ def test_split_naming_missing_trajectory(root, tmp_path):
     assert source.log.counts == {"missing_trajectory": 1} and len(source.trajs[0]) == 2
 
 
+def test_summary_counts_trajectories_used_and_skipped_and_samples_per_dataset(root, tmp_path):
+    """alpha loses traj_2 from disk and gains a 9-frame trajectory (< 4 + 8): 2 used of 20 frames (9
+    samples each), 1 missing_trajectory and 1 too_short; beta keeps its 3 of 16 frames (5 each)."""
+    import shutil
+
+    local = tmp_path / "copy"
+    shutil.copytree(root, local)
+    shutil.rmtree(local / "alpha" / "traj_2")
+    nf.write_synthetic_dataset(tmp_path / "short", "alpha", 1, 9, image_hw=(24, 32), num_test=0)
+    (tmp_path / "short" / "alpha" / "traj_0").rename(local / "alpha" / "short")
+    split = local / nf.SPLITS_DIR / "alpha" / "train" / "traj_names.txt"
+    split.write_text(split.read_text() + "short\n")
+    lines = _source(local, policy="skip").summary("training").splitlines()
+    assert lines[0].startswith("training data, 2 datasets (a trajectory of T >= 12 frames, context 4 + max horizon 8")
+    assert lines[1] == ("  alpha: 2 trajectories used, 2 skipped (1 missing_trajectory, 1 too_short); "
+                        "18 samples (observations); spacing 0.3 m")
+    assert lines[2] == "  beta: 3 trajectories used, 0 skipped; 15 samples (observations); spacing 0.5 m"
+    assert lines[3] == "  one epoch of the balanced mixture: 30 samples (the smallest dataset's 15 from each)"
+
+
 def test_worker_processes_give_the_same_stream(root):
     source = _source(root)
     ref = _take(_iter(source), 4)

@@ -72,8 +72,10 @@ def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:
 
 
 # Keys whose default is None (or a dict that is a value, not a section) and what they take when set.
+# model.in_dim, model.grid and data.image_size None: from the token cache (train.loop).
 _NONE_DEFAULTS = {
     "train.time_shift": float, "train.decay_steps": int, "train.epochs": int, "train.wandb": dict,
+    "model.in_dim": int, "model.grid": int, "data.image_size": int,
     "data.root": str, "data.split_root": str, "data.token_cache": str, "data.spacings": dict,
     "demo.eval_windows": int, "demo.plan_problems": int,
 }

@@ -72,7 +72,9 @@ class JpegFrames:
 class NavigationSource:
     """Trajectories of several datasets, their records, and where their frames come from.
 
-    ``records[d]`` is ``[N_d, 2]`` int64 rows ``(trajectory index in trajs[d], t)``.
+    ``records[d]`` is ``[N_d, 2]`` int64 rows ``(trajectory index in trajs[d], t)``. ``skipped[d]``:
+    dataset ``d``'s trajectories left out while indexing, by defect kind (``too_short``,
+    ``missing_tokens``, ...), under the "skip" policy.
     """
 
     names: list[str]
@@ -81,6 +83,7 @@ class NavigationSource:
     store: FrameStore
     cfg: SamplingConfig
     log: BadInputLog
+    skipped: list[dict[str, int]] = dataclasses.field(default_factory=list)
     records: list[np.ndarray] = dataclasses.field(init=False)
 
     def __post_init__(self):
@@ -98,6 +101,23 @@ class NavigationSource:
 
     def _skips(self) -> str:
         return f"; skipped: {self.log.report()}" if self.log.total else ""
+
+    def summary(self, split: str) -> str:
+        """What this source reads, per dataset: trajectories used and skipped (how many, why) and the
+        samples (observations) they hold; then one epoch of the balanced mixture."""
+        c, h = self.cfg.context, self.cfg.max_horizon
+        n = len(self.names)
+        lines = [f"{split} data, {n} dataset{'s' if n != 1 else ''} (a trajectory of T >= {c + h} frames, context {c} + max "
+                 f"horizon {h}, gives T - {c + h - 1} samples, i.e. observations):"]
+        for d, name in enumerate(self.names):
+            skips = self.skipped[d] if d < len(self.skipped) else {}
+            why = ", ".join(f"{n} {kind}" for kind, n in sorted(skips.items()))
+            lines.append(f"  {name}: {len(self.trajs[d])} trajectories used, {sum(skips.values())} skipped"
+                         + (f" ({why})" if why else "") + f"; {len(self.records[d])} samples (observations); "
+                         f"spacing {self.spacings[d]} m")
+        lines.append(f"  one epoch of the balanced mixture: {epoch_length(self)} samples (the smallest dataset's "
+                     f"{min(len(r) for r in self.records)} from each)")
+        return "\n".join(lines)
 
 
 def open_source(
@@ -133,12 +153,15 @@ def open_source(
         store = token_cache if isinstance(token_cache, token_cache_lib.TokenCache) \
             else token_cache_lib.TokenCache(token_cache)
         if store.index["image_size"] != cfg.image_size:
+            size = store.index["image_size"]
             raise InvalidInputError(
-                f"token cache {store.root} was encoded from {store.index['image_size']}px frames but "
-                f"SamplingConfig.image_size is {cfg.image_size}; rebuild the cache or match the config"
+                f"token cache {store.root} was encoded from {size} px frames (cache-tokens --image-size {size}) but "
+                f"data.image_size is {cfg.image_size}: set --set data.image_size={size}, or rebuild the cache with "
+                f"cache-tokens --image-size {cfg.image_size} into a new --out"
             )
-    all_trajs = []
+    all_trajs, skipped = [], []
     for name in datasets:
+        before = dict(log.counts)
         trajs = nwm_format.load_split(
             data_root, name, split, split_root=split_root, min_length=cfg.min_length, log=log
         )
@@ -152,7 +175,8 @@ def open_source(
                     log.handle(e)
             trajs = kept
         all_trajs.append(trajs)
-    return NavigationSource(list(datasets), all_trajs, spacing_list, store, cfg, log)
+        skipped.append({k: n - before.get(k, 0) for k, n in log.counts.items() if n > before.get(k, 0)})
+    return NavigationSource(list(datasets), all_trajs, spacing_list, store, cfg, log, skipped)
 
 
 def goal_offsets(rng: np.random.Generator, t: int, length: int, count: int, max_horizon: int) -> np.ndarray:

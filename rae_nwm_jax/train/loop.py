@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import signal
 import sys
@@ -94,6 +95,59 @@ def _nwm_source(config: dict, split: str):
                                 spacings=d["spacings"], policy=d["policy"])
 
 
+# The --set lines naming each data key the nwm source cannot train without (README's own-robot recipe).
+_REQUIRED_DATA = {"root": "--set data.root=DATA", "token_cache": "--set data.token_cache=CACHE",
+                  "datasets": "--set \"data.datasets=('mybot',)\""}
+
+
+def resolve_token_cache(config: dict) -> dict:
+    """``config`` with what the token cache decides: ``model.in_dim`` / ``model.grid`` left None take the
+    cache's token shape ``[L, D]`` (``L = grid^2``), a ``data.image_size`` of None the cache's frame size,
+    and ``data.normalized_tokens`` / ``data.encoder`` record the cache's normalization and encoder (eval,
+    plan, navigate and serve check their tokens against both). A ``data.source`` of ``nwm`` needs
+    ``data.root``, ``data.token_cache`` and ``data.datasets``; a set in_dim or grid that disagrees with
+    the cache, or a cache whose L is not a square, is an ``InvalidInputError`` naming both.
+    """
+    m, d = config["model"], config["data"]
+    unset = [k for k in ("in_dim", "grid") if m.get(k) is None]
+    if d.get("source") != "nwm":
+        if unset:
+            raise InvalidInputError(f"model.{' and model.'.join(unset)} None means \"from the token cache\", but "
+                                    f"data.source={d.get('source')!r} reads none: set them (--set model.in_dim=768 "
+                                    "--set model.grid=16) or train on a token cache (data.source='nwm')")
+        return config
+    missing = [k for k in _REQUIRED_DATA if not d.get(k)]
+    if missing:
+        raise InvalidInputError(f"data.{', data.'.join(missing)} not set: training on NWM-format data reads the data "
+                                "root, its token cache (`rae-nwm cache-tokens`) and the datasets to mix; add "
+                                + " ".join(_REQUIRED_DATA[k] for k in missing)
+                                + " (and --set \"data.spacings={'mybot': 0.31}\" for a dataset of your own)")
+    from rae_nwm_jax.data.token_cache import TokenCache
+
+    cache = TokenCache(d["token_cache"])
+    if "token_shape" not in cache.index:
+        raise InvalidInputError(f"token cache {cache.root} holds no tokens yet: run `rae-nwm cache-tokens --out "
+                                f"{cache.root}` to the end")
+    length, dim = cache.token_shape
+    grid = math.isqrt(length)
+    if grid * grid != length:
+        raise InvalidInputError(f"token cache {cache.root} holds {length} tokens of {dim} channels per frame, not a "
+                                f"square grid x grid (model.grid={m.get('grid')}): the world model takes a square "
+                                "patch grid; encode with a square --image-size")
+    for key, value, what in (("in_dim", dim, f"tokens of {dim} channels"),
+                             ("grid", grid, f"a {grid} x {grid} token grid ({length} tokens)")):
+        if m.get(key) is not None and m[key] != value:
+            raise InvalidInputError(f"model.{key}={m[key]} but token cache {cache.root} holds {what} per frame "
+                                    f"(token shape [{length}, {dim}]): set --set model.{key}=None (the cache's) or "
+                                    "train on a cache of the encoder this model is sized for")
+    size = d.get("image_size")
+    return {**config, "model": {**m, "in_dim": dim, "grid": grid},
+            # Recorded in every checkpoint's config: eval/plan/navigate/serve check their tokens against
+            # both (the RAE normalization, and the encoder the tokens came from).
+            "data": {**d, "image_size": cache.index["image_size"] if size is None else size,
+                     "normalized_tokens": cache.normalized, "encoder": cache.encoder}}
+
+
 def resolve_epochs(config: dict) -> dict:
     """With ``train.epochs`` set, ``num_steps`` (and a ``decay_steps`` of None) become ``epochs`` times
     the steps of one epoch of the training mixture, as the authors define their schedule
@@ -123,6 +177,8 @@ def nwm_iterator(config: dict, process_index: int, process_count: int, split: st
 
     d, t = config["data"], config["train"]
     source = _nwm_source(config, split)
+    if split == "train":
+        _say(source.summary(f"training ({d['split']} split)"))
     return pipeline.make_iterator(source, _per_host_batch(t["global_batch"], process_count), seed=int(d["seed"]),
                                   shuffle=split == "train", shard_index=process_index, shard_count=process_count,
                                   num_threads=int(d["num_threads"]), prefetch=int(d["prefetch"]),
@@ -292,6 +348,7 @@ def train(config: dict, workdir: str, *, model: tuple | None = None, teacher: tu
     second one is refused before anything is read, built or written, naming the process that holds it.
     """
     check_train_config(config)
+    config = resolve_token_cache(config)  # before the model is built: its token width and grid may come from here
     with _workdir_lock(workdir):
         return _train(config, workdir, model=model, teacher=teacher, data_fn=data_fn, devices=devices, hooks=hooks,
                       eval_fn=eval_fn)
@@ -320,13 +377,6 @@ def _workdir_lock(workdir: str):
 
 def _train(config: dict, workdir: str, *, model, teacher, data_fn, devices, hooks, eval_fn) -> dict:
     config = resolve_epochs(config)
-    if config["data"].get("source") == "nwm" and config["data"].get("token_cache"):
-        from rae_nwm_jax.data.token_cache import TokenCache
-
-        # Recorded in every checkpoint's config: eval/plan/navigate/serve check their tokens against
-        # both (the RAE normalization, and the encoder the tokens came from).
-        cache = TokenCache(config["data"]["token_cache"])
-        config = {**config, "data": {**config["data"], "normalized_tokens": cache.normalized, "encoder": cache.encoder}}
     tcfg, mcfg = config["train"], config["mesh"]
     mesh = shd.make_mesh(mcfg, devices)
     _check_grad_accum(tcfg, mesh)
