@@ -304,8 +304,8 @@ class TokenCache:
     @property
     def normalized(self) -> bool | None:
         """Whether the tokens are RAE-normalized (None: the index does not say, e.g. a test encoder)."""
-        if "normalized" in self.index:
-            return bool(self.index["normalized"])
+        if "normalized" in self.index:  # null: built without a statistics digest (e.g. a test encoder), unknown
+            return None if self.index["normalized"] is None else bool(self.index["normalized"])
         stats = self.index.get("encoder", {}).get("stats_sha256", ...)
         return None if stats is ... else stats is not None
 
