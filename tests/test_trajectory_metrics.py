@@ -124,6 +124,34 @@ def test_evaluate_planning_recovers_straight_paths(tmp_path):
     assert "| toy |" in paths["md"].read_text() and paths["plans"].stat().st_size > 1000
 
 
+def test_plan_metrics_in_metres_follow_each_problems_spacing(tmp_path):
+    # Two datasets' spacings (0.25 and 0.5 m per waypoint unit) in one evaluation: every problem's ATE,
+    # RPE and final position error in metres is its waypoint-unit value times its own trajectory's
+    # spacing (float32 metrics, rtol 1e-6); the yaw error has no metre twin. The report states the spacing.
+    import jax
+
+    from rae_nwm_jax.eval.planning import planning_baselines, write_planning_report
+    from rae_nwm_jax.eval.trajectories import Trajectory
+    from rae_nwm_jax.planning import CEMConfig, ControlPointPrior
+
+    rng = np.random.default_rng(1)
+    trajs = [Trajectory(f"t{i}", np.zeros((12, 1, 1), np.float32), np.cumsum(rng.normal(0.3, 0.1, (12, 2)), 0),
+                        rng.normal(0, 0.3, 12), spacing=s) for i, s in enumerate((0.25, 0.5))]
+    cfg = CEMConfig(horizon=4, trajectory="line")
+    base = planning_baselines(trajs, cfg, ControlPointPrior((0.01, 0.0, 0.0), (0.01, 0.01, 0.1)), jax.random.key(0),
+                              context=2, every=3)
+    per = base["random (prior sample)"]
+    spacing = np.repeat([0.25, 0.5], 3)  # starts t = 1, 4, 7 of each trajectory
+    for metric in ("ate", "rpe", "final_pos_err"):
+        np.testing.assert_allclose(per[f"{metric}_m"], per[metric] * spacing, rtol=1e-6)
+    assert "final_yaw_err_m" not in per and per["ate"].min() > 0
+    row = summarize({k: v for k, v in per.items() if k != "trajectory"})
+    paths = write_planning_report({"random": row}, tmp_path, spacing=0.25)
+    md = paths["md"].read_text()
+    assert "| planner | ate | rpe | final_pos_err | final_yaw_err | ate_m | rpe_m | final_pos_err_m |" in md
+    assert "spacing of 0.25 m per unit" in md and json.loads(paths["json"].read_text())["spacing"] == 0.25
+
+
 @pytest.mark.slow  # compiles the tiny CDiT-DH inside the planner
 def test_cli_plan_end_to_end(tmp_path, capsys):
     import jax
@@ -159,7 +187,14 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
     assert saved["problems"] == 3 and saved["cem"]["num_samples"] == 4 and saved["prior"] == {
         "mu": [0.01367, 0.0, 0.0], "sigma": [0.00117, 0.00625, 0.1]}  # recon's (DATASET_PRIORS)
     assert set(saved["metrics"]) == {"CEM + world model", "random (prior sample)", "prior mean"}
-    assert set(saved["metrics"]["CEM + world model"]) == {"ate", "rpe", "final_pos_err", "final_yaw_err", "score"}
+    assert set(saved["metrics"]["CEM + world model"]) == {"ate", "rpe", "final_pos_err", "final_yaw_err", "score",
+                                                          "ate_m", "rpe_m", "final_pos_err_m"}
+    for name, row in saved["metrics"].items():  # recon: 0.25 m per waypoint unit, stated with the table
+        np.testing.assert_allclose([row["ate_m"], row["rpe_m"], row["final_pos_err_m"]],
+                                   np.array([row["ate"], row["rpe"], row["final_pos_err"]]) * 0.25, rtol=1e-6)
+    assert saved["spacing"] == 0.25 and "spacing of 0.25 m per unit" in (out / "plan_metrics.md").read_text()
+    cem = saved["per_problem"]["CEM + world model"]
+    np.testing.assert_allclose(cem["ate_m"], np.asarray(cem["ate"]) * 0.25, rtol=1e-6)
     assert saved["sampler_shift"] is None  # the token shape's default grid
     with pytest.raises(SystemExit) as bad:  # a time-grid shift must be > 0: the user's mistake, exit 2
         main(["plan", "--checkpoint", str(tmp_path / "wm"), "--cache", str(tmp_path / "cache"), "--data", str(data),

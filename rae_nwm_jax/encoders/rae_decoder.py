@@ -161,6 +161,36 @@ def decode(cfg: RAEDecoderConfig, variables: dict, tokens: jax.Array) -> jax.Arr
     return jnp.clip(decode_unclamped(cfg, variables, tokens), 0.0, 1.0)
 
 
+def decoder_normalizes(variables: dict) -> bool:
+    """Whether the decoder un-normalizes its input, i.e. reads RAE-normalized tokens: it was converted
+    with latent statistics (``latent_var`` in its constants); without them :func:`decode` reads raw tokens."""
+    return "latent_var" in variables.get("constants", {})
+
+
+class DecoderNormalizationMismatch(InvalidInputError):
+    """Tokens RAE-normalized but a decoder that reads raw ones, or the other way round: every decoded
+    frame, and every image metric of it, would be wrong."""
+
+
+def check_decoder_normalization(variables: dict, tokens_normalized: bool | None, tokens: str, decoder: str,
+                                flag: str = "--ignore-decoder-normalization") -> None:
+    """Refuse a decoder whose input normalization (:func:`decoder_normalizes`) is not the tokens'
+    (``tokens_normalized``; None: unknown, nothing is checked). ``tokens`` and ``decoder`` name both
+    sides in the message (e.g. "token cache CACHE", "DEC"); ``flag`` is the opt-out."""
+    normalizes = decoder_normalizes(variables)
+    if tokens_normalized is None or bool(tokens_normalized) == normalizes:
+        return
+    if tokens_normalized:
+        raise DecoderNormalizationMismatch(
+            f"the tokens of {tokens} are RAE-normalized, but the decoder {decoder} was converted without latent "
+            "statistics (it decodes raw tokens): convert it with --stats (the statistics the tokens were normalized "
+            f"with: `rae-nwm convert rae-decoder model.pt OUT --stats stat.pt`), or pass {flag}")
+    raise DecoderNormalizationMismatch(
+        f"the tokens of {tokens} are raw (un-normalized), but the decoder {decoder} was converted with latent "
+        "statistics (it un-normalizes its input, so it reads RAE-normalized tokens): convert it without --stats, "
+        f"or pass {flag}")
+
+
 def init_rae_decoder(cfg: RAEDecoderConfig, key: jax.Array) -> dict:
     """Random-init variables ``{"params", "constants"}`` (constants: the sin-cos table only)."""
     return jax.jit(RAEDecoder(cfg).init)(key, jnp.zeros((1, cfg.grid * cfg.grid, cfg.in_dim), jnp.float32))

@@ -3,7 +3,8 @@
 A planning problem is a start frame ``t`` of a logged :class:`~rae_nwm_jax.eval.trajectories.Trajectory`:
 the context is frames ``t-C+1..t``, the goal is the frame ``cfg.horizon`` ahead, and a plan is
 scored against the poses the robot actually took (ATE, RPE, final position and yaw error,
-``trajectory_metrics``) in the start frame, in waypoint-spacing units. The CEM planner with the
+``trajectory_metrics``) in the start frame, in waypoint-spacing units, and the three distances also in
+metres (``ate_m``, ``rpe_m``, ``final_pos_err_m``: :func:`in_metres`). The CEM planner with the
 world model (:func:`evaluate_planning`) and the world-model-free baselines (:func:`planning_baselines`:
 one draw from the CEM prior, the prior's mean) are scored on the same problems;
 :func:`compare_planners` runs all three and :func:`write_planning_report` writes the table and a
@@ -32,6 +33,17 @@ from rae_nwm_jax.geometry import relative_pose
 from rae_nwm_jax.planning import trajectory_samplers as ts
 
 METRICS_NOTE = "ATE / RPE / final position error in waypoint-spacing units, final yaw error in rad."
+# The distances of trajectory_metrics and their names in metres.
+METRE_KEYS = {"ate": "ate_m", "rpe": "rpe_m", "final_pos_err": "final_pos_err_m"}
+
+
+def in_metres(metrics: dict, spacing) -> dict:
+    """``metrics`` (``trajectory_metrics``' per-problem arrays ``[M]``, or a row of their means) with
+    ``ate_m``, ``rpe_m`` and ``final_pos_err_m`` added after the others: each waypoint-unit distance
+    times ``spacing``, the metres per waypoint unit (docs/protocol.md#waypoint-spacing; a number, or
+    ``[M]``, one per problem's trajectory). ATE and RPE are root-mean-square distances, so they scale
+    with the spacing exactly like the final position error. Metrics it does not hold are left out."""
+    return {**metrics, **{m: metrics[k] * spacing for k, m in METRE_KEYS.items() if k in metrics}}
 
 
 def planning_starts(lengths: Sequence[int], horizon: int, context: int, every: int) -> np.ndarray:
@@ -204,6 +216,9 @@ def evaluate_planning(variables, trajectories, *, rollout_fn, cfg, prior: ts.Con
         for name, v in metrics.items():
             out.setdefault(name, []).append(v)
     out = {name: np.concatenate(v) for name, v in out.items()}
+    # Metres from each problem's own trajectory spacing, after the journal (whose batches hold the
+    # waypoint-unit metrics only).
+    out = in_metres(out, np.asarray([trajectories[j].spacing for j, _ in starts], np.float64))
     return PlanningRun(out, out.pop("trajectory"), out.pop("truth"), starts)
 
 
@@ -225,15 +240,17 @@ def planning_baselines(trajectories, cfg, prior: ts.ControlPointPrior, key, *, c
     """World-model-free plans on the problems of :func:`evaluate_planning`, scored the same way.
 
     "random (prior sample)": one draw from the CEM prior per problem (what CEM starts from);
-    "prior mean": the prior's mean candidate. Returns ``{name: {metric: [M], "trajectory": [M, H, 2]}}``.
+    "prior mean": the prior's mean candidate. Returns ``{name: {metric: [M], "trajectory": [M, H, 2]}}``
+    (the metrics in waypoint units and metres, as :func:`evaluate_planning`'s).
     """
     starts = _starts(trajectories, cfg, context, every, max_problems, starts)
     _, _, gt, gt_yaw = planning_batch(trajectories, starts, cfg.horizon, context)
+    spacing = np.asarray([trajectories[j].spacing for j, _ in starts], np.float64)
     mu, sigma = (jnp.broadcast_to(a, (len(starts), *a.shape)) for a in prior.arrays(cfg.num_control_points))
     out = {}
     for name, sig in (("random (prior sample)", sigma), ("prior mean", jnp.zeros_like(sigma))):
         xy, yaw = prior_sample_plans(key, mu, sig, horizon=cfg.horizon, motion=cfg.motion_prior)
-        out[name] = {**trajectory_metrics(xy, gt, yaw, gt_yaw), "trajectory": np.asarray(xy)}
+        out[name] = {**in_metres(trajectory_metrics(xy, gt, yaw, gt_yaw), spacing), "trajectory": np.asarray(xy)}
     return out
 
 
@@ -300,10 +317,18 @@ def per_problem(run: PlanningRun, label: str = "CEM + world model") -> dict:
 
 
 def write_planning_report(rows: dict[str, dict[str, float]], out_dir, *, title: str = "Planning (CEM)",
-                          run: PlanningRun | None = None, meta: dict | None = None) -> dict[str, Path]:
-    """``plan_metrics.{json,md}`` (one row per planner or dataset) and, with ``run``, ``plans.png``."""
-    paths = plots.write_report(out_dir, "plan_metrics", {"metrics": rows, **(meta or {})}, rows, title=title,
-                               intro=METRICS_NOTE, first_col="planner")
+                          run: PlanningRun | None = None, meta: dict | None = None,
+                          spacing: float | None = None) -> dict[str, Path]:
+    """``plan_metrics.{json,md}`` (one row per planner or dataset) and, with ``run``, ``plans.png``.
+    ``spacing``: the dataset's metres per waypoint unit, stated in the report (and as ``"spacing"`` in
+    the JSON) beside the metre columns of ``rows`` (:func:`in_metres`)."""
+    intro, results = METRICS_NOTE, {"metrics": rows, **(meta or {})}
+    if spacing is not None:
+        intro += (f" ate_m, rpe_m, final_pos_err_m: the same distances in metres, at the dataset's waypoint "
+                  f"spacing of {spacing:g} m per unit.")
+        results["spacing"] = spacing
+    paths = plots.write_report(out_dir, "plan_metrics", results, rows, title=title, intro=intro,
+                               first_col="planner")
     if run is not None:
         paths["plans"] = plot_plans(Path(out_dir) / "plans.png", run)
     return paths

@@ -23,6 +23,9 @@ ENCODER_HELP = ("go on when the tokens come from another encoder (config, weight
                 "world model's training tokens came from (by default an error when both are recorded)")
 NORM_HELP = ("go on when the tokens' RAE normalization differs from the one the world model was trained on "
              "(by default an error)")
+DECODER_NORM_HELP = ("go on when the decoder reads tokens normalized otherwise than the tokens (RAE-normalized "
+                     "tokens and a decoder converted without --stats, or raw tokens and one converted with them; "
+                     "by default an error, as every decoded frame would be wrong)")
 TRUST_HELP = ("open a PyTorch checkpoint with the full unpickler, which runs any code the file carries; "
               "by default only tensors and plain containers are read")
 TRAJECTORY_OPTIONS = {"choices": ("curve", "line"), "aliases": ("--traj-sampler",)}
@@ -75,6 +78,7 @@ class PlanJob:
     decoder: str | None = option(None, "RAE decoder folder (for --score lpips)")
     pixel_weights: str | None = option(None, "folder with torch/hub/checkpoints/alexnet-owt-7be5be79.pth and "
                                        "lpips/weights/v0.1/alex.pth (for --score lpips)")
+    ignore_decoder_normalization: bool = option(False, DECODER_NORM_HELP)
     batch: int = option(8, "planning problems per compiled call")
     max_problems: int | None = option(None, "stop after this many problems", type=count)
     seed: int = option(0, "random seed", any_int=True)
@@ -91,6 +95,7 @@ def run_plan(job: PlanJob) -> RunResult:
     from rae_nwm_jax.api import check_encoder, check_token_normalization, load_world_model
     from rae_nwm_jax.data import nwm_format
     from rae_nwm_jax.data.token_cache import TokenCache
+    from rae_nwm_jax.encoders.rae_decoder import check_decoder_normalization
     from rae_nwm_jax.eval.journal import Journal, variables_digest
     from rae_nwm_jax.eval.planning import (compare_planners, load_problem_trajectories, lpips_planning_score,
                                           per_problem, write_planning_report)
@@ -108,6 +113,11 @@ def run_plan(job: PlanJob) -> RunResult:
         problems = pl.read_problem_list(source)
         if split_root is not None and (split_dir / "traj_names.txt").is_file():
             outside = len(set(problems.names) - set(nwm_format.read_split(split_root, job.dataset, job.split)))
+    spacing = nwm_format.spacing_for(job.dataset, job.spacing, what="--spacing")
+    # The prior (a name or a fitted .json) is read, and fitted to the trajectory's control points, before
+    # anything is loaded.
+    prior = get_prior(job.prior or (job.dataset if job.dataset in DATASET_PRIORS else "default"))
+    prior.arrays(job.cem.num_control_points)
     score = lpips_planning_score(job.decoder, job.pixel_weights) if job.score == "lpips" else None
     wm = load_world_model(job.checkpoint, weights=job.weights, trust_checkpoint=job.trust_checkpoint)
     cache = TokenCache(job.cache)
@@ -115,7 +125,9 @@ def run_plan(job: PlanJob) -> RunResult:
         check_token_normalization(wm, cache.normalized, f"token cache {job.cache}")
     if not job.ignore_encoder:
         check_encoder(wm, cache.encoder, f"token cache {job.cache}")
-    prior = get_prior(job.prior or (job.dataset if job.dataset in DATASET_PRIORS else "default"))
+    if score is not None and not job.ignore_decoder_normalization:
+        check_decoder_normalization(score.variables["decoder"], *tokens_normalization(wm, cache.normalized,
+                                    f"token cache {job.cache}", job.checkpoint), job.decoder)
     if problems is None:
         starts = None
         trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, split_root=split_root,
@@ -139,13 +151,22 @@ def run_plan(job: PlanJob) -> RunResult:
             "problem_trajectories_outside_split": outside,
             "dataset": job.dataset, "split": job.split, "cem": dataclasses.asdict(job.cem),
             "prior": dataclasses.asdict(prior), "sampler": sampler.method, "sampler_steps": sampler.num_steps,
-            "sampler_shift": sampler.shift,
+            "sampler_shift": sampler.shift, "spacing": spacing,
             "seed": job.seed, "per_problem": per_problem(run)}
     paths = write_planning_report(rows, job.out, title=f"Planning (CEM), {job.dataset} {job.split}: "
-                                  f"{len(run.starts)} problems", run=run, meta=meta)
+                                  f"{len(run.starts)} problems", run=run, meta=meta, spacing=spacing)
     journal.finish()
     objects = {"run": run, "trajectories": trajs, "world_model": wm}
     return RunResult({"metrics": rows, **meta}, list(paths.values()), report_text(paths), objects)
+
+
+def tokens_normalization(wm, normalized: bool | None, source: str, checkpoint: str) -> tuple[bool | None, str]:
+    """``(normalized, name)`` of the tokens a decoder decodes (the world model's predictions): those of
+    ``source`` (a token cache or an encoder) when known, else the model's training tokens', else
+    ``(None, source)`` (unknown)."""
+    if normalized is None and wm.normalized_tokens is not None:
+        return wm.normalized_tokens, f"world model {checkpoint} (its training tokens)"
+    return normalized, source
 
 
 def report_text(paths: dict) -> str:
@@ -171,6 +192,7 @@ class EvalJob:
     encoder: str | None = option(None, "encoder folder: tokens without --cache, and re-encoding with --decoder")
     stats: str | None = option(None, "RAE latent statistics for --encoder")
     decoder: str | None = option(None, "RAE decoder folder: adds DINO distance of decoded, re-encoded frames")
+    ignore_decoder_normalization: bool = option(False, DECODER_NORM_HELP)
     pixel_weights: str | None = option(
         None, "folder with torch/hub/checkpoints/*.pth (AlexNet, Inception-v3, MiDaS dpt_large_384.pt), "
         "lpips/weights/v0.1/alex.pth, dreamsim/ and dinov2_vitb14/ (see eval.pixel_metrics); needs --decoder")
@@ -213,7 +235,7 @@ def run_eval(job: EvalJob) -> RunResult:
         raise InputError("--decoder needs --encoder to re-encode the decoded frames")
     if job.pixel_weights and not job.decoder:
         raise InputError("--pixel-weights needs --decoder (pixel metrics compare decoded frames)")
-    encoder = decode_fn = None
+    encoder = decode_fn = dec_vars = None
     wm = load_world_model(job.checkpoint, trust_checkpoint=job.trust_checkpoint)
     if job.encoder:
         from rae_nwm_jax.api import encoder_for
@@ -224,12 +246,6 @@ def run_eval(job: EvalJob) -> RunResult:
 
         dec_cfg, dec_vars = load_rae_decoder(job.decoder)
         decode_fn = lambda z: decode(dec_cfg, dec_vars, z)  # noqa: E731
-    image_metrics = feature_fns = None
-    if job.pixel_weights:
-        from rae_nwm_jax.api import load_encoder
-        from rae_nwm_jax.eval.pixel_metrics import load_metrics
-
-        image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics, load_encoder=load_encoder)
     from rae_nwm_jax.api import check_encoder, check_token_normalization
     from rae_nwm_jax.data.token_cache import TokenCache, encoder_identity
     from rae_nwm_jax.hub import resolve
@@ -237,16 +253,24 @@ def run_eval(job: EvalJob) -> RunResult:
     if job.cache is not None:
         cache = TokenCache(job.cache)
         tokens = cache.index  # what the journal's results depend on
-        if not job.ignore_normalization:
-            check_token_normalization(wm, cache.normalized, f"token cache {job.cache}")
-        if not job.ignore_encoder:
-            check_encoder(wm, cache.encoder, f"token cache {job.cache}")
+        normalized, source, identity = cache.normalized, f"token cache {job.cache}", cache.encoder
     else:
-        tokens = encoder_identity(resolve(job.encoder, "encoder"), job.stats)
-        if not job.ignore_normalization:
-            check_token_normalization(wm, encoder.raw_stats is not None, f"encoder {job.encoder}")
-        if not job.ignore_encoder:
-            check_encoder(wm, tokens, f"encoder {job.encoder}")
+        tokens = identity = encoder_identity(resolve(job.encoder, "encoder"), job.stats)
+        normalized, source = encoder.raw_stats is not None, f"encoder {job.encoder}"
+    if not job.ignore_normalization:
+        check_token_normalization(wm, normalized, source)
+    if not job.ignore_encoder:
+        check_encoder(wm, identity, source)
+    if dec_vars is not None and not job.ignore_decoder_normalization:
+        from rae_nwm_jax.encoders.rae_decoder import check_decoder_normalization
+
+        check_decoder_normalization(dec_vars, *tokens_normalization(wm, normalized, source, job.checkpoint), job.decoder)
+    image_metrics = feature_fns = None
+    if job.pixel_weights:
+        from rae_nwm_jax.api import load_encoder
+        from rae_nwm_jax.eval.pixel_metrics import load_metrics
+
+        image_metrics, feature_fns = load_metrics(job.pixel_weights, job.pixel_metrics, load_encoder=load_encoder)
     encode_fn = encoder.encode if encoder else None
     trajs = load_trajectories(job.data, job.dataset, job.split, cache=job.cache, encode_fn=encode_fn,
                               split_root=job.split_root, spacing=job.spacing)
@@ -259,6 +283,7 @@ def run_eval(job: EvalJob) -> RunResult:
     res = ol.evaluate_prediction(wm.apply_fn, wm.variables, trajs, jax.random.key(job.seed), cfg,
                                  decode_fn=decode_fn, encode_fn=encode_fn,
                                  image_metrics=image_metrics, feature_fns=feature_fns, journal=journal)
+    res["tokens_normalized"] = normalized  # what the report's header says the tokens are (None: unknown)
     paths = ol.write_prediction_report(res, job.out, title=f"Open-loop prediction, {job.dataset} {job.split} "
                                        "(DINO distance, token space)")
     journal.finish()
