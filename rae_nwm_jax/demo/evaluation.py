@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import time
 from pathlib import Path
@@ -102,6 +101,7 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
     from rae_nwm_jax.planning import CEMConfig, fit_prior
     from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob, run_eval, run_plan
     from rae_nwm_jax.runners.navigate import NavigateJob, run_navigate
+    from rae_nwm_jax.runners.notebook import write_demo_jobs
 
     timings = {}
 
@@ -153,8 +153,9 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
                "loss": plot_losses(ev.dir / "loss_curve.png", {"RAE-NWM (flow matching)": flow.dir,
                                                                "DINO-Reg": reg.dir}).name}
     first = {name: (by_seed[seeds[0]], sampler) for name, (by_seed, sampler) in models.items()}
-    # The exact runner jobs, so notebooks/evaluate_checkpoint.ipynb reproduces this report's numbers.
-    (ev.dir / "jobs.json").write_text(json.dumps(jobs, indent=1))
+    # The exact runner jobs, so notebooks/evaluate_checkpoint.ipynb reproduces this report's numbers; paths
+    # relative to the demo folder, so a copied one's jobs point into the copy.
+    write_demo_jobs(ev.dir / "jobs.json", jobs, ev.dir.parent)
     shutil.copy(ev.dir / "planning" / "plans.png", ev.dir / "plans.png")
     figures["plans"] = "plans.png"
     nav_cfg, nav_cem = navigation_settings(d)
