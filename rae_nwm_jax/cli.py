@@ -48,6 +48,8 @@ COMMANDS = {
               "seeded trajectory-level train/test split files of a dataset (as NoMaD's data_split.py)"),
     "cache-tokens": ("data", "CacheTokensJob", "run_cache_tokens",
                      "encode every frame of an NWM-format data root once into a token cache"),
+    "fit-prior": ("prior", "FitPriorJob", "run_fit_prior",
+                  "fit the CEM prior to a split's logged poses and write the prior .json that --prior takes"),
     "plan": ("evaluate", "PlanJob", "run_plan", "CEM planning evaluation on a split of cached tokens: ATE / RPE table"),
     "serve": ("serve", "ServeJob", "run_serve",
               "HTTP planning server: sessions send views and get CEM actions; concurrent steps share one call"),

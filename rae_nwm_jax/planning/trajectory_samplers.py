@@ -52,12 +52,15 @@ class ControlPointPrior:
         if mu.shape[0] != num_control_points:
             raise InvalidInputError(f"the CEM prior has {mu.shape[0]} control points but the trajectory uses "
                                     f"{num_control_points} (a per-point prior is fitted for one trajectory: "
-                                    "fit_prior(..., num_control_points=...))")
+                                    "`rae-nwm fit-prior --trajectory`, fit_prior(..., num_control_points=...))")
         return mu, sigma
 
-    def save(self, path) -> Path:
-        """Write ``{"mu": ..., "sigma": ...}`` as JSON (read back by :func:`get_prior`)."""
-        Path(path).write_text(json.dumps({"mu": np.asarray(self.mu).tolist(), "sigma": np.asarray(self.sigma).tolist()}))
+    def save(self, path, fit: dict | None = None) -> Path:
+        """Write ``{"mu": ..., "sigma": ...}`` as JSON (read back by :func:`get_prior`). ``fit``: how the
+        prior was fitted (JSON-able; ``rae-nwm fit-prior`` records its data, settings and the values in
+        metres), kept under ``"fit"``, which :func:`get_prior` does not read."""
+        rec = {"mu": np.asarray(self.mu).tolist(), "sigma": np.asarray(self.sigma).tolist()}
+        Path(path).write_text(json.dumps(rec if fit is None else {**rec, "fit": fit}))
         return Path(path)
 
 
