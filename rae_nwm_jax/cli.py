@@ -48,6 +48,8 @@ COMMANDS = {
               "seeded trajectory-level train/test split files of a dataset (as NoMaD's data_split.py)"),
     "cache-tokens": ("data", "CacheTokensJob", "run_cache_tokens",
                      "encode every frame of an NWM-format data root once into a token cache"),
+    "stats": ("data", "StatsJob", "run_stats",
+              "RAE latent statistics (per-position, per-channel mean and variance) of an encoder on a data root's frames"),
     "fit-prior": ("prior", "FitPriorJob", "run_fit_prior",
                   "fit the CEM prior to a split's logged poses and write the prior .json that --prior takes"),
     "plan": ("evaluate", "PlanJob", "run_plan", "CEM planning evaluation on a split of cached tokens: ATE / RPE table"),

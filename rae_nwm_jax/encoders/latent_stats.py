@@ -60,7 +60,7 @@ def to_token_layout(stat: np.ndarray, grid: tuple[int, int], dim: int) -> np.nda
         raise InvalidInputError(
             f"latent statistics have shape {stat.shape}, but the encoder gives a {h}x{w} grid of {dim} channels: "
             f"expected ({dim}, {h}, {w}) or ({dim},). Encode at the image size the statistics were computed at, "
-            "or recompute them with compute_stats."
+            "or compute them for this size with `rae-nwm stats --image-size`."
         )
     return einops.rearrange(stat, "d h w -> (h w) d")
 
@@ -75,26 +75,75 @@ def denormalize(z: jnp.ndarray, mean: jnp.ndarray, var: jnp.ndarray, eps: float 
     return z * jnp.sqrt(var + eps) + mean
 
 
+class StatsAccumulator:
+    """Per-element (token position x channel) mean and population variance of un-normalized tokens
+    ``[B, L, D]``, in one streaming pass over batches, in float64.
+
+    Welford's update merged batch by batch (Chan, Golub and LeVeque's pairwise formula): a batch of
+    ``n_b`` tokens with mean ``m_b`` and sum of squared deviations ``M2_b`` (both taken within the
+    batch, float64) joins the running ``(n_a, m_a, M2_a)`` as
+
+        n = n_a + n_b,   d = m_b - m_a,   m = m_a + d n_b / n,   M2 = M2_a + M2_b + d^2 n_a n_b / n,
+
+    and ``var = M2 / n`` (ddof 0, as numpy's ``var`` and the authors' ``stat.pt``). Not running sums of
+    ``x`` and ``x^2``: their ``E[x^2] - E[x]^2`` subtracts two numbers of size ``mean^2`` and so loses
+    ``(mean / std)^2`` of float64's precision on a channel whose mean is large next to its spread, which
+    the merge never forms; and, unlike a second pass, each token is seen once, so the frames are encoded
+    once and never stored. The result depends on the batching only at float64 rounding.
+    """
+
+    def __init__(self):
+        self.count = 0
+        self.mean: np.ndarray | None = None
+        self.m2: np.ndarray | None = None
+
+    def update(self, tokens) -> None:
+        """Add tokens ``[B, L, D]`` (B may be 0); every batch must have the first one's ``[L, D]``."""
+        z = np.asarray(tokens, np.float64)
+        if z.ndim != 3 or (self.mean is not None and z.shape[1:] != self.mean.shape):
+            want = "[B, L, D]" if self.mean is None else f"[B, {self.mean.shape[0]}, {self.mean.shape[1]}]"
+            raise InvalidInputError(f"latent statistics: expected tokens {want}, got {z.shape}")
+        n_b = z.shape[0]
+        if n_b == 0:
+            return
+        mean_b = z.mean(0)
+        m2_b = np.square(z - mean_b).sum(0)
+        if self.mean is None:
+            self.count, self.mean, self.m2 = n_b, mean_b, m2_b
+            return
+        n = self.count + n_b
+        delta = mean_b - self.mean
+        self.mean = self.mean + delta * (n_b / n)
+        self.m2 = self.m2 + m2_b + np.square(delta) * (self.count * n_b / n)
+        self.count = n
+
+    def result(self, grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean, var)`` float32 in the authors' ``[D, h, w]`` layout (``L = h*w`` row-major)."""
+        if self.count == 0:
+            raise InvalidInputError("latent statistics: no tokens were given")
+        if self.mean.shape[0] != grid[0] * grid[1]:
+            raise InvalidInputError(f"latent statistics: {self.mean.shape[0]} tokens per frame are not a "
+                                    f"{grid[0]}x{grid[1]} grid")
+        as_authors = lambda a: einops.rearrange(a, "(h w) d -> d h w", h=grid[0], w=grid[1]).astype(np.float32)
+        return as_authors(self.mean), as_authors(self.m2 / self.count)
+
+
 def compute_stats(token_batches, grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Per-element mean and (population) variance of tokens, returned in the authors' ``[D, h, w]`` layout.
 
-    ``token_batches`` yields un-normalized tokens ``[B, L, D]`` with ``L = h*w``; sums are kept in
-    float64 so the result does not depend on how the data was batched.
+    ``token_batches`` yields un-normalized tokens ``[B, L, D]`` with ``L = h*w``, accumulated by
+    :class:`StatsAccumulator` (float64, one pass). ``rae-nwm stats`` computes them from an encoder and a
+    data root's frames (``runners.data.run_stats``).
     """
-    count, total, total_sq = 0, None, None
+    acc = StatsAccumulator()
     for z in token_batches:
-        z = np.asarray(z, np.float64)
+        z = np.asarray(z)
         if z.ndim != 3 or z.shape[1] != grid[0] * grid[1]:
             raise InvalidInputError(f"compute_stats: expected tokens [B, {grid[0] * grid[1]}, D], got {z.shape}")
-        total = z.sum(0) if total is None else total + z.sum(0)
-        total_sq = (z * z).sum(0) if total_sq is None else total_sq + (z * z).sum(0)
-        count += z.shape[0]
-    if count == 0:
+        acc.update(z)
+    if acc.count == 0:
         raise InvalidInputError("compute_stats: no tokens were given")
-    mean = total / count
-    var = np.maximum(total_sq / count - mean * mean, 0.0)
-    as_authors = lambda a: einops.rearrange(a, "(h w) d -> d h w", h=grid[0], w=grid[1]).astype(np.float32)
-    return as_authors(mean), as_authors(var)
+    return acc.result(grid)
 
 
 def _squeeze_leading(a: np.ndarray) -> np.ndarray:
