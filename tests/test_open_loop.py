@@ -108,7 +108,7 @@ def test_logs_shorter_than_the_windows_are_refused_with_what_fits_and_the_flags(
         ol.evaluate_prediction(copy_apply, {}, trajs, jax.random.key(0), ol.PredictionConfig(sampler=REG))
     msg = str(e.value)
     assert "no horizon fits the test trajectories" in msg and "context (4 frames) + --window-frames 64" in msg
-    assert "no trajectory has 68 frames (the longest of the 2 trajectories has 20)" in msg
+    assert "no trajectory has 68 frames (2 test trajectories, the longest 20 frames)" in msg
     assert "at most 16 frames, e.g. horizons [4, 8, 16], rollouts [16]" in msg
     assert "--window-frames 16 --horizons 4 8 16 --rollouts 16" in msg and "--horizons, --rollouts and" in msg
     fits = ol.PredictionConfig(horizons=(4, 8, 16), rollout_lengths=(16,), window_frames=16, sampler=REG)

@@ -294,9 +294,10 @@ def _nothing_fits(trajs, cfg: PredictionConfig) -> str:
     room = longest - c  # future frames a window on the longest trajectory can hold after its context
     need = f"--window-frames {cfg.window_frames}" if cfg.window_frames is not None else "its own horizon"
     least = cfg.window_frames if cfg.window_frames is not None else min((*cfg.horizons, *cfg.rollout_lengths))
-    text = (f"no horizon fits the test trajectories: every window needs the context ({c} frames) + {need} "
-            f"(horizons {list(cfg.horizons)}, rollouts {list(cfg.rollout_lengths)}) and no trajectory has {c + least} "
-            f"frames (the longest of the {len(trajs)} trajectories has {longest})")
+    text = (f"no horizon fits the test trajectories: every window needs the context ({c} frame{'s' * (c != 1)}) + "
+            f"{need} (horizons {list(cfg.horizons)}, rollouts {list(cfg.rollout_lengths)}) and no trajectory has "
+            f"{c + least} frames ({len(trajs)} test trajector{'ies' if len(trajs) != 1 else 'y'}, the longest "
+            f"{longest} frames)")
     if room < 1:
         return text + ", which leaves no future frame after the context: evaluate longer trajectories"
     step = FPS if 1 in cfg.rollout_fps else 1  # a 1 fps rollout composes 4 frames per step
