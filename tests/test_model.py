@@ -193,7 +193,9 @@ def test_all_configs_build():
     for name in names:
         config = load_config(name)
         if "model" in config:
-            config_from_dict(config, name)
+            # in_dim / grid None are the token cache's (small_cpu, filled when training starts)
+            sized = {k: 16 for k in ("in_dim", "grid") if k in config["model"] and config["model"][k] is None}
+            config_from_dict({**config, "model": {**config["model"], **sized}}, name)
     assert config_from_dict(load_config("ablation_scheduled_gate")).conditioning == "scheduled_gate"
     assert not config_from_dict(load_config("ablation_no_ddt_head")).use_ddt_head
     with pytest.raises(FileNotFoundError, match="tiny_cpu"):
