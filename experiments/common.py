@@ -47,16 +47,15 @@ def demo_nav_prior(demo) -> str:
 
 
 def demo_jobs(demo):
-    """A finished demo's recorded open-loop and planning jobs (``eval/jobs.json``) and its seeds."""
+    """A finished demo's recorded open-loop and planning jobs (``eval/jobs.json``, its paths resolved
+    against the demo folder by ``runners.notebook.demo_jobs``) and its seeds."""
     import json
 
-    from rae_nwm_jax.options import job_from_dict
-    from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob
+    from rae_nwm_jax.runners.notebook import demo_jobs as recorded_jobs
 
     demo = Path(demo)
-    jobs = json.loads((demo / "eval" / "jobs.json").read_text())
     seeds = json.loads((demo / "metrics.json").read_text())["seeds"]
-    return job_from_dict(EvalJob, jobs["eval"]), job_from_dict(PlanJob, jobs["plan"]), seeds
+    return (*recorded_jobs(demo), seeds)
 
 
 def t_interval(xs) -> tuple[float, float]:

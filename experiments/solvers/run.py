@@ -108,15 +108,13 @@ def main():
     from rae_nwm_jax.eval import open_loop as ol
     from rae_nwm_jax.eval.planning import evaluate_planning
     from rae_nwm_jax.eval.trajectories import load_trajectories
-    from rae_nwm_jax.options import job_from_dict
     from rae_nwm_jax.planning import WorldModelRollout, get_prior
-    from rae_nwm_jax.runners.evaluate import EvalJob, PlanJob
+    from rae_nwm_jax.runners.notebook import demo_jobs
 
     demo = Path(args.demo)
     m = common.machine({"demo": args.demo})
     common.print_machine(m)
-    jobs = json.loads((demo / "eval" / "jobs.json").read_text())
-    ev, pj = job_from_dict(EvalJob, jobs["eval"]), job_from_dict(PlanJob, jobs["plan"])
+    ev, pj = demo_jobs(demo)
     seeds = args.seeds or json.loads((demo / "metrics.json").read_text())["seeds"]
     if args.checkpoint:
         models = dict.fromkeys(seeds, load_world_model(args.checkpoint))
