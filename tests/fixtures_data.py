@@ -50,8 +50,12 @@ def jpeg(arr) -> bytes:
     return buf.getvalue()
 
 
-def write_bag(path, ros2: bool):
-    """ROS1: CompressedImage on SCAND's /image_raw/compressed; ROS2 (MCAP): raw bgr8 Image, red stripes."""
+def write_bag(path, ros2: bool, topics: dict | None = None, compressed: bool | None = None, scale: int = 1):
+    """ROS1: CompressedImage on SCAND's /image_raw/compressed; ROS2 (MCAP): raw bgr8 Image, red stripes.
+
+    ``topics``: ``{"odom": name, "image": name}`` instead of those; ``compressed``: CompressedImage
+    (JPEG) frames in either format (default: ROS1 only); ``scale``: frames ``scale`` times larger
+    (32x24 by default; 5 gives a 160x120 camera)."""
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
@@ -59,7 +63,8 @@ def write_bag(path, ros2: bool):
     stamp = lambda t: T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9)  # noqa: E731
     header = lambda t: T["std_msgs/msg/Header"](**({} if ros2 else {"seq": 0}), stamp=stamp(t), frame_id="base")  # noqa: E731
     vec = lambda: T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)  # noqa: E731
-    odom_t, image_t = "nav_msgs/msg/Odometry", "sensor_msgs/msg/Image" if ros2 else "sensor_msgs/msg/CompressedImage"
+    compressed = not ros2 if compressed is None else compressed
+    odom_t, image_t = "nav_msgs/msg/Odometry", "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
     serialize = ts.serialize_cdr if ros2 else ts.serialize_ros1
     msgs = []
     for t in ODOM_TIMES:
@@ -72,12 +77,13 @@ def write_bag(path, ros2: bool):
             twist=T["geometry_msgs/msg/Twist"](linear=vec(), angular=vec()), covariance=np.zeros(36)))
         msgs.append((t, "odom", serialize(msg, odom_t)))
     for k, t in enumerate(IMAGE_TIMES):
-        if ros2:  # bgr8 bytes (0, 0, 255): red stripes once decoded to RGB; the corrupt one is truncated
+        if not compressed:  # bgr8 bytes (0, 0, 255): red stripes once decoded to RGB; the corrupt one is truncated
             data = stripes(k, on=(0, 0, 255)).reshape(-1)[: 100 if k == CORRUPT else None]
             msg = T[image_t](header=header(t), height=24, width=32, encoding="bgr8", is_bigendian=0, step=96,
                              data=data)
         else:
-            data = b"\xff\xd8 not a jpeg" if k == CORRUPT else jpeg(stripes(k))
+            big = stripes(k).repeat(scale, 0).repeat(scale, 1)
+            data = b"\xff\xd8 not a jpeg" if k == CORRUPT else jpeg(big)
             msg = T[image_t](header=header(t), format="jpeg", data=np.frombuffer(data, np.uint8))
         msgs.append((t, "image", serialize(msg, image_t)))
     if ros2:
@@ -88,8 +94,8 @@ def write_bag(path, ros2: bool):
         from rosbags.rosbag1 import Writer
 
         writer = Writer(path)
-    topics = {"odom": "/wheel/odom" if ros2 else "/odom", "image": "/front/image_raw" if ros2 else
-              "/image_raw/compressed"}
+    topics = topics or {"odom": "/wheel/odom" if ros2 else "/odom", "image": "/front/image_raw" if ros2 else
+                        "/image_raw/compressed"}
     with writer:
         conns = {k: writer.add_connection(topics[k], {"odom": odom_t, "image": image_t}[k], typestore=ts)
                  for k in topics}

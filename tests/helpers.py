@@ -1,6 +1,7 @@
 """Small helpers shared by several test files (imported as ``helpers``; pytest puts tests/ on the path)."""
 
 import contextlib
+import shutil
 
 import jax
 import numpy as np
@@ -69,3 +70,22 @@ def mounted_tmpfs(path, size: str = "1m", readonly: bool = False):
         yield path
     finally:
         subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+COMMIT = "0123456789abcdef0123456789abcdef01234567"  # the commit every cached test repo is at
+
+
+def cache_hub_repo(cache, repo, entries, commit=COMMIT):
+    """A repo in the cache layout huggingface_hub reads: ``models--org--name/{refs/main, snapshots/<commit>/}``;
+    ``entries``: name in the repo ("" for its root) -> a local file or folder copied there."""
+    base = cache / f"models--{repo.replace('/', '--')}"
+    (base / "refs").mkdir(parents=True, exist_ok=True)
+    (base / "refs" / "main").write_text(commit)
+    snap = base / "snapshots" / commit
+    for name, src in entries.items():
+        if src.is_dir():
+            shutil.copytree(src, snap / name, dirs_exist_ok=True)
+        else:
+            (snap / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, snap / name)
+    return snap

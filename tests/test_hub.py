@@ -21,25 +21,7 @@ from rae_nwm_jax.encoders.encoder import Encoder
 from rae_nwm_jax.encoders.rae_decoder import load_rae_decoder
 from rae_nwm_jax.errors import InputError
 from fixtures_torch import cdit_state_dict, make_hf_model, save_torch_decoder
-
-COMMIT = "0123456789abcdef0123456789abcdef01234567"
-
-
-def _cache_repo(cache, repo, entries, commit=COMMIT):
-    """A repo in the cache layout huggingface_hub reads: ``models--org--name/{refs/main, snapshots/<commit>/}``;
-    ``entries``: name in the repo ("" for its root) -> a local file or folder copied there."""
-    base = cache / f"models--{repo.replace('/', '--')}"
-    (base / "refs").mkdir(parents=True, exist_ok=True)
-    (base / "refs" / "main").write_text(commit)
-    snap = base / "snapshots" / commit
-    for name, src in entries.items():
-        if src.is_dir():
-            shutil.copytree(src, snap / name, dirs_exist_ok=True)
-        else:
-            (snap / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, snap / name)
-    return snap
-
+from helpers import COMMIT, cache_hub_repo
 
 def _sha256(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -65,15 +47,15 @@ def built(tmp_path_factory):
     assert main(["convert", "rae-decoder", str(root / "dec_src" / "model.pt"), str(root / "dec"), "--config",
                  str(root / "dec_src" / "decoder_config.json"), "--license", "mit"]) == 0
     cache = root / "cache"
-    _cache_repo(cache, "org/wm", {"": root / "wm"})
-    _cache_repo(cache, "org/bundle", {"dinov2": root / "hf", "decoder": root / "dec",
+    cache_hub_repo(cache, "org/wm", {"": root / "wm"})
+    cache_hub_repo(cache, "org/bundle", {"dinov2": root / "hf", "decoder": root / "dec",
                                       "raw/ckpt.pt": root / "src" / "ckpt.pt"})
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("HF_HUB_CACHE", str(cache))
         mp.setenv("HF_HUB_OFFLINE", "1")
         assert main(["convert", "raenwm", "hf://org/bundle/raw/ckpt.pt", str(root / "wm_from_hub")]) == 0
         assert main(["convert", "dinov2", "hf://org/bundle/dinov2", str(root / "enc")]) == 0
-    _cache_repo(cache, "org/enc", {"": root / "enc"})
+    cache_hub_repo(cache, "org/enc", {"": root / "enc"})
     return root
 
 

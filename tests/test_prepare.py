@@ -4,8 +4,6 @@ a stop; then a prepared dataset through cache-tokens, train, eval and plan with 
 
 import io
 import json
-import math
-import os
 import shutil
 
 import numpy as np
@@ -225,64 +223,3 @@ def test_split_cli_and_the_authors_split_folders(prepared, tmp_path, capsys):
     assert cli.main(argv) == 2 and "pass --force" in capsys.readouterr().err
     assert cli.main([*argv, "--force"]) == 0
     assert {s: nf.read_split(root / "data_splits", "scand", s) for s in splits} == splits  # same seed, same split
-
-
-# ------------------------------------------------------------------------ prepared -> trained
-
-
-def _random_encoder(folder, hidden=32, image_size=28):
-    """A randomly initialised 1-layer DINOv2-with-registers folder (2x2 patches), no transformers needed."""
-    import jax
-
-    from rae_nwm_jax.encoders import dinov2
-    from rae_nwm_jax.encoders.encoder import save_converted
-
-    hf = {"model_type": "dinov2_with_registers", "hidden_size": hidden, "num_hidden_layers": 1,
-          "num_attention_heads": 2, "mlp_ratio": 2, "patch_size": 14, "image_size": image_size,
-          "num_register_tokens": 4, "layer_norm_eps": 1e-6, "hidden_act": "gelu", "layerscale_value": 1.0}
-    cfg = dinov2.DinoV2Config.from_hf(hf)
-    shapes = jax.eval_shape(lambda: dinov2.DinoV2(cfg).init(
-        jax.random.key(0), np.zeros((1, image_size, image_size, 3), np.float32))["params"])
-    rng = np.random.default_rng(0)
-    params = jax.tree.map(lambda s: (0.3 * rng.normal(size=s.shape)).astype(np.float32), shapes)
-    save_converted(folder, json.dumps(hf), params)
-
-
-@pytest.mark.slow
-def test_prepared_data_flows_through_cache_train_eval_plan(prepared, tmp_path):
-    # The README's "your own data and robot" commands at toy sizes: RECON files and a custom robot's bag.
-    raw = tmp_path / "raw"
-    raw.mkdir()
-    for i in range(3):
-        write_recon(raw / f"jackal_{i}_0_r00.hdf5", 24, seed=i)
-    data = tmp_path / "data"
-    shutil.copytree(prepared / "mybot", data / "mybot")  # `prepare rosbag --dataset custom` above
-    run = lambda *argv: cli.main([str(a) for a in argv])  # noqa: E731
-    assert run("prepare", "recon", raw, data / "recon") == 0
-    assert run("split", data, "--dataset", "recon", "--train-fraction", "0.67") == 0  # 3 files: 2 train, 1 test
-    # One bag cut into 3 pieces: split by piece (whole recordings cannot be split).
-    assert run("split", data, "--dataset", "mybot", "--train-fraction", "0.67", "--unit", "trajectory") == 0
-    _random_encoder(tmp_path / "enc")
-    assert run("cache-tokens", "--data", data, "--encoder", tmp_path / "enc", "--out", tmp_path / "cache",
-               "--image-size", "28", "--unnormalized", "--batch", "8") == 0
-    # The paper's config, shrunk: a 1-layer CDiT-DH on 2x2 tokens, one epoch.
-    tiny = {"model": {"in_dim": 32, "grid": 2, "hidden": 32, "depth": 1, "heads": 2, "head_hidden": 32,
-                      "head_depth": 1, "head_heads": 2, "fourier_dim": 16, "context": 1, "dtype": "float32"},
-            "train": {"epochs": 1, "progress": False, "tensorboard": False, "eval_every": 0},
-            "data": {"image_size": 28, "max_horizon": 4, "num_threads": 0, "prefetch": 0}}
-    sets = [f"{sec}.{k}={v}" for sec, kv in tiny.items() for k, v in kv.items()] + [
-        f"data.root={data}", f"data.token_cache={tmp_path / 'cache'}", "data.datasets=('recon', 'mybot')",
-        "data.spacings={'mybot': 0.25}", "data.policy=skip"]
-    assert run("train", "--config", "rae_nwm_b", "--workdir", tmp_path / "run",
-               *[x for s in sets for x in ("--set", s)]) == 0
-    assert os.listdir(tmp_path / "run" / "checkpoints")
-    common = ["--checkpoint", tmp_path / "run", "--cache", tmp_path / "cache", "--data", data]
-    assert run("eval", *common, "--dataset", "recon", "--out", tmp_path / "ev", "--horizons", "4", "--rollouts", "1",
-               "--window-frames", "4", "--max-windows", "2", "--sampler-steps", "1") == 0
-    ev = json.loads((tmp_path / "ev" / "open_loop.json").read_text())
-    assert ev["windows"]["direct 4"] == 2 and math.isfinite(ev["direct"]["4"]["dino"]["mean"])
-    assert run("plan", *common, "--dataset", "mybot", "--spacing", "0.25", "--out", tmp_path / "pl", "--samples", "4",
-               "--elites", "2", "--horizon", "4", "--stride", "4", "--max-problems", "1", "--sampler-steps", "1",
-               "--batch", "1") == 0
-    plan = json.loads((tmp_path / "pl" / "plan_metrics.json").read_text())
-    assert plan["problems"] == 1 and all(math.isfinite(v) for v in plan["metrics"]["CEM + world model"].values())
