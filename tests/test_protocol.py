@@ -21,10 +21,13 @@ from helpers import tiny_encode
 def test_paper_recipe_trains_on_recon_sacson_scand_for_50_epochs():
     # Authors' config/raenwm.yaml: datasets recon, sacson, scand (no tartan_drive / go_stanford);
     # train.py decays the LR linearly over epochs (50) x len(loader).
+    # Their datasets.py gives a trajectory shorter than context + horizon no samples (an empty range),
+    # so the recipe runs on their splits as they are: skipped and counted here, not a stop.
     for name in ("rae_nwm_b", "paper_recipe"):
         cfg = load_config(name)
         assert cfg["data"]["datasets"] == ["recon", "sacson", "scand"]
         assert cfg["train"]["epochs"] == 50 and cfg["train"]["decay_steps"] is None
+        assert cfg["data"]["policy"] == "skip"
 
 
 def test_epochs_define_the_run_and_the_decay(tmp_path):

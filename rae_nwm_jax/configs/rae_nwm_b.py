@@ -84,7 +84,9 @@ def get_config():
             "max_horizon": 64,
             "image_size": 224,  # frames are center-cropped to 4:3 and resized to this before encoding
             "seed": 0,
-            "policy": "error",
+            # The authors' splits hold trajectories shorter than context + max_horizon frames: their
+            # dataset gives those no samples; "skip" does the same and counts them ("error" stops).
+            "policy": "skip",
             "num_threads": 4,
             "prefetch": 8,
             "num_workers": 0,
