@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from rae_nwm_jax import kernels as kernel_choice
+from rae_nwm_jax import precision as precision_choice
 from rae_nwm_jax.encoders.dinov2 import RAE_IMAGE_SIZE
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 from rae_nwm_jax.flow.rollout import predict, predict_direct, rollout
@@ -32,16 +33,17 @@ from rae_nwm_jax.model import store
 from rae_nwm_jax.model.world_model import CDiTDH, WorldModelConfig, condition_outputs, init_world_model
 
 
-def apply_fn_for(cfg: WorldModelConfig, kernels: str | None = None):
-    """One ``CDiTDH(cfg, kernels).apply`` object per config and kernel choice (None: the current one,
-    ``rae_nwm_jax.kernels``): jitted callers take it as a static argument, so reusing the same object
-    is what lets them reuse their compilation."""
-    return _apply_fn(cfg, kernel_choice.resolve(kernels))
+def apply_fn_for(cfg: WorldModelConfig, kernels: str | None = None, precision: str | None = None):
+    """One ``CDiTDH(cfg, kernels, precision).apply`` object per config, kernel choice and precision
+    (None: the current one, ``rae_nwm_jax.kernels``, ``rae_nwm_jax.precision``): jitted callers take
+    it as a static argument, so reusing the same object is what lets them reuse their compilation,
+    and another choice is another object, so another compilation."""
+    return _apply_fn(cfg, kernel_choice.resolve(kernels), precision_choice.resolve(precision))
 
 
 @functools.lru_cache(maxsize=None)
-def _apply_fn(cfg: WorldModelConfig, kernels: str):
-    return CDiTDH(cfg, kernels).apply
+def _apply_fn(cfg: WorldModelConfig, kernels: str, precision: str):
+    return CDiTDH(cfg, kernels, precision).apply
 
 
 @functools.partial(jax.jit, static_argnums=0)

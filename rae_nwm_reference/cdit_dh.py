@@ -5,6 +5,12 @@ Channels-first call ``f(x_t [N,D,h,w], t [N], y [N,3], x_cond [N,C,D,h,w], rel_t
 Module names reproduce the reference state-dict keys exactly (``x_embedder.proj`` is a 1x1 conv,
 ``cttn`` an ``nn.MultiheadAttention(add_bias_kv=True)``, ``adaLN_modulation.1``, ``dyn_fuse.1/.3``...).
 Only the learned-gate conditioning of the reference code is implemented.
+
+Run under ``torch.autocast(device, torch.bfloat16)`` it also gives the authors' bf16 numerics
+(docs/protocol.md#precision): self-attention is ``F.scaled_dot_product_attention``, as the authors'
+``NormAttention``, and the token embedders' ``flatten(2).transpose(1, 2)`` leaves the residual
+streams as strided views, as timm's ``PatchEmbed`` in their model does, which decides how torch's
+``at::linear`` rounds the bias of the layers that read them.
 """
 
 from __future__ import annotations
@@ -117,7 +123,10 @@ class Attention(nn.Module):
         n, length, d = x.shape
         q, k, v = self.qkv(x).reshape(n, length, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
         q, k = rope(q), rope(k)
-        a = torch.softmax((q @ k.transpose(-1, -2)) * (d // self.heads) ** -0.5, dim=-1) @ v
+        # The fused path of RAE's NormAttention (fused_attn=True), which the authors' blocks use: under
+        # autocast RoPE's float32 tables promote q and k, so they are cast back to v's dtype, and the
+        # fused kernel keeps the logits in float32 (an explicit softmax would get bf16 logits).
+        a = F.scaled_dot_product_attention(q.to(v.dtype), k.to(v.dtype), v)
         return self.proj(a.transpose(1, 2).reshape(n, length, d))
 
 

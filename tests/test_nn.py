@@ -11,6 +11,7 @@ import torch
 from rae_nwm_jax.nn.attention import CrossAttention, SelfAttention
 from rae_nwm_jax.nn.embeddings import GaussianFourierEmbedder, sincos_2d_table
 from rae_nwm_jax.nn.norms import RMSNorm, layer_norm_no_affine
+from rae_nwm_jax.nn.policy import Policy
 from rae_nwm_jax.nn.rope import apply_rope, rope_2d_tables
 from rae_nwm_jax.nn.swiglu import SwiGLU, swiglu_hidden
 
@@ -185,7 +186,7 @@ def test_gaussian_fourier_embedder():
 
 
 def test_bf16_attention_runs_in_bf16_with_float32_softmax():
-    attn = SelfAttention(2, dtype=jnp.bfloat16)
+    attn = SelfAttention(2, Policy("bfloat16"))
     x = jax.random.normal(jax.random.key(0), (1, 16, 32))
     rope = rope_2d_tables(4, 16)
     variables = attn.init(jax.random.key(1), x, rope)

@@ -5,6 +5,9 @@ for any ViT size and any input size that is a multiple of the patch size: its co
 Hugging Face ``config.json``), the modules and the parameter checks. The RAE preprocessing and the
 ``Encoder`` wrapper are in ``encoders.encoder``, the resizing in ``encoders.resize``.
 
+Precision (docs/protocol.md#precision): ``DinoV2(cfg, policy)`` computes in float32 by default, or
+under the rules of torch's bf16 autocast (``nn.policy``) as the authors run transformers' model.
+
 Output modes: ``"rae"`` patch tokens ``[B, L, D]`` after the final LayerNorm *without* its affine,
 CLS and registers dropped (optionally RAE-normalized with ``latent_stats``); ``"hf"``
 ``last_hidden_state`` ``[B, 1+R+L, D]``; ``"cls"`` the CLS row of ``last_hidden_state`` ``[B, D]``.
@@ -25,6 +28,9 @@ import numpy as np
 
 from rae_nwm_jax.encoders.resize import resample_position_embeddings
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
+from rae_nwm_jax.nn.attention import scaled_dot_product
+from rae_nwm_jax.nn.dense import Dense, PatchConv
+from rae_nwm_jax.nn.policy import FLOAT32, Policy
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -166,18 +172,19 @@ def _layer_norm(eps: float, name: str | None = None, affine: bool = True) -> nn.
 
 class _Embeddings(nn.Module):
     cfg: DinoV2Config
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, pixels: jnp.ndarray) -> jnp.ndarray:
         """ImageNet-normalized pixels ``[B, H, W, C]`` -> ``[B, 1+R+L, D]``: CLS, registers, patches."""
         cfg, d = self.cfg, self.cfg.hidden_size
-        p = cfg.patch_size
-        conv = nn.Conv(d, (p, p), strides=(p, p), padding="VALID", kernel_init=_trunc_init, name="patch_embeddings")
+        conv = PatchConv(d, cfg.patch_size, self.policy, kernel_init=_trunc_init, name="patch_embeddings")
         x = conv(pixels)
         b, h, w, _ = x.shape
         x = einops.rearrange(x, "b h w d -> b (h w) d")
         cls = self.param("cls_token", _trunc_init, (1, 1, d))
         pos = self.param("position_embeddings", _trunc_init, (1, 1 + cfg.pos_grid**2, d))
+        # Under autocast the bf16 patches meet the float32 CLS token: concatenation promotes, as torch's cat.
         x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, d)), x], axis=1)
         # Positions go to [CLS, patches] before the registers are inserted; registers get none.
         x = x + resample_position_embeddings(pos, (h, w), cfg.antialias_pos_embed, cfg.pos_interpolation_offset)
@@ -189,33 +196,38 @@ class _Embeddings(nn.Module):
 
 class _Attention(nn.Module):
     cfg: DinoV2Config
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         """Multi-head self-attention over ``x [B, N, D]``, scale head_dim^-0.5, no mask."""
-        cfg = self.cfg
+        cfg, policy = self.cfg, self.policy
         heads = cfg.num_attention_heads
-        dense = functools.partial(nn.Dense, cfg.hidden_size, use_bias=cfg.qkv_bias, kernel_init=_trunc_init)
+        dense = functools.partial(Dense, cfg.hidden_size, policy, use_bias=cfg.qkv_bias, kernel_init=_trunc_init)
         split = lambda t: einops.rearrange(t, "b n (h k) -> b n h k", h=heads)
         q, k, v = (split(dense(name=n)(x)) for n in ("query", "key", "value"))
-        logits = jnp.einsum("bqhk,bnhk->bhqn", q, k) * (cfg.hidden_size // heads) ** -0.5
-        out = jnp.einsum("bhqn,bnhk->bqhk", jax.nn.softmax(logits, axis=-1), v)
+        if policy.autocast:  # transformers' default attention is torch's scaled_dot_product_attention
+            out = scaled_dot_product(q, k, v, "xla", policy)
+        else:
+            logits = jnp.einsum("bqhk,bnhk->bhqn", q, k) * (cfg.hidden_size // heads) ** -0.5
+            out = jnp.einsum("bhqn,bnhk->bqhk", jax.nn.softmax(logits, axis=-1), v)
         out = einops.rearrange(out, "b n h k -> b n (h k)")
-        return nn.Dense(cfg.hidden_size, kernel_init=_trunc_init, name="output")(out)
+        return Dense(cfg.hidden_size, policy, kernel_init=_trunc_init, name="output")(out)
 
 
 class _Mlp(nn.Module):
     cfg: DinoV2Config
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         """``fc2(act(fc1(x)))``, or for ViT-g ``weights_out(silu(gate) * up)`` with ``[gate; up] = weights_in(x)``."""
-        cfg = self.cfg
-        dense = functools.partial(nn.Dense, kernel_init=_trunc_init)
+        cfg, policy = self.cfg, self.policy
+        dense = functools.partial(Dense, policy=policy, kernel_init=_trunc_init)
         if cfg.use_swiglu_ffn:
             gate, up = jnp.split(dense(2 * cfg.mlp_hidden, name="weights_in")(x), 2, axis=-1)
-            return dense(cfg.hidden_size, name="weights_out")(jax.nn.silu(gate) * up)
-        h = ACTIVATIONS[cfg.hidden_act](dense(cfg.mlp_hidden, name="fc1")(x))
+            return dense(cfg.hidden_size, name="weights_out")(policy.act(jax.nn.silu, gate) * up)
+        h = policy.act(ACTIVATIONS[cfg.hidden_act], dense(cfg.mlp_hidden, name="fc1")(x))
         return dense(cfg.hidden_size, name="fc2")(h)
 
 
@@ -230,27 +242,33 @@ class _LayerScale(nn.Module):
 
 class _Layer(nn.Module):
     cfg: DinoV2Config
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        """``x += ls1 * Attn(norm1(x)); x += ls2 * MLP(norm2(x))`` on ``[B, N, D]``."""
-        cfg, eps = self.cfg, self.cfg.layer_norm_eps
-        x = x + _LayerScale(cfg, name="layer_scale1")(_Attention(cfg, name="attention")(_layer_norm(eps, "norm1")(x)))
-        return x + _LayerScale(cfg, name="layer_scale2")(_Mlp(cfg, name="mlp")(_layer_norm(eps, "norm2")(x)))
+        """``x += ls1 * Attn(norm1(x)); x += ls2 * MLP(norm2(x))`` on ``[B, N, D]``.
+
+        The residual stream stays float32 under autocast too: the bf16 attention and MLP outputs meet
+        the float32 LayerScale weights, so the norms (float32 in either list) see float32."""
+        cfg, eps, p = self.cfg, self.cfg.layer_norm_eps, self.policy
+        x = x + _LayerScale(cfg, name="layer_scale1")(_Attention(cfg, p, name="attention")(_layer_norm(eps, "norm1")(x)))
+        return x + _LayerScale(cfg, name="layer_scale2")(_Mlp(cfg, p, name="mlp")(_layer_norm(eps, "norm2")(x)))
 
 
 class DinoV2(nn.Module):
-    """DINOv2 (with or without registers) on ImageNet-normalized pixels ``[B, H, W, C]``."""
+    """DINOv2 (with or without registers) on ImageNet-normalized pixels ``[B, H, W, C]``; ``policy``
+    (``nn.policy``): float32, or torch's bf16 autocast rules."""
 
     cfg: DinoV2Config
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, pixels: jnp.ndarray, mode: str = "hf") -> jnp.ndarray:
         """``mode="hf"``: ``last_hidden_state [B, 1+R+L, D]``; ``"cls"``: ``[B, D]``;
         ``"rae"``: patch tokens ``[B, L, D]`` after a LayerNorm without affine (RAE's encoder output)."""
-        x = _Embeddings(self.cfg, name="embeddings")(pixels)
+        x = _Embeddings(self.cfg, self.policy, name="embeddings")(pixels)
         for i in range(self.cfg.num_hidden_layers):
-            x = _Layer(self.cfg, name=f"layer_{i}")(x)
+            x = _Layer(self.cfg, self.policy, name=f"layer_{i}")(x)
         final_norm = _layer_norm(self.cfg.layer_norm_eps, "layernorm")
         if mode == "rae":
             plain = _layer_norm(self.cfg.layer_norm_eps, affine=False)(x)

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rae_nwm_jax import precision as precision_choice
 from rae_nwm_jax.encoders import latent_stats
 from rae_nwm_jax.encoders.dinov2 import (
     IMAGENET_MEAN,
@@ -33,6 +34,7 @@ from rae_nwm_jax.encoders.resize import resize_bicubic
 from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError
 from rae_nwm_jax.folders import MARKER, Provenance, folder_kind, read_folder, save_folder
 from rae_nwm_jax.hub import resolve
+from rae_nwm_jax.nn.policy import policy_for
 
 
 def preprocess(images: jnp.ndarray, image_size: int | None) -> jnp.ndarray:
@@ -47,11 +49,19 @@ def preprocess(images: jnp.ndarray, image_size: int | None) -> jnp.ndarray:
     return (images - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "mode", "image_size"))
-def encode_images(params, stats, images, *, cfg: DinoV2Config, mode: str, image_size: int | None):
+def encode_images(params, stats, images, *, cfg: DinoV2Config, mode: str, image_size: int | None,
+                  precision: str | None = None):
     """Images ``[B, H, W, 3]`` in [0, 1] -> tokens (see ``DinoV2``); ``stats = (mean, var)`` each
-    ``[L|1, D]`` RAE-normalizes ``"rae"`` tokens, ``None`` leaves them as they are."""
-    out = DinoV2(cfg).apply({"params": params}, preprocess(images, image_size), mode=mode)
+    ``[L|1, D]`` RAE-normalizes ``"rae"`` tokens, ``None`` leaves them as they are. ``precision``: a
+    ``rae_nwm_jax.precision`` choice (None: the current one, read here, outside the compiled function)."""
+    return _encode_images(params, stats, images, cfg=cfg, mode=mode, image_size=image_size,
+                          precision=precision_choice.resolve(precision))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "mode", "image_size", "precision"))
+def _encode_images(params, stats, images, *, cfg: DinoV2Config, mode: str, image_size: int | None, precision: str):
+    # Preprocessing and normalization stay float32 under autocast: torch's interpolate is not on its lists.
+    out = DinoV2(cfg, policy_for(precision)).apply({"params": params}, preprocess(images, image_size), mode=mode)
     if stats is not None:
         out = latent_stats.normalize(out, *stats)
     return out
@@ -64,7 +74,10 @@ class Encoder:
     them at their own size, which must then be a multiple of ``patch_size``. ``stats`` (RAE
     ``(mean, var)`` in the authors' ``[D, h, w]`` layout) normalize ``"rae"`` tokens.
     ``matmul_precision`` (a ``jax.default_matmul_precision`` value) defaults to float32 matmuls so
-    tokens match the PyTorch encoder on accelerators too; ``"default"`` trades that for speed.
+    tokens match the PyTorch encoder on accelerators too; ``"default"`` trades that for speed. The
+    ``rae_nwm_jax.precision`` choice in effect at each :meth:`encode` call picks float32 or torch's
+    bf16 autocast (docs/protocol.md#precision); under autocast the ViT's matmuls take bf16 operands
+    at their native precision and ``matmul_precision`` applies to the float32 resizes only.
     """
 
     def __init__(
@@ -131,7 +144,7 @@ class Encoder:
     def encode(self, images, mode: str = "rae") -> jnp.ndarray:
         """Images ``[B, H, W, 3]`` float in [0, 1] -> ``[B, L, D]`` (rae) | ``[B, 1+R+L, D]`` (hf) | ``[B, D]`` (cls).
 
-        Compiled once per (input shape, mode) and reused.
+        Compiled once per (input shape, mode, ``rae_nwm_jax.precision`` choice) and reused.
         """
         if mode not in MODES:
             raise InvalidInputError(f"mode {mode!r} is not one of {MODES}")

@@ -12,8 +12,10 @@ import jax.numpy as jnp
 
 from rae_nwm_jax.nn.adaln import modulate
 from rae_nwm_jax.nn.attention import SelfAttention
+from rae_nwm_jax.nn.dense import Dense
 from rae_nwm_jax.nn.init import zero_init
 from rae_nwm_jax.nn.norms import RMSNorm, layer_norm_no_affine
+from rae_nwm_jax.nn.policy import FLOAT32, Policy
 from rae_nwm_jax.nn.swiglu import SwiGLU
 
 
@@ -23,18 +25,18 @@ class HeadBlock(nn.Module):
 
     heads: int
     mlp_hidden: int
-    dtype: jnp.dtype = jnp.float32
+    policy: Policy = FLOAT32
     kernels: str = "xla"
 
     @nn.compact
     def __call__(self, h: jax.Array, z: jax.Array, rope: tuple[jax.Array, jax.Array]) -> jax.Array:
-        dim = h.shape[-1]
-        mod = nn.Dense(6 * dim, dtype=self.dtype, name="adaLN_modulation_1", **zero_init())(nn.silu(z))
+        dim, p = h.shape[-1], self.policy
+        mod = Dense(6 * dim, p, name="adaLN_modulation_1", **zero_init())(p.act(nn.silu, z))
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = jnp.split(mod, 6, axis=-1)
-        a = modulate(RMSNorm(name="norm1")(h), shift_msa, scale_msa)
-        h = h + gate_msa * SelfAttention(self.heads, self.dtype, self.kernels, name="attn")(a, rope)
-        a = modulate(RMSNorm(name="norm2")(h), shift_mlp, scale_mlp)
-        return h + gate_mlp * SwiGLU(self.mlp_hidden, self.dtype, name="mlp")(a)
+        a = modulate(RMSNorm(policy=p, name="norm1")(h), shift_msa, scale_msa)
+        h = h + gate_msa * SelfAttention(self.heads, p, self.kernels, name="attn")(a, rope)
+        a = modulate(RMSNorm(policy=p, name="norm2")(h), shift_mlp, scale_mlp)
+        return h + gate_mlp * SwiGLU(self.mlp_hidden, p, name="mlp")(a)
 
 
 class FinalLayer(nn.Module):
@@ -45,11 +47,12 @@ class FinalLayer(nn.Module):
     """
 
     out_dim: int
-    dtype: jnp.dtype = jnp.float32
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, h: jax.Array, cond: jax.Array) -> jax.Array:
-        mod = nn.Dense(2 * h.shape[-1], dtype=self.dtype, name="adaLN_modulation_1", **zero_init())(nn.silu(cond))
+        p = self.policy
+        mod = Dense(2 * h.shape[-1], p, name="adaLN_modulation_1", **zero_init())(p.act(nn.silu, cond))
         shift, scale = jnp.split(mod, 2, axis=-1)
-        h = modulate(layer_norm_no_affine(h, 1e-6), shift, scale)
-        return nn.Dense(self.out_dim, dtype=self.dtype, name="linear", **zero_init())(h)
+        h = modulate(layer_norm_no_affine(h, 1e-6, p), shift, scale)
+        return Dense(self.out_dim, p, name="linear", **zero_init())(h)

@@ -25,8 +25,10 @@ from rae_nwm_jax.errors import InvalidInputError, UnknownKeyError
 from rae_nwm_jax.model import conditioning as cond_lib
 from rae_nwm_jax.model.cdit import CDiTBlock, TokenEmbedder
 from rae_nwm_jax.model.ddt_head import FinalLayer, HeadBlock
+from rae_nwm_jax.nn.dense import Dense
 from rae_nwm_jax.nn.embeddings import GaussianFourierEmbedder, sincos_2d_table
 from rae_nwm_jax.nn.init import linear_init
+from rae_nwm_jax.nn.policy import policy_for
 from rae_nwm_jax.nn.rope import rope_2d_tables
 from rae_nwm_jax.nn.swiglu import swiglu_hidden
 
@@ -39,7 +41,8 @@ class WorldModelConfig:
 
     ``dtype`` is the compute dtype ("float32" or "bfloat16"); parameters are always float32.
     ``remat`` recomputes each block's activations in the backward pass (less memory, same numbers).
-    Which kernels run the layers is not part of the model: see ``rae_nwm_jax.kernels``.
+    Which kernels run the layers is not part of the model (``rae_nwm_jax.kernels``), nor is torch's
+    bf16 autocast, which replaces ``dtype``'s rules when chosen (``rae_nwm_jax.precision``).
     """
 
     in_dim: int = 768
@@ -87,49 +90,50 @@ class WorldModelConfig:
     def tokens(self) -> int:
         return self.grid * self.grid
 
-    @property
-    def compute_dtype(self) -> jnp.dtype:
-        return DTYPES[self.dtype]
-
 
 class CDiTDH(nn.Module):
     """Conditional DiT backbone with cross-attention to the context, plus the DDT head.
 
-    ``kernels``: ``rae_nwm_jax.kernels`` choice, fixed when the module is built (None: the current one).
+    ``kernels``: ``rae_nwm_jax.kernels`` choice; ``precision``: ``rae_nwm_jax.precision`` choice
+    (``"bf16_autocast"``: torch's bf16 autocast rules, else ``cfg.dtype``'s); each fixed when the module
+    is built (None: the current one).
     """
 
     cfg: WorldModelConfig
     kernels: str | None = None
+    precision: str | None = None
 
     def setup(self):
-        cfg, dt = self.cfg, self.cfg.compute_dtype
+        cfg = self.cfg
         kn = kernel_choice.resolve(self.kernels)
+        self.policy = p = policy_for(self.precision, cfg.dtype)
         table = sincos_2d_table(cfg.hidden, cfg.grid)
         self.pos_embed = self.variable(
             "constants", "pos_embed", lambda: jnp.broadcast_to(jnp.asarray(table), (cfg.context + 1, cfg.tokens, cfg.hidden))
         )
-        self.x_embedder = TokenEmbedder(cfg.hidden, dt)
-        self.t_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, dt)
-        self.time_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, dt)
-        self.y_embedder = cond_lib.ActionEmbedder(cfg.hidden, cfg.fourier_dim, dt)
+        self.x_embedder = TokenEmbedder(cfg.hidden, p)
+        self.t_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, p)
+        self.time_embedder = GaussianFourierEmbedder(cfg.hidden, cfg.fourier_dim, p)
+        self.y_embedder = cond_lib.ActionEmbedder(cfg.hidden, cfg.fourier_dim, p)
         if cfg.conditioning in ("learned_gate", "scheduled_gate"):
-            self.dyn_fuse_1 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
-            self.dyn_fuse_3 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
+            self.dyn_fuse_1 = Dense(cfg.hidden, p, **linear_init())
+            self.dyn_fuse_3 = Dense(cfg.hidden, p, **linear_init())
         if cfg.conditioning == "learned_gate":
-            self.dyn_gate_1 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
+            self.dyn_gate_1 = Dense(cfg.hidden, p, **linear_init())
         if cfg.conditioning == "mlp":
-            self.cond_mlp_1 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
-            self.cond_mlp_3 = nn.Dense(cfg.hidden, dtype=dt, **linear_init())
+            self.cond_mlp_1 = Dense(cfg.hidden, p, **linear_init())
+            self.cond_mlp_3 = Dense(cfg.hidden, p, **linear_init())
         block_cls, head_cls = (nn.remat(CDiTBlock), nn.remat(HeadBlock)) if cfg.remat else (CDiTBlock, HeadBlock)
-        self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), dt, kn) for _ in range(cfg.depth)]
+        self.blocks = [block_cls(cfg.heads, swiglu_hidden(cfg.hidden, cfg.mlp_ratio), p, kn) for _ in range(cfg.depth)]
         if cfg.use_ddt_head:
-            self.x_embedder_head = TokenEmbedder(cfg.head_hidden, dt)
-            self.head_projector = nn.Dense(cfg.head_hidden, dtype=dt, **linear_init())
+            self.x_embedder_head = TokenEmbedder(cfg.head_hidden, p)
+            # Fed by the backbone's stream, a strided tensor in the authors' torch (nn.policy).
+            self.head_projector = Dense(cfg.head_hidden, p, torch_layer="strided_linear", **linear_init())
             self.head_blocks = [
-                head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), dt, kn)
+                head_cls(cfg.head_heads, swiglu_hidden(cfg.head_hidden, cfg.head_mlp_ratio), p, kn)
                 for _ in range(cfg.head_depth)
             ]
-        self.final_layer = FinalLayer(cfg.in_dim, dt)
+        self.final_layer = FinalLayer(cfg.in_dim, p)
 
     def condition(self, t: jax.Array, y: jax.Array, rel_t: jax.Array) -> cond_lib.GlobalCondition:
         """``t [N]``, ``y [N, 3]``, ``rel_t [N]`` -> ``GlobalCondition`` (t_emb, c_dyn, g, c), each ``[N, D]``."""
@@ -139,7 +143,8 @@ class CDiTDH(nn.Module):
             if hasattr(self, name)
         }
         return cond_lib.global_condition(
-            self.cfg.conditioning, t, self.t_embedder(t), self.y_embedder(y), self.time_embedder(rel_t), layers
+            self.cfg.conditioning, t, self.t_embedder(t), self.y_embedder(y), self.time_embedder(rel_t), layers,
+            self.policy,
         )
 
     def __call__(self, x_t: jax.Array, t: jax.Array, y: jax.Array, x_cond: jax.Array, rel_t: jax.Array) -> jax.Array:
@@ -149,7 +154,8 @@ class CDiTDH(nn.Module):
         check_inputs(cfg, x_t, t, y, x_cond, rel_t)
         n = x_t.shape[0]
         pos = self.pos_embed.value
-        # Residual streams stay float32 (as under torch autocast); the layers compute in cfg.dtype.
+        # The backbone's residual stream is float32 under every policy: the embedded tokens meet the
+        # float32 position table (torch's promotion does the same under autocast).
         x = self.x_embedder(x_t).astype(jnp.float32) + pos[cfg.context]
         ctx = self.x_embedder(x_cond).astype(jnp.float32) + pos[: cfg.context]
         ctx = ctx.reshape(n, cfg.context * cfg.tokens, cfg.hidden)
@@ -161,8 +167,8 @@ class CDiTDH(nn.Module):
 
         if not cfg.use_ddt_head:
             return self.final_layer(x, cond.c[:, None, :]).astype(jnp.float32)
-        z = self.head_projector(nn.silu(x + cond.t_emb[:, None, :].astype(jnp.float32)))
-        h = self.x_embedder_head(x_t).astype(jnp.float32)
+        z = self.head_projector(self.policy.act(nn.silu, x + cond.t_emb[:, None, :].astype(jnp.float32)))
+        h = self.policy.residual(self.x_embedder_head(x_t))
         head_rope = rope_2d_tables(cfg.grid, cfg.head_hidden // cfg.head_heads, cfg.rope_theta)
         for block in self.head_blocks:
             h = block(h, z, head_rope)
@@ -170,7 +176,8 @@ class CDiTDH(nn.Module):
 
 
 def condition_outputs(cfg: WorldModelConfig, variables: dict, t, y, rel_t) -> cond_lib.GlobalCondition:
-    """Gate analysis (supplement D): ``(t_emb, c_dyn, g, c)``, each ``[N, D]``, for ``t, rel_t [N]``, ``y [N, 3]``."""
+    """Gate analysis (supplement D): ``(t_emb, c_dyn, g, c)``, each ``[N, D]``, for ``t, rel_t [N]``, ``y [N, 3]``
+    (at the current ``rae_nwm_jax.precision``)."""
     return CDiTDH(cfg, "xla").apply(variables, t, y, rel_t, method="condition")
 
 
@@ -205,7 +212,7 @@ def dummy_inputs(cfg: WorldModelConfig, n: int = 1) -> tuple[jax.Array, ...]:
 
 def init_world_model(cfg: WorldModelConfig, key: jax.Array) -> dict:
     """Reference initialization -> ``{"params": ..., "constants": ...}`` (the untrained model gives v = 0)."""
-    variables = jax.jit(CDiTDH(cfg, "xla").init)(key, *dummy_inputs(cfg))
+    variables = jax.jit(CDiTDH(cfg, "xla", "float32").init)(key, *dummy_inputs(cfg))
     return {"params": variables["params"], "constants": variables["constants"]}
 
 

@@ -8,7 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rae_nwm_jax.nn.dense import Dense
 from rae_nwm_jax.nn.init import embedder_init
+from rae_nwm_jax.nn.policy import FLOAT32, Policy
 
 
 def sincos_1d(dim: int, pos: np.ndarray) -> np.ndarray:
@@ -49,12 +51,12 @@ class GaussianFourierEmbedder(nn.Module):
 
     hidden: int
     fourier_dim: int = 256
-    dtype: jnp.dtype = jnp.float32
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, s: jax.Array) -> jax.Array:
         w = self.variable(
             "constants", "W", lambda: jax.random.normal(self.make_rng("params"), (self.fourier_dim,), jnp.float32)
         ).value
-        h = nn.Dense(self.hidden, dtype=self.dtype, name="mlp_0", **embedder_init())(gaussian_fourier_features(s, w))
-        return nn.Dense(self.hidden, dtype=self.dtype, name="mlp_2", **embedder_init())(nn.silu(h))
+        h = Dense(self.hidden, self.policy, name="mlp_0", **embedder_init())(gaussian_fourier_features(s, w))
+        return Dense(self.hidden, self.policy, name="mlp_2", **embedder_init())(self.policy.act(nn.silu, h))

@@ -1,7 +1,7 @@
 """Normalization layers (docs/protocol.md#transition-model): RMSNorm with a learned weight, affine-free LayerNorm.
 
-Both compute in float32 whatever the input dtype and cast the result back, as the reference does
-under bf16 autocast.
+Both compute in float32 whatever the input dtype; the dtype of the result is the policy's
+(``nn.policy``, docs/protocol.md#precision): the input's without autocast, torch's under bf16 autocast.
 """
 
 from __future__ import annotations
@@ -9,6 +9,8 @@ from __future__ import annotations
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from rae_nwm_jax.nn.policy import FLOAT32, Policy
 
 
 class RMSNorm(nn.Module):
@@ -18,18 +20,19 @@ class RMSNorm(nn.Module):
     """
 
     eps: float = 1e-6
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         weight = self.param("weight", nn.initializers.ones, (x.shape[-1],), jnp.float32)
         x32 = x.astype(jnp.float32)
         normed = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
-        return (normed * weight).astype(x.dtype)
+        return self.policy.rms_norm_result(normed, x, weight)
 
 
-def layer_norm_no_affine(x: jax.Array, eps: float = 1e-6) -> jax.Array:
+def layer_norm_no_affine(x: jax.Array, eps: float = 1e-6, policy: Policy = FLOAT32) -> jax.Array:
     """Plain LayerNorm over the last axis of ``[..., D]`` (``elementwise_affine=False``), in float32."""
     x32 = x.astype(jnp.float32)
     mean = jnp.mean(x32, axis=-1, keepdims=True)
     var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
-    return ((x32 - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
+    return policy.layer_norm_result((x32 - mean) * jax.lax.rsqrt(var + eps), x)

@@ -6,7 +6,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from rae_nwm_jax.nn.dense import Dense
 from rae_nwm_jax.nn.init import linear_init
+from rae_nwm_jax.nn.policy import FLOAT32, Policy
 
 
 def swiglu_hidden(dim: int, mlp_ratio: float) -> int:
@@ -15,12 +17,17 @@ def swiglu_hidden(dim: int, mlp_ratio: float) -> int:
 
 
 class SwiGLU(nn.Module):
-    """``[..., D] -> [..., D]``; params ``w12`` (D -> 2H) and ``w3`` (H -> D), both with bias."""
+    """``[..., D] -> [..., D]``; params ``w12`` (D -> 2H) and ``w3`` (H -> D), both with bias.
+
+    ``w12`` reads a residual stream, which the authors' torch holds as a strided view, ``w3`` a fresh
+    product: torch rounds their bias additions differently under autocast (``Policy.linear``).
+    """
 
     hidden: int
-    dtype: jnp.dtype = jnp.float32
+    policy: Policy = FLOAT32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        a, b = jnp.split(nn.Dense(2 * self.hidden, dtype=self.dtype, name="w12", **linear_init())(x), 2, axis=-1)
-        return nn.Dense(x.shape[-1], dtype=self.dtype, name="w3", **linear_init())(nn.silu(a) * b)
+        w12 = Dense(2 * self.hidden, self.policy, name="w12", torch_layer="strided_linear", **linear_init())
+        a, b = jnp.split(w12(x), 2, axis=-1)
+        return Dense(x.shape[-1], self.policy, name="w3", **linear_init())(self.policy.act(nn.silu, a) * b)
