@@ -18,6 +18,7 @@ import sys
 
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.kernels import KERNELS  # imports no jax
+from rae_nwm_jax.precision import PRECISIONS  # imports no jax
 
 # name -> (runner module, job class, runner function, help); "group sub" names a sub-subcommand. A module
 # is one of rae_nwm_jax.runners unless its name is a full dotted path.
@@ -81,7 +82,7 @@ def _chosen(argv: list[str]) -> str | None:
     for a in argv:
         if skip:
             skip = False
-        elif a == "--kernels":
+        elif a in ("--kernels", "--precision"):
             skip = True
         elif not a.startswith("-"):
             words.append(a)
@@ -109,6 +110,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--kernels", choices=KERNELS, default=None,
                         help="attention kernels (default $RAE_NWM_JAX_KERNELS, else xla): cudnn = cuDNN's fused "
                              "attention on a GPU for bf16")  # fmt: skip
+    parser.add_argument("--precision", choices=PRECISIONS, default=None,
+                        help="encoder and world-model precision (default $RAE_NWM_JAX_PRECISION, else float32): "
+                             "bf16_autocast = torch's bf16 autocast on CUDA, as the authors ran; bf16_autocast_cpu = "
+                             "torch's CPU autocast")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
     groups = {}
     for name, (_, _, _, help_) in COMMANDS.items():
@@ -127,7 +132,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rae_nwm_jax import kernels, options
+    from rae_nwm_jax import kernels, options, precision
 
     # transformers serves only configuration classes here; its "PyTorch was not found" advice is noise.
     os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
@@ -137,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         job = options.from_args(_job_class(args.chosen), args)
         run = getattr(_module(module), runner)
-        with kernels.use(args.kernels or kernels.current()):
+        with kernels.use(args.kernels or kernels.current()), precision.use(args.precision or precision.current()):
             result = run(job)
     except InputError as e:
         print(f"rae-nwm {args.chosen}: error: {e}", file=sys.stderr)

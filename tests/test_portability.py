@@ -3,7 +3,8 @@
 One velocity evaluation, a few-step prediction, one CEM iteration and one training step of the tiny
 model, exported with ``platforms=["cuda"]`` and ``["tpu"]`` under the default kernel choice: each
 succeeds and its module holds no custom call at all (so none that only a CPU runs). The cuDNN
-opt-in is picked per lowering platform.
+opt-in is picked per lowering platform. The bf16 autocast precision (``rae_nwm_jax.precision``)
+exports the same way: the velocity, a CEM iteration and the encoder.
 """
 
 import re
@@ -15,6 +16,8 @@ import optax
 import pytest
 
 from rae_nwm_jax import kernels
+from rae_nwm_jax.encoders import dinov2
+from rae_nwm_jax.encoders.encoder import encode_images
 from rae_nwm_jax.api import apply_fn_for
 from rae_nwm_jax.configs import load_config
 from rae_nwm_jax.flow.rollout import predict
@@ -71,6 +74,23 @@ def test_default_path_exports_for_accelerators_without_cpu_custom_calls(platform
         exported = jax.export.export(fn, platforms=[platform])(*args)
         assert exported.platforms == (platform,), name
         assert not _custom_calls(exported), f"{name}: the {platform} module calls {_custom_calls(exported)}"
+
+
+@pytest.mark.parametrize("platform", ["cuda", "tpu"])
+def test_bf16_autocast_exports_for_accelerators_without_custom_calls(platform):
+    """--precision bf16_autocast: the velocity and a CEM iteration of the tiny model, and a tiny
+    encoder's tokens, export with no custom call, and their modules compute in bf16."""
+    jobs = _jobs(apply_fn_for(CFG, precision="bf16_autocast"))
+    enc_cfg = dinov2.DinoV2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, num_register_tokens=4,
+                                  model_type="dinov2_with_registers")
+    params = jax.tree.map(lambda a: _spec(*a.shape), dinov2.param_shapes(enc_cfg))
+    encode = jax.jit(lambda p, im: encode_images(p, None, im, cfg=enc_cfg, mode="rae", image_size=56,
+                                                 precision="bf16_autocast"))
+    for name, (fn, args) in {"velocity": jobs["velocity"], "CEM iteration": jobs["CEM iteration"],
+                             "encoder": (encode, (params, _spec(2, 64, 64, 3)))}.items():
+        exported = jax.export.export(fn, platforms=[platform])(*args)
+        assert not _custom_calls(exported), f"{name}: the {platform} module calls {_custom_calls(exported)}"
+        assert "bf16" in exported.mlir_module(), name
 
 
 def test_cudnn_opt_in_is_chosen_per_lowering_platform():
