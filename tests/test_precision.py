@@ -31,7 +31,7 @@ from rae_nwm_jax.model.store import save_world_model
 from rae_nwm_jax.model.world_model import CDiTDH, config_from_dict
 from rae_nwm_jax.nn.attention import PackedInProjection, scaled_dot_product
 from rae_nwm_jax.nn.norms import RMSNorm, layer_norm_no_affine
-from rae_nwm_jax.nn.policy import Policy, policy_for
+from rae_nwm_jax.nn.policy import policy_for
 from rae_nwm_jax.planning.cem import CEMConfig, WorldModelRollout, cem_plan
 from rae_nwm_jax.planning.trajectory_samplers import get_prior
 

@@ -32,7 +32,7 @@ from rae_nwm_jax.nn.policy import policy_for
 from rae_nwm_jax.nn.rope import rope_2d_tables
 from rae_nwm_jax.nn.swiglu import swiglu_hidden
 
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+DTYPES = ("float32", "bfloat16")  # the compute dtypes; nn.policy.Policy applies them
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +76,7 @@ class WorldModelConfig:
         if self.conditioning not in cond_lib.CONDITIONING_KINDS:
             raise InvalidInputError(f"WorldModelConfig.conditioning={self.conditioning!r}; choose one of {cond_lib.CONDITIONING_KINDS}")
         if self.dtype not in DTYPES:
-            raise InvalidInputError(f"WorldModelConfig.dtype={self.dtype!r}; choose one of {tuple(DTYPES)}")
+            raise InvalidInputError(f"WorldModelConfig.dtype={self.dtype!r}; choose one of {DTYPES}")
         for width, heads, what in [(self.hidden, self.heads, ""), (self.head_hidden, self.head_heads, "head_")]:
             if width % heads or (width // heads) % 4:
                 raise InvalidInputError(
