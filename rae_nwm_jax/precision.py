@@ -22,41 +22,11 @@ command line reads ``PRECISIONS``).
 
 from __future__ import annotations
 
-import contextlib
-import os
-
-from rae_nwm_jax.errors import ConfigError
+from rae_nwm_jax.runtime_choice import RuntimeChoice
 
 PRECISIONS = ("float32", "bf16_autocast", "bf16_autocast_cpu")
 ENV = "RAE_NWM_JAX_PRECISION"
 
-_stack: list[str] = []
-
-
-def check(choice: str) -> str:
-    if choice not in PRECISIONS:
-        raise ConfigError(f"precision {choice!r}; choose one of {PRECISIONS} (--precision, ${ENV} or precision.use)")
-    return choice
-
-
-def current() -> str:
-    """The precision in effect here (see the module docstring)."""
-    if _stack:
-        return _stack[-1]
-    return check(os.environ.get(ENV, "float32") or "float32")
-
-
-def resolve(choice: str | None) -> str:
-    """``choice`` checked, or :func:`current` for None."""
-    return current() if choice is None else check(choice)
-
-
-@contextlib.contextmanager
-def use(choice: str):
-    """Build models and encode with ``choice`` inside the block:
-    ``with precision.use("bf16_autocast"): wm.predict(...)``."""
-    _stack.append(check(choice))
-    try:
-        yield
-    finally:
-        _stack.pop()
+_CHOICE = RuntimeChoice("precision", PRECISIONS, ENV, "--precision")
+check, current, resolve = _CHOICE.check, _CHOICE.current, _CHOICE.resolve
+use = _CHOICE.use  # ``with precision.use("bf16_autocast"): wm.predict(...)`` builds and encodes in bf16

@@ -49,7 +49,7 @@ LAYERS = (
     # small utilities anyone may import; they import nothing above them (configs/ are data: presets
     # and their loader)
     {"errors", "options", "folders", "hub", "locks", "outputs", "orbax_io", "geometry", "io_utils", "kernels",
-     "precision", "torch_io", "configs"},
+     "precision", "runtime_choice", "torch_io", "configs"},
     {"nn", "data"},
     {"encoders"},
     {"model"},

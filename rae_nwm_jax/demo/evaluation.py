@@ -55,7 +55,7 @@ def diagnose_scores(d: dict, data: Stage, tokens: Stage, encoder_dir: Path, prio
     for name, (st, sampler) in models.items():
         wm = load_world_model(st.dir)
         context = wm.cfg.context
-        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(sampler["sampler"], sampler.get("steps")))
+        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(sampler["sampler"], sampler.get("sampler_steps")))
         out[name] = score_informativeness(wm.variables, trajs, rollout_fn=rollout_fn, cfg=cem, prior=prior,
                                           key=jax.random.key(seed), context=context, every=d["plan_every"],
                                           samples=d["diagnosis_samples"], top=cem.num_elites)

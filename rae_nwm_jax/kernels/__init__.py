@@ -14,40 +14,11 @@ choice never changes parameters, checkpoints or saved configs; the numbers agree
 
 from __future__ import annotations
 
-import contextlib
-import os
-
-from rae_nwm_jax.errors import ConfigError
+from rae_nwm_jax.runtime_choice import RuntimeChoice
 
 KERNELS = ("xla", "cudnn")
 ENV = "RAE_NWM_JAX_KERNELS"
 
-_stack: list[str] = []
-
-
-def check(choice: str) -> str:
-    if choice not in KERNELS:
-        raise ConfigError(f"kernels {choice!r}; choose one of {KERNELS} (--kernels, ${ENV} or kernels.use)")
-    return choice
-
-
-def current() -> str:
-    """The kernels in effect here (see the module docstring)."""
-    if _stack:
-        return _stack[-1]
-    return check(os.environ.get(ENV, "xla") or "xla")
-
-
-def resolve(choice: str | None) -> str:
-    """``choice`` checked, or :func:`current` for None."""
-    return current() if choice is None else check(choice)
-
-
-@contextlib.contextmanager
-def use(choice: str):
-    """Build models with ``choice`` inside the block: ``with kernels.use("cudnn"): wm.predict(...)``."""
-    _stack.append(check(choice))
-    try:
-        yield
-    finally:
-        _stack.pop()
+_CHOICE = RuntimeChoice("kernels", KERNELS, ENV, "--kernels")
+check, current, resolve = _CHOICE.check, _CHOICE.current, _CHOICE.resolve
+use = _CHOICE.use  # ``with kernels.use("cudnn"): wm.predict(...)`` builds models with cuDNN's attention
