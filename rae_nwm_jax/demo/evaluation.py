@@ -6,6 +6,7 @@ import dataclasses
 import shutil
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -36,6 +37,14 @@ def rollout_strip(path: Path, data: Stage, tokens: Stage, flow_dir: Path, d: dic
     return plots.save(fig, path, dpi=90)
 
 
+
+class SamplerChoice(NamedTuple):
+    """The ODE sampler a demo model is evaluated, planned and diagnosed with (``steps`` None: the
+    model's recorded one)."""
+
+    method: str
+    steps: int | None
+
 def diagnose_scores(d: dict, data: Stage, tokens: Stage, encoder_dir: Path, prior, cem, models: dict,
                     seed: int) -> dict:
     """``eval.planning_diagnostics.score_informativeness`` of each world model on the planning problems,
@@ -55,7 +64,7 @@ def diagnose_scores(d: dict, data: Stage, tokens: Stage, encoder_dir: Path, prio
     for name, (st, sampler) in models.items():
         wm = load_world_model(st.dir)
         context = wm.cfg.context
-        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(sampler["sampler"], sampler.get("sampler_steps")))
+        rollout_fn = WorldModelRollout(wm.apply_fn, wm.sampler_for(sampler.method, sampler.steps))
         out[name] = score_informativeness(wm.variables, trajs, rollout_fn=rollout_fn, cfg=cem, prior=prior,
                                           key=jax.random.key(seed), context=context, every=d["plan_every"],
                                           samples=d["diagnosis_samples"], top=cem.num_elites)
@@ -127,7 +136,8 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
                             window_frames=max(*horizons, d["rollout_steps"]), max_windows=d["eval_windows"],
                             batch_size=8, per_window=True)
     # Seed s: the models trained with seed s, evaluated with seed s (the sampler's and CEM's draws).
-    models = {FLOW: (flows, dict(sampler="euler", sampler_steps=d["sampler_steps"])), REG: (regs, dict(sampler="dino_reg"))}
+    # (method, steps) of each model's sampler, for every job and the diagnosis alike (None: the model's own)
+    models = {FLOW: (flows, SamplerChoice("euler", d["sampler_steps"])), REG: (regs, SamplerChoice("dino_reg", None))}
     ol_seeds, plans, jobs = {FLOW: {}, REG: {}}, {FLOW: {}, REG: {}}, {}
     cem = CEMConfig(num_samples=d["plan_samples"], horizon=d["plan_horizon"], opt_steps=d["plan_iterations"],
                     num_elites=d["plan_elites"], rollout_stride=d["plan_stride"])
@@ -136,12 +146,12 @@ def evaluate(ev: Stage, d: dict, data: Stage, tokens: Stage, encoder_dir: Path, 
             st = by_seed[s]
             progress(f"open-loop evaluation and CEM planning: {name}, seed {s}")
             job = EvalJob(checkpoint=str(st.dir), out=str(ev.dir / "open_loop" / st.name), prediction=pred,
-                          seed=s, **sampler, **split)
+                          seed=s, sampler=sampler.method, sampler_steps=sampler.steps, **split)
             ol_seeds[name][s] = timed(f"open-loop eval ({name}, seed {s})", run_eval, job).results
             jobs.setdefault("eval", dataclasses.asdict(job))  # the first seed's flow model: the notebook reruns it
             sub = "planning" if (name, s) == (FLOW, seeds[0]) else f"planning_{st.name}"
             job = PlanJob(checkpoint=str(st.dir), out=str(ev.dir / sub), prior=prior_file, cem=cem,
-                          sampler=sampler["sampler"], sampler_steps=sampler.get("sampler_steps"), every=d["plan_every"],
+                          sampler=sampler.method, sampler_steps=sampler.steps, every=d["plan_every"],
                           batch=8, max_problems=d["plan_problems"], seed=s, problems="all", **split)
             jobs.setdefault("plan", dataclasses.asdict(job))
             plans[name][s] = timed(f"planning ({name}, seed {s})", run_plan, job).results
