@@ -19,11 +19,13 @@ DOCS = ROOT / "docs"
 OWN = ("rae_nwm_jax", "tests", "notebooks", "launch", "configs", "rae_nwm_reference")
 POINTER = re.compile(r"docs/([A-Za-z0-9_.-]+?\.md)(?:#([A-Za-z0-9_-]+))?")
 LINK = re.compile(r"\]\(([A-Za-z0-9_.-]+\.md)?(?:#([A-Za-z0-9_-]+))?\)")
-OLD_NOTES = re.compile(r"REFERENCE|RESULTS")
+# The old notes' names, spelled in pieces so that this checker is not itself a file citing them.
+NOTES, LOG = "REFER" + "ENCE", "RES" + "ULTS"
+OLD_NOTES = re.compile(f"{NOTES}|{LOG}")
 # A repository file a page names (``configs/`` is ``rae_nwm_jax/configs``): it must exist.
 REPO_PATH = re.compile(r"(?<![\w/.])((?:bench|experiments|rae_nwm_jax|rae_nwm_reference|tests|notebooks|launch|configs|docs)"
                        r"/[A-Za-z0-9_./-]+\.(?:py|md|ipynb|sh|sbatch))")
-OUTSIDE = re.compile(r"REFERENCE\.md|shared/spec")
+OUTSIDE = re.compile(NOTES + r"\.md|shared/spec")
 
 
 def slug(heading: str) -> str:
