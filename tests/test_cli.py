@@ -91,6 +91,12 @@ def test_train_and_params_user_errors_exit_2_without_a_traceback(tmp_path, capsy
     err = capsys.readouterr().err
     assert "rae_nwm_b" in err and "Traceback" not in err
     assert not (tmp_path / "w").exists()  # nothing was created for the refused run
+    # small_cpu takes in_dim / grid from the token cache: params names the --set that builds it without one
+    assert main(["params", "--config", "small_cpu"]) == 2
+    err = capsys.readouterr().err
+    assert "--set model.in_dim=" in err and "Traceback" not in err
+    assert main(["params", "--config", "small_cpu", "--set", "model.in_dim=768", "--set", "model.grid=16"]) == 0
+    assert "world model small_cpu" in capsys.readouterr().out
 
 
 def test_plan_lpips_score_needs_its_decoder_and_weights(tmp_path, capsys):

@@ -270,14 +270,20 @@ def config_from_dict(config: dict, source: str = "config") -> WorldModelConfig:
     unknown = set(model) - {f.name for f in dataclasses.fields(WorldModelConfig)}
     if unknown:
         raise UnknownKeyError(f"{source}: unknown model fields {sorted(unknown)}")
+    unset = [k for k in ("in_dim", "grid") if k in model and model[k] is None]
+    if unset:  # small_cpu's: training fills them from the token cache
+        raise InvalidInputError(f"{source}: model.{' and model.'.join(unset)} come from the token cache when training "
+                                "starts; to build the model without one, give them, e.g. --set model.in_dim=768 --set "
+                                "model.grid=16 (DINOv2-B at 224 px)")  # fmt: skip
     return WorldModelConfig(**model)
 
 
-def print_param_count(config_name: str) -> None:
-    """``rae-nwm params``: the parameter count of ``configs/<config_name>.py`` (or a path), by part."""
+def print_param_count(config_name: str, config: dict | None = None) -> None:
+    """``rae-nwm params``: the parameter count of ``configs/<config_name>.py`` (or a path; ``config``:
+    that config already loaded, e.g. with ``--set`` overrides), by part."""
     from rae_nwm_jax.configs import load_config
 
-    cfg = config_from_dict(load_config(config_name), config_name)
+    cfg = config_from_dict(load_config(config_name) if config is None else config, config_name)
     counts = count_parameters(cfg)
     total = sum(counts.values())
     print(f"world model {config_name} (conditioning={cfg.conditioning}, ddt_head={cfg.use_ddt_head})")

@@ -19,6 +19,8 @@ class ParamsJob:
     """``rae-nwm params``: the parameter count of a world-model config, by part."""
 
     config: str = option("rae_nwm_b", "config name (rae_nwm_jax/configs) or a path to a .py file")
+    overrides: tuple[str, ...] = option((), "override a config entry, e.g. --set model.in_dim=768 (repeatable)",
+                                        flag="--set", nargs="append")
 
 
 @runner
@@ -26,11 +28,12 @@ def run_params(job: ParamsJob) -> RunResult:
     import contextlib
     import io
 
+    from rae_nwm_jax.configs import apply_overrides, load_config
     from rae_nwm_jax.model.world_model import print_param_count
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        print_param_count(job.config)
+        print_param_count(job.config, apply_overrides(load_config(job.config), job.overrides))
     return RunResult({}, [], buf.getvalue().rstrip("\n"))
 
 
