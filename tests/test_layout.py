@@ -53,7 +53,7 @@ LAYERS = (
     {"nn", "data"},
     {"encoders"},
     {"model"},
-    {"flow"},
+    {"flow", "diffusion"},
     {"planning", "train", "prepare"},
     {"eval"},  # evaluates the planner, so above planning
     {"convert"},  # maps outside checkpoints onto the modules below; imported only per CONVERT_IMPORTERS
