@@ -32,6 +32,7 @@ KINDS = {
     "encoder": ("params", "converted DINOv2 encoder", "rae-nwm convert dinov2 SRC OUT"),
     "rae_decoder": ("variables", "converted RAE decoder", "rae-nwm convert rae-decoder model.pt OUT"),
     "world_model": ("variables", "world-model", "rae-nwm convert raenwm SRC.pth.tar OUT"),
+    "sd_vae": ("variables", "converted SD VAE", "rae-nwm convert sd-vae SRC OUT"),
 }
 _LEGACY_ENCODER_MARKER = "rae_nwm_encoder.json"
 
@@ -190,8 +191,10 @@ _LOADERS = {
     "rae_decoder": ("from rae_nwm_jax.encoders.rae_decoder import load_rae_decoder\n"
                     "cfg, variables = load_rae_decoder({ref!r})"),
     "world_model": "from rae_nwm_jax import load_world_model\nwm = load_world_model({ref!r})",
+    "sd_vae": "from rae_nwm_jax.encoders.sd_vae import SDVAE\nvae = SDVAE.load({ref!r})",
 }
-_TITLES = {"encoder": "DINOv2 encoder", "rae_decoder": "RAE pixel decoder", "world_model": "RAE-NWM world model (CDiT-DH)"}
+_TITLES = {"encoder": "DINOv2 encoder", "rae_decoder": "RAE pixel decoder", "world_model": "RAE-NWM world model (CDiT-DH)",
+           "sd_vae": "Stable Diffusion VAE (AutoencoderKL)"}
 
 
 def card_license(*cards) -> tuple[str, str] | None:
