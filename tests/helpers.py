@@ -7,11 +7,11 @@ import jax
 import numpy as np
 import pytest
 
-from rae_nwm_jax.model.world_model import abstract_variables
+from rae_nwm_jax.model.family import abstract_variables
 
 
 def random_variables(wm_cfg, seed=0, scale=0.02):
-    """Random N(0, scale^2) variables of the world model's shapes: no init trace, so fast on 2 CPU cores."""
+    """Random N(0, scale^2) variables of the world model's shapes (either family): no init trace, so fast on 2 CPU cores."""
     rng = np.random.default_rng(seed)
     return jax.tree.map(lambda s: scale * rng.normal(size=s.shape).astype(np.float32), abstract_variables(wm_cfg))
 

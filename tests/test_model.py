@@ -20,9 +20,10 @@ from rae_nwm_jax.model.world_model import (
     count_parameters,
     dummy_inputs,
     init_world_model,
-    print_param_count,
     unused_reference_parameters,
 )
+from rae_nwm_jax.model import family
+from rae_nwm_jax.model.family import print_param_count
 from rae_nwm_jax.nn.embeddings import sincos_2d_table
 
 TINY = config_from_dict(load_config("tiny_cpu"), "tiny_cpu")
@@ -195,7 +196,8 @@ def test_all_configs_build():
         if "model" in config:
             # in_dim / grid None are the token cache's (small_cpu, filled when training starts)
             sized = {k: 16 for k in ("in_dim", "grid") if k in config["model"] and config["model"][k] is None}
-            config_from_dict({**config, "model": {**config["model"], **sized}}, name)
+            family.config_from_dict({**config, "model": {**config["model"], **sized}}, name)
+    assert family.family_of(family.config_from_dict(load_config("nwm_cdit_xl"))) == "nwm"
     assert config_from_dict(load_config("ablation_scheduled_gate")).conditioning == "scheduled_gate"
     assert not config_from_dict(load_config("ablation_no_ddt_head")).use_ddt_head
     with pytest.raises(FileNotFoundError, match="tiny_cpu"):

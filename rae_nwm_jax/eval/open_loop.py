@@ -51,6 +51,15 @@ def windows(trajs: Sequence[Trajectory], context: int, frames: int, *, stride: i
     return out
 
 
+def window_digest(trajs: Sequence[Trajectory], wins) -> str:
+    """SHA-256 of the windows as ``(trajectory name, t)`` pairs: two evaluations scored the same windows
+    iff their digests agree (``compare_predictions``, e.g. RAE-NWM's and NWM's rows of one table)."""
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps([(trajs[i].name, int(t)) for i, t in wins]).encode()).hexdigest()
+
+
 def step_actions_at(tr: Trajectory, t: int, frames: int) -> np.ndarray:
     """Logged per-step actions ``[frames, 3]`` from frame ``t`` on (normalized, docs/protocol.md#actions)."""
     sl = slice(t, t + frames + 1)
@@ -244,13 +253,14 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
     modes = (*cfg.horizons, *cfg.rollout_lengths)
     if modes and not any(windows_for(n)[0] for n in modes):
         raise InvalidInputError(_nothing_fits(trajs, cfg))
-    results: dict = {"direct": {}, "skipped": [], "windows": {}}
+    results: dict = {"direct": {}, "skipped": [], "windows": {}, "window_digests": {}}
     for hi, h in enumerate(cfg.horizons):
         wins, need = windows_for(h)
         if not wins:
             results["skipped"].append(f"direct {h} frames: no trajectory has {c + need} frames")
             continue
         results["windows"][f"direct {h}"] = len(wins)
+        results["window_digests"][f"direct {h}"] = window_digest(trajs, wins)
         done = journal.get(f"direct {h}") if journal is not None else None
         if done is not None:
             results["direct"][h] = done
@@ -280,6 +290,7 @@ def evaluate_prediction(apply_fn, variables, trajs: Sequence[Trajectory], key,
                 results["skipped"].append(f"{name} ({r} frames): no trajectory has {c + need} frames")
                 continue
             results["windows"][name] = len(wins)
+            results["window_digests"][name] = window_digest(trajs, wins)
             done = journal.get(name) if journal is not None else None
             results[name] = done if done is not None else _evaluate_rollout(
                 apply_fn, variables, trajs, wins, r, fps, cfg, jax.random.fold_in(key, 1000 + 10 * ri + fi), make_dec)
@@ -366,6 +377,51 @@ def prediction_rows(results: dict) -> dict[str, dict[str, float]]:
             rows[f"{mode} {m['seconds']:g}s" + (f" ({m['authors_key']})" if "authors_key" in m else "")] = row
     cols = list(dict.fromkeys(c for r in rows.values() for c in r))
     return {k: {c: r.get(c, float("nan")) for c in cols} for k, r in rows.items()}
+
+
+TABLE_METRICS = ("lpips", "dreamsim", "dino_image", "fid", "dino", "dino_decoded")  # Table 1's first
+
+
+def compare_predictions(runs: Mapping[str, dict]) -> tuple[dict, str]:
+    """Several ``eval`` results (``open_loop.json``, e.g. RAE-NWM's and NWM's) side by side, as the paper's
+    Table 1: ``{model: {"<metric> <seconds>s": value}}`` and its markdown, over the direct horizons all
+    runs share. Refused unless every shared mode was scored on the same windows (``window_digests``):
+    a table of two models on different windows is the drift this is meant to prevent."""
+    names = list(runs)
+    if len(names) < 2:
+        raise InvalidInputError(f"compare needs at least two eval results, got {len(names)}")
+    for name, res in runs.items():
+        if "window_digests" not in res:
+            raise InvalidInputError(f"{name}: open_loop.json records no window digests (written before they "
+                                    "existed): rerun its eval")
+    shared = set.intersection(*(set(r["window_digests"]) for r in runs.values()))
+    if not shared:
+        raise InvalidInputError(f"the eval results share no mode (horizon or rollout): {', '.join(names)}")
+    for mode in sorted(shared):
+        digests = {n: runs[n]["window_digests"][mode] for n in names}
+        if len(set(digests.values())) > 1:
+            counts = ", ".join(f"{n}: {runs[n]['windows'][mode]} windows" for n in names)
+            raise InvalidInputError(f"{mode}: the runs scored different windows ({counts}); evaluate every model "
+                                    "on the same data, split, --stride, --window-frames and --max-windows (and the "
+                                    "same context length)")
+    horizons = sorted((int(h) for h in set.intersection(*(set(r["direct"]) for r in runs.values()))), key=int)
+    table: dict[str, dict[str, float]] = {}
+    for name, res in runs.items():
+        row = {}
+        for h in horizons:
+            m = res["direct"][str(h)] if str(h) in res["direct"] else res["direct"][h]
+            for metric in TABLE_METRICS:
+                if isinstance(m.get(metric), dict):
+                    v = m[metric]
+                    row[f"{metric} {m['seconds']:g}s"] = v.get("mean", v.get("value"))
+        table[name] = row
+    cols = [c for c in dict.fromkeys(c for r in table.values() for c in r) if all(c in r for r in table.values())]
+    lines = ["| model | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    lines += [f"| {name} | " + " | ".join(f"{table[name][c]:.4f}" for c in cols) + " |" for name in names]
+    windows = ", ".join(f"{mode}: {runs[names[0]]['windows'][mode]}" for mode in sorted(shared))
+    md = ("# Open-loop prediction, side by side\n\nDirect prediction, lower is better; every model scored on the "
+          f"same windows ({windows}).\n\n" + "\n".join(lines) + "\n")
+    return {name: {c: table[name][c] for c in cols} for name in names}, md
 
 
 def _ci95(m: dict) -> float:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -124,11 +125,42 @@ class LpipsScore:
         return lpips_distance(score_variables["lpips"], images, jnp.broadcast_to(target, images.shape))
 
 
+@dataclasses.dataclass(frozen=True)
+class VAELpipsScore:
+    """NWM's planning score (its ``planning_eval.py``): the final predicted SD-VAE latent decoded
+    (``vae.decode(z / 0.18215)``, clipped to [-1, 1]), LPIPS (AlexNet) to the logged goal image at the
+    decoded size. Inputs as :class:`LpipsScore`'s, ``score_variables["decoder"]`` the VAE's variables."""
+
+    vae: object  # encoders.sd_vae.SDVAEConfig
+
+    def __call__(self, score_variables, final, goal, score_input):
+        del goal
+        from rae_nwm_jax.encoders.resize import resize_bicubic
+        from rae_nwm_jax.encoders.sd_vae import decode_tokens
+        from rae_nwm_jax.eval.nets.lpips import lpips_distance
+
+        side = math.isqrt(final.shape[1])
+        images = decode_tokens(score_variables["decoder"], final, cfg=self.vae, grid=(side, side))
+        target = score_input["goal_image"]
+        if images.shape[1:3] != target.shape[:2]:
+            images = jnp.clip(resize_bicubic(images, target.shape[:2]), 0.0, 1.0)
+        return lpips_distance(score_variables["lpips"], images, jnp.broadcast_to(target, images.shape))
+
+
 def lpips_planning_score(decoder_dir, pixel_weights, size: int = 224) -> PlanningScore:
-    """The authors' LPIPS planning score (:class:`LpipsScore`) from an RAE decoder folder
-    and a ``--pixel-weights`` folder holding the LPIPS (AlexNet) files."""
-    from rae_nwm_jax.encoders.rae_decoder import load_rae_decoder
+    """The authors' LPIPS planning score (:class:`LpipsScore`) from an RAE decoder folder, or NWM's
+    (:class:`VAELpipsScore`) from an SD-VAE folder (``rae-nwm convert sd-vae``), and a
+    ``--pixel-weights`` folder holding the LPIPS (AlexNet) files."""
     from rae_nwm_jax.eval.pixel_metrics import lpips_params
+    from rae_nwm_jax.folders import folder_kind
+
+    if folder_kind(decoder_dir) == "sd_vae":
+        from rae_nwm_jax.encoders.sd_vae import load_sd_vae
+
+        vae_cfg, vae_vars = load_sd_vae(decoder_dir)
+        return PlanningScore(VAELpipsScore(vae_cfg), {"decoder": vae_vars, "lpips": lpips_params(pixel_weights)},
+                             functools.partial(goal_images, size=size))
+    from rae_nwm_jax.encoders.rae_decoder import load_rae_decoder
 
     dec_cfg, dec_vars = load_rae_decoder(decoder_dir)
     return PlanningScore(LpipsScore(dec_cfg), {"decoder": dec_vars, "lpips": lpips_params(pixel_weights)},

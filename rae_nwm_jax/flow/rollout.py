@@ -3,7 +3,9 @@
 Tokens are channels-last: context ``[N, C, L, D]`` (oldest frame first), predictions ``[N, L, D]``,
 rollouts ``[N, T, L, D]``. Actions are in the model's (normalized) units, ``(dx, dy, dyaw)``.
 
-The network is ``apply_fn(variables, x_t, t, y, x_cond, rel_t) -> [N, L, D]``. Entry points are
+The network is ``apply_fn(variables, x_t, t, y, x_cond, rel_t)``: CDiT-DH's velocity ``[N, L, D]``
+with a ``SamplerConfig``, or NWM's noise and variance values ``[N, L, 2D]`` with a ``DiffusionConfig``
+(``rae_nwm_jax.diffusion``). Entry points are
 jitted with ``apply_fn`` and the ``SamplerConfig`` static and the variables passed as arguments, so
 weights are never baked into the compiled program; pass the same ``apply_fn`` object (e.g. one
 ``model.apply``) every call to reuse the compilation. All of them are ``vmap``-able over a leading
@@ -17,9 +19,14 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from rae_nwm_jax import geometry
+from rae_nwm_jax import diffusion, geometry
+from rae_nwm_jax.diffusion import DiffusionConfig
 from rae_nwm_jax.flow.path import ApplyFn, dino_reg_predict
 from rae_nwm_jax.flow.samplers import SamplerConfig, sample
+
+# A prediction's sampler: a flow ODE sampler (or DINO-Reg's one evaluation) for CDiT-DH, a diffusion
+# sampler for NWM (docs/protocol.md#nwm-baseline); both hashable, so static under jit.
+Sampler = SamplerConfig | DiffusionConfig
 
 # rel_t = frames / 128 (docs/protocol.md#rollouts): the reference's horizon normalization.
 FRAMES_PER_UNIT_REL_T = 128.0
@@ -53,17 +60,23 @@ def conditional_velocity(apply_fn: ApplyFn, variables, context, action, rel_t):
 
 
 @_static
-def predict(apply_fn: ApplyFn, variables, key, context, action, rel_t, sampler: SamplerConfig = SamplerConfig()):
+def predict(apply_fn: ApplyFn, variables, key, context, action, rel_t, sampler: Sampler = SamplerConfig()):
     """One prediction of the frame ``rel_t * 128`` frames ahead: ``[N, L, D]``.
 
     Args:
-      key: PRNG key for the starting noise (unused by ``dino_reg``).
+      key: PRNG key for the starting noise (unused by ``dino_reg``); a diffusion sampler draws its
+        per-step noise from ``fold_in(key, 1)`` (``diffusion.sample``).
       context: ``[N, C, L, D]`` tokens; action: ``[N, 3]``; rel_t: ``[N]`` or a scalar.
-      sampler: ``SamplerConfig`` (Euler on the 49-step reference grid by default).
+      sampler: ``SamplerConfig`` (Euler on the 49-step reference grid by default) or, for NWM,
+        ``DiffusionConfig`` (NWM's DDPM on 250 respaced steps, ``p_sample_loop`` from noise).
     """
     _check(context, action, "action")
     n, _, l, d = context.shape
     rel_t = jnp.broadcast_to(jnp.asarray(rel_t, context.dtype), (n,))
+    if isinstance(sampler, DiffusionConfig):
+        noise = jax.random.normal(key, (n, l, d), context.dtype)
+        model = conditional_velocity(apply_fn, variables, context, action, rel_t)
+        return diffusion.sample(model, noise, jax.random.fold_in(key, 1), sampler)
     if sampler.method == "dino_reg":
         return dino_reg_predict(apply_fn, variables, context, action, rel_t)
     noise = jax.random.normal(key, (n, l, d), context.dtype)
@@ -78,7 +91,7 @@ def predict_direct(
     context,
     step_actions,
     frames_per_step=1,
-    sampler: SamplerConfig = SamplerConfig(),
+    sampler: Sampler = SamplerConfig(),
 ):
     """Direct ("time") prediction ``k`` steps ahead in one generation (docs/protocol.md#rollouts).
 
@@ -101,7 +114,7 @@ def rollout(
     context,
     actions,
     frames_per_step=1,
-    sampler: SamplerConfig = SamplerConfig(),
+    sampler: Sampler = SamplerConfig(),
 ):
     """Sequential rollout: one prediction per action, fed back as context (docs/protocol.md#rollouts).
 

@@ -31,6 +31,10 @@ VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]
 
 METHODS = ("euler", "heun", "ab2", "dpm2m", "dino_reg")
 ODE_METHODS = METHODS[:-1]  # the ones that integrate the flow ODE
+# NWM's diffusion samplers (rae_nwm_jax.diffusion), and what a runner's --sampler may name: each world
+# model takes its own family's (api.WorldModel.sampler_for).
+DIFFUSION_METHODS = ("ddpm", "ddim")
+SAMPLER_METHODS = METHODS + DIFFUSION_METHODS
 
 
 @dataclasses.dataclass(frozen=True)

@@ -276,22 +276,3 @@ def config_from_dict(config: dict, source: str = "config") -> WorldModelConfig:
                                 "starts; to build the model without one, give them, e.g. --set model.in_dim=768 --set "
                                 "model.grid=16 (DINOv2-B at 224 px)")  # fmt: skip
     return WorldModelConfig(**model)
-
-
-def print_param_count(config_name: str, config: dict | None = None) -> None:
-    """``rae-nwm params``: the parameter count of ``configs/<config_name>.py`` (or a path; ``config``:
-    that config already loaded, e.g. with ``--set`` overrides), by part."""
-    from rae_nwm_jax.configs import load_config
-
-    cfg = config_from_dict(load_config(config_name) if config is None else config, config_name)
-    counts = count_parameters(cfg)
-    total = sum(counts.values())
-    print(f"world model {config_name} (conditioning={cfg.conditioning}, ddt_head={cfg.use_ddt_head})")
-    for part, count in counts.items():
-        print(f"  {part:<16} {count:>13,d}  {count / 1e6:8.2f}M")
-    print(f"  {'total':<16} {total:>13,d}  {total / 1e6:8.2f}M  (frozen W and pos_embed included)")
-    unused = unused_reference_parameters(cfg)
-    if unused:
-        ref = total + unused
-        print(f"  reference total  {ref:>13,d}  {ref / 1e6:8.2f}M  (+ unused head_cond_projector, final_cond_proj)")
-

@@ -44,7 +44,7 @@ class WorldModelRollout:
     """
 
     apply_fn: Callable
-    sampler: SamplerConfig = SamplerConfig()
+    sampler: SamplerConfig = SamplerConfig()  # or, for NWM, a diffusion.DiffusionConfig
 
     def __call__(self, variables, context, actions, frames_per_step, key):
         return rollout(self.apply_fn, variables, key, context, actions, frames_per_step, self.sampler)

@@ -29,7 +29,7 @@ def run_params(job: ParamsJob) -> RunResult:
     import io
 
     from rae_nwm_jax.configs import apply_overrides, load_config
-    from rae_nwm_jax.model.world_model import print_param_count
+    from rae_nwm_jax.model.family import print_param_count
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
@@ -104,6 +104,51 @@ def run_convert_raenwm(job: ConvertRaenwmJob) -> RunResult:
     conv = convert_raenwm_to_dir(job.src, job.out, weights=job.weights, heads=job.heads, head_heads=job.head_heads,
                                  trust=job.trust_checkpoint, license=job.license)
     return _with_notes(conv.notes, job.out, f"{job.out}: converted {job.src}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvertNwmJob:
+    """``rae-nwm convert nwm``: NWM's PyTorch CDiT checkpoint (facebookresearch/nwm) -> world-model folder."""
+
+    src: str = option(help="NWM training checkpoint (*.pth.tar: model, ema, opt, ...) or a bare state_dict: a local "
+                           "file or hf://org/name[@revision]/path", positional=True)
+    out: str = option(help="output folder (config.json with model.family 'nwm' + orbax variables/)", positional=True,
+                      path="dir")
+    weights: str = option("ema", "which weights of a training checkpoint", choices=("ema", "model"))
+    heads: int | None = option(None, "attention heads when neither the file nor NWM's sizes (S/B/L/XL) tell them",
+                               type=count)
+    license: str | None = option(None, LICENSE_HELP)
+    trust_checkpoint: bool = option(False, TRUST_HELP)
+
+
+@runner
+def run_convert_nwm(job: ConvertNwmJob) -> RunResult:
+    from rae_nwm_jax.convert.torch_nwm import convert_nwm_to_dir
+
+    cfg = convert_nwm_to_dir(job.src, job.out, weights=job.weights, trust=job.trust_checkpoint, heads=job.heads,
+                             license=job.license)
+    return RunResult({"out": job.out}, [Path(job.out)], f"{job.out}: NWM CDiT hidden {cfg.hidden}, depth {cfg.depth}, "
+                     f"latents {cfg.grid}x{cfg.grid}x{cfg.in_dim}, context {cfg.context} ({job.weights} weights of {job.src})")
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvertSdVaeJob:
+    """``rae-nwm convert sd-vae``: a diffusers AutoencoderKL folder (NWM's stabilityai/sd-vae-ft-ema) -> Flax folder."""
+
+    src: str = option(help="diffusers folder (config.json + diffusion_pytorch_model.safetensors, or a pipeline's vae/): "
+                           "a local path, a repo id (stabilityai/sd-vae-ft-ema) or hf://org/name[@revision][/path]",
+                      positional=True)
+    out: str = option(help="output folder, usable as cache-tokens --encoder and eval --decoder", positional=True,
+                      path="dir")
+    license: str | None = option(None, LICENSE_HELP)
+
+
+@runner
+def run_convert_sd_vae(job: ConvertSdVaeJob) -> RunResult:
+    from rae_nwm_jax.convert.diffusers_vae import convert_sd_vae
+
+    out = convert_sd_vae(job.src, job.out, license=job.license)
+    return RunResult({"out": str(out)}, [Path(out)], f"{out}: SD-VAE converted from {job.src}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,7 +13,15 @@ from rae_nwm_jax.runners import RunResult, runner
 
 def require_statistics(encoder, unnormalized: bool, how: str, where: str = "") -> None:
     """RAE tokens without latent statistics are raw DINOv2 features, which a model trained on
-    normalized tokens (the authors' all are) silently mis-reads: an error unless asked for."""
+    normalized tokens (the authors' all are) silently mis-reads: an error unless asked for. An SD-VAE
+    (NWM's latents) has no RAE statistics to give: its scaling factor is its normalization."""
+    from rae_nwm_jax.encoders.vae_tokens import VAETokenEncoder
+
+    if isinstance(encoder, VAETokenEncoder):
+        if unnormalized:
+            raise InputError("--unnormalized is about RAE statistics; the SD-VAE's latents have none (they are "
+                             "scaled by its scaling factor, 0.18215, as NWM's)")
+        return
     if encoder.raw_stats is None and not unnormalized:
         raise InputError(f"the encoder{where} has no RAE latent statistics: pass {how}, or --unnormalized "
                          "for raw (un-normalized) tokens")
@@ -102,7 +110,8 @@ class CacheTokensJob:
     """``rae-nwm cache-tokens``: encode every frame of an NWM-format data root once (resumable)."""
 
     data: str = option(help="data root holding <dataset>/<traj>/{t}.jpg")
-    encoder: str = option(help="converted encoder folder or Hugging Face DINOv2 folder")
+    encoder: str = option(help="converted encoder folder or Hugging Face DINOv2 folder; for NWM, an SD-VAE folder "
+                               "(`rae-nwm convert sd-vae`, or a diffusers AutoencoderKL folder): its latents")
     out: str = option(help="cache directory (resumes if it already holds a partial cache)", path="dir")
     stats: str | None = option(None, "RAE latent statistics (stat.pt or .npz) to normalize tokens")
     datasets: tuple[str, ...] | None = option(None, "dataset folders (default: all under --data)", nargs="+")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from rae_nwm_jax.errors import InputError
 from rae_nwm_jax.eval.open_loop import PredictionConfig
-from rae_nwm_jax.flow.samplers import METHODS
+from rae_nwm_jax.flow.samplers import SAMPLER_METHODS
 from rae_nwm_jax.options import count, option, positive, renamed_fields
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult, runner
@@ -64,7 +64,7 @@ class PlanJob:
     prior: str | None = option(None, "CEM prior: a name (recon, scand, sacson, default) or a prior .json "
                                                 "(default: the dataset's, else 'default')")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, trajectory=TRAJECTORY_OPTIONS)
-    sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
+    sampler: str | None = option(None, SAMPLER_HELP, choices=SAMPLER_METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
     problems: str | None = option(None, "predefined problems: a navigation_eval.pkl ((trajectory, t, min goal, "
@@ -75,7 +75,7 @@ class PlanJob:
     score: str = option("dino", "CEM score of a candidate's final predicted frame: dino (token-space DINO distance "
                         "to the goal's tokens, the authors' default) or lpips (the decoded frame vs the logged goal "
                         "image, AlexNet LPIPS; needs --decoder and --pixel-weights)", choices=("dino", "lpips"))
-    decoder: str | None = option(None, "RAE decoder folder (for --score lpips)")
+    decoder: str | None = option(None, "RAE decoder folder, or for NWM its SD-VAE folder (for --score lpips)")
     pixel_weights: str | None = option(None, "folder with torch/hub/checkpoints/alexnet-owt-7be5be79.pth and "
                                        "lpips/weights/v0.1/alex.pth (for --score lpips)")
     ignore_decoder_normalization: bool = option(False, DECODER_NORM_HELP)
@@ -97,6 +97,7 @@ def run_plan(job: PlanJob) -> RunResult:
     from rae_nwm_jax.data.token_cache import TokenCache
     from rae_nwm_jax.encoders.rae_decoder import check_decoder_normalization
     from rae_nwm_jax.eval.journal import Journal, variables_digest
+    from rae_nwm_jax.folders import folder_kind
     from rae_nwm_jax.eval.planning import (compare_planners, load_problem_trajectories, lpips_planning_score,
                                           per_problem, write_planning_report)
     from rae_nwm_jax.eval.trajectories import load_trajectories
@@ -125,7 +126,7 @@ def run_plan(job: PlanJob) -> RunResult:
         check_token_normalization(wm, cache.normalized, f"token cache {job.cache}")
     if not job.ignore_encoder:
         check_encoder(wm, cache.encoder, f"token cache {job.cache}")
-    if score is not None and not job.ignore_decoder_normalization:
+    if score is not None and not job.ignore_decoder_normalization and folder_kind(job.decoder) != "sd_vae":
         check_decoder_normalization(score.variables["decoder"], *tokens_normalization(wm, cache.normalized,
                                     f"token cache {job.cache}", job.checkpoint), job.decoder)
     if problems is None:
@@ -191,7 +192,8 @@ class EvalJob:
     cache: str | None = option(None, "token cache (`rae-nwm cache-tokens`); else frames are encoded with --encoder")
     encoder: str | None = option(None, "encoder folder: tokens without --cache, and re-encoding with --decoder")
     stats: str | None = option(None, "RAE latent statistics for --encoder")
-    decoder: str | None = option(None, "RAE decoder folder: adds DINO distance of decoded, re-encoded frames")
+    decoder: str | None = option(None, "RAE decoder folder (an SD-VAE folder for NWM): adds DINO distance of decoded, "
+                                 "re-encoded frames")
     ignore_decoder_normalization: bool = option(False, DECODER_NORM_HELP)
     pixel_weights: str | None = option(
         None, "folder with torch/hub/checkpoints/*.pth (AlexNet, Inception-v3, MiDaS dpt_large_384.pt), "
@@ -211,7 +213,7 @@ class EvalJob:
     }, max_windows={"type": count})
     sampler: str | None = option(None, "velocity sampler (ab2, dpm2m: 2nd-order multistep, one "
                                  "evaluation per step; dino_reg: a DINO-Reg model's) " + RECORDED,
-                                 choices=METHODS)
+                                 choices=SAMPLER_METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count, aliases=("--steps",))
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
     split: str = option("test", "split to evaluate")
@@ -242,10 +244,10 @@ def run_eval(job: EvalJob) -> RunResult:
 
         encoder = encoder_for(wm, job.encoder, stats=job.stats)  # at the model's token grid
     if job.decoder:
-        from rae_nwm_jax.encoders.rae_decoder import decode, load_rae_decoder
+        from rae_nwm_jax.api import load_decoder
 
-        dec_cfg, dec_vars = load_rae_decoder(job.decoder)
-        decode_fn = lambda z: decode(dec_cfg, dec_vars, z)  # noqa: E731
+        decoder = load_decoder(job.decoder)  # the RAE decoder, or the SD-VAE for NWM's latents (no statistics)
+        decode_fn, dec_vars = decoder.decode, decoder.variables
     from rae_nwm_jax.api import check_encoder, check_token_normalization
     from rae_nwm_jax.data.token_cache import TokenCache, encoder_identity
     from rae_nwm_jax.hub import resolve
@@ -288,3 +290,36 @@ def run_eval(job: EvalJob) -> RunResult:
                                        "(DINO distance, token space)")
     journal.finish()
     return RunResult(res, list(paths.values()), report_text(paths), {"world_model": wm, "trajectories": trajs})
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareJob:
+    """``rae-nwm compare``: several ``eval`` outputs side by side (the paper's Table 1 rows, e.g. RAE-NWM
+    and NWM), refused unless they scored the same windows."""
+
+    runs: tuple[str, ...] = option(help="eval output folders (each with open_loop.json)", positional=True, nargs="+")
+    out: str = option(help="output folder: compare.{md,json}", path="dir")
+    names: tuple[str, ...] | None = option(None, "a row name per run (default: the folders' names)", nargs="+")
+
+
+@runner
+def run_compare(job: CompareJob) -> RunResult:
+    import json
+
+    from rae_nwm_jax.eval.open_loop import compare_predictions
+
+    names = list(job.names) if job.names else [Path(r).name for r in job.runs]
+    if len(names) != len(job.runs) or len(set(names)) != len(names):
+        raise InputError(f"--names must give {len(job.runs)} distinct names, one per run (got {names})")
+    runs = {}
+    for name, folder in zip(names, job.runs):
+        path = Path(folder) / "open_loop.json"
+        if not path.is_file():
+            raise InputError(f"{path}: no open_loop.json (run `rae-nwm eval ... --out {folder}` first)")
+        runs[name] = json.loads(path.read_text())
+    table, md = compare_predictions(runs)
+    out = Path(job.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.md").write_text(md)
+    (out / "compare.json").write_text(json.dumps({"runs": dict(zip(names, job.runs)), "table": table}, indent=1))
+    return RunResult({"table": table}, [out / "compare.md", out / "compare.json"], md)

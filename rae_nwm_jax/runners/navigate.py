@@ -10,7 +10,7 @@ from rae_nwm_jax.options import count, option, renamed_fields
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult, runner
 from rae_nwm_jax.errors import UnknownKeyError
-from rae_nwm_jax.flow.samplers import METHODS
+from rae_nwm_jax.flow.samplers import SAMPLER_METHODS
 from rae_nwm_jax.options import positive
 from rae_nwm_jax.runners.evaluate import (CEM_FLAGS, ENCODER_HELP, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP,
                                          TRUST_HELP, report_text)
@@ -52,7 +52,7 @@ class NavigateJob:
     prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.DATASET_PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags={k: CEM_FLAGS[k] for k in ("num_samples", "num_elites", "opt_steps",
                                                                           "horizon", "rollout_stride")})
-    sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
+    sampler: str | None = option(None, SAMPLER_HELP, choices=SAMPLER_METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count, aliases=("--steps",))
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
 

@@ -30,11 +30,12 @@ VARIABLES = {
     "RAE_NWM_CACHE": "token cache; without one, frames are encoded with RAE_NWM_ENCODER [the demo's]",
     "RAE_NWM_ENCODER": "encoder folder, used at the model's grid x patch size [the demo's]",
     "RAE_NWM_STATS": "RAE latent statistics for the encoder [the folder's stats.npz]",
-    "RAE_NWM_DECODER": "RAE decoder folder: decoded frames in the rollout strip [none: retrieval]",
+    "RAE_NWM_DECODER": "RAE decoder folder (an SD-VAE folder for an NWM model): decoded frames in the rollout strip "
+                       "[none: retrieval]",
     "RAE_NWM_SPLIT": "evaluated split [test]",
     "RAE_NWM_SPACING": "metric_waypoint_spacing of the dataset, metres per frame (finite, > 0), needed for a dataset "
                        "of your own [the dataset's registered one]",
-    "RAE_NWM_SAMPLER": "ODE sampler: euler, heun, ab2 or dpm2m [euler]",
+    "RAE_NWM_SAMPLER": "sampler: euler, heun, ab2 or dpm2m; ddpm or ddim for an NWM model [the model's: euler, NWM's ddpm]",
     "RAE_NWM_SAMPLER_STEPS": "sampler steps per prediction [the model's recorded sampler, else 49]",
     "RAE_NWM_SAMPLER_SHIFT": "time-grid shift of the sampler [the model's recorded one, else from the token shape]",
     "RAE_NWM_HORIZONS": "direct-prediction horizons, frames at 4 fps [4 8 16 32 64]",

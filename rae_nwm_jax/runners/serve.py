@@ -10,7 +10,7 @@ from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.options import count, option, positive
 from rae_nwm_jax.planning.cem import CEMConfig
 from rae_nwm_jax.runners import RunResult, runner
-from rae_nwm_jax.flow.samplers import METHODS
+from rae_nwm_jax.flow.samplers import SAMPLER_METHODS
 from rae_nwm_jax.runners.evaluate import (CEM_FLAGS, ENCODER_HELP, NORM_HELP, SAMPLER_HELP, SHIFT_HELP, STEPS_HELP, TRAJECTORY_OPTIONS,
                                          TRUST_HELP)
 from rae_nwm_jax.serve.planner import Limits
@@ -42,7 +42,7 @@ class PlannerOptions:
     spacing: float | None = option(None, "metres per model waypoint unit (overrides --dataset)", type=positive)
     prior: str = option("default", "CEM prior: a name (planning.trajectory_samplers.DATASET_PRIORS) or a prior .json")
     cem: CEMConfig = option(CEMConfig(), flags=CEM_FLAGS, trajectory=TRAJECTORY_OPTIONS)
-    sampler: str | None = option(None, SAMPLER_HELP, choices=METHODS)
+    sampler: str | None = option(None, SAMPLER_HELP, choices=SAMPLER_METHODS)
     sampler_steps: int | None = option(None, STEPS_HELP, type=count)
     sampler_shift: float | None = option(None, SHIFT_HELP, type=positive)
     max_batch: int = option(8, "planning problems per compiled call (batches are padded to powers of two)")

@@ -138,6 +138,9 @@ class Planner:
 
     def rollout_fn(self, sampler_steps: int) -> WorldModelRollout:
         """Equal for equal steps, so each setting compiles once."""
+        if hasattr(self.world_model, "sampler_for"):  # an api.WorldModel: its family's sampler (NWM: diffusion)
+            return WorldModelRollout(self.world_model.apply_fn,
+                                     self.world_model.sampler_for(self.sampler, sampler_steps, self.shift))
         return WorldModelRollout(self.world_model.apply_fn, SamplerConfig(self.sampler, sampler_steps, self.shift))
 
     def _pad(self, a: np.ndarray) -> np.ndarray:

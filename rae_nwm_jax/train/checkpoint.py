@@ -266,6 +266,9 @@ def trained_sampler(workdir) -> dict | None:
         # DINO-Reg's network maps the context to the frame in one evaluation: an ODE sampler would
         # integrate a field it never learned.
         return {"method": "dino_reg", "num_steps": 1}
+    if cfg.get("train", {}).get("objective") == "diffusion":
+        # NWM's own sampling: DDPM on the 250-step respacing of the training schedule.
+        return {"method": "ddpm", "num_steps": 250}
     return None
 
 
@@ -273,7 +276,7 @@ def load_trained_world_model(workdir, weights: str = "ema"):
     """The world model of a training run: ``<workdir>``, ``<workdir>/checkpoints`` or one ``<step>``
     (the newest step) -> ``(WorldModelConfig, {"params", "constants"}, step folder)``; ``weights`` is
     ``"ema"`` (EMA parameters, what inference uses) or ``"params"`` (the raw trained parameters)."""
-    from rae_nwm_jax.model.world_model import config_from_dict
+    from rae_nwm_jax.model.family import config_from_dict
 
     if weights not in ("ema", "params"):
         raise InvalidInputError(f"weights must be 'ema' or 'params' for a training checkpoint, got {weights!r}")

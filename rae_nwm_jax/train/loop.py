@@ -204,15 +204,28 @@ def make_data_iterator(config: dict, split: str = "train"):
 
 
 def build_world_model(config: dict, teacher: tuple | None = None) -> tuple[Callable, Callable, Callable]:
-    """CDiT-DH as ``(init_fn(key) -> variables, apply_fn(variables, x_t, t, y, x_cond, rel_t) -> v,
-    condition_fn(variables, t, y, rel_t) -> GlobalCondition)``.
+    """The config's world model (either family, ``model.family``) as ``(init_fn(key) -> variables,
+    apply_fn(variables, x_t, t, y, x_cond, rel_t), condition_fn(variables, t, y, rel_t) -> GlobalCondition)``
+    (``condition_fn`` None for NWM, which has no dynamics gate).
 
     ``teacher``: ``(WorldModelConfig, {"params", "constants"})`` of ``train.distill.teacher``, needed
     by the ``reflow`` objective (the student starts as the teacher); the caller loads it
     (``runners.train.distillation_teacher``), so training never reads model folders itself."""
-    from rae_nwm_jax.model.world_model import CDiTDH, config_from_dict, init_world_model
+    from rae_nwm_jax.model import family
+    from rae_nwm_jax.model.world_model import CDiTDH, init_world_model
 
-    cfg = config_from_dict(config)
+    cfg = family.config_from_dict(config)
+    if family.family_of(cfg) == "nwm":  # NWM's CDiT (model.family "nwm"): no dynamics gate to report
+        from rae_nwm_jax.errors import ConfigError
+
+        if config["train"].get("objective") != "diffusion":
+            raise ConfigError(f"model.family 'nwm' is NWM's diffusion network: train.objective must be 'diffusion', "
+                              f"got {config['train'].get('objective')!r}")  # fmt: skip
+        return (lambda key: family.init_variables(cfg, key)), family.module_for(cfg).apply, None
+    if config["train"].get("objective") == "diffusion":
+        from rae_nwm_jax.errors import ConfigError
+
+        raise ConfigError("train.objective 'diffusion' trains NWM's network: set model.family 'nwm' (configs/nwm_cdit_xl.py)")
     module = CDiTDH(cfg)
 
     def condition_fn(variables, t, y, rel_t):

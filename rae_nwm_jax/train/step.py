@@ -176,11 +176,29 @@ def gate_metrics(cond) -> dict:
             "gate/r_dyn_median": jnp.median(r_dyn)}
 
 
+OBJECTIVES = ("flow", "dino_reg", "reflow", "diffusion")
+
+
+def diffusion_training_config(train_cfg: dict):
+    """``train.diffusion`` (NWM's objective) as the ``DiffusionConfig`` of its training process: the
+    un-respaced schedule (``create_diffusion("")``: ``train_steps`` = 1000 linear betas by default)."""
+    from rae_nwm_jax.diffusion import DiffusionConfig
+
+    d = dict(train_cfg.get("diffusion") or {})
+    steps = int(d.pop("train_steps", 1000))
+    schedule = d.pop("schedule", "linear")
+    learn_sigma = bool(d.pop("learn_sigma", True))
+    if d:
+        raise ValueError(f"train.diffusion: unknown settings {sorted(d)} (known: train_steps, schedule, learn_sigma)")
+    return DiffusionConfig(num_steps=steps, train_steps=steps, schedule=schedule, learn_sigma=learn_sigma)
+
+
 def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossFn:
     """The world-model objective on a pipeline batch (``flatten_goals``).
 
     ``train.objective``: ``"flow"`` (Eq. 5, times per ``train.time_sampling``/``train.time_shift``),
-    ``"dino_reg"`` (supplement C) or ``"reflow"`` (distillation from the teacher kept in
+    ``"dino_reg"`` (supplement C), ``"diffusion"`` (NWM's: noise MSE plus the variational bound of the
+    learned variance, ``diffusion.training_losses``, settings in ``train.diffusion``) or ``"reflow"`` (distillation from the teacher kept in
     ``constants["teacher"]``, settings in ``train.distill``: ``flow.reflow.reflow_loss``). With ``condition_fn(variables, t, y, rel_t) -> GlobalCondition``
     (CDiT-DH's ``condition`` method) ``aux`` carries ``gate_metrics`` at training-distributed times.
     ``key``: one key, or one per observation (``observation_keys``); the flow and reflow objectives
@@ -189,8 +207,12 @@ def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossF
     from rae_nwm_jax.flow.path import dino_reg_loss, flow_matching_loss, sample_time, shift_factor
 
     objective = train_cfg["objective"]
-    if objective not in ("flow", "dino_reg", "reflow"):
-        raise ValueError(f"train.objective must be 'flow', 'dino_reg' or 'reflow', got {objective!r}")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"train.objective must be one of {OBJECTIVES}, got {objective!r}")
+    if objective == "diffusion":
+        from rae_nwm_jax import diffusion
+
+        dcfg = diffusion_training_config(train_cfg)
     if objective == "reflow":
         from rae_nwm_jax.flow.reflow import reflow_loss
         from rae_nwm_jax.flow.samplers import SamplerConfig
@@ -208,6 +230,15 @@ def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossF
     def row_loss(variables, teacher, b, key):
         """The random objectives on flattened rows ``b`` (``flatten_goals``) with one key."""
         x, x_cond = b["x"].astype(jnp.float32), b["x_cond"].astype(jnp.float32)
+        if objective == "diffusion":  # NWM's: train.py's diffusion.training_losses on uniform steps
+            k_t, k_noise = jax.random.split(key)
+            t = diffusion.sample_timesteps(k_t, x.shape[0], dcfg)
+
+            def model(x_t, steps):
+                return apply_f32(variables, x_t, steps, b["y"], x_cond, b["rel_t"])
+
+            noise = jax.random.normal(k_noise, x.shape, jnp.float32)
+            return jnp.mean(diffusion.training_losses(model, x, t, noise, dcfg)["loss"])
         if objective == "reflow":
             return reflow_loss(apply_f32, variables, {"params": teacher, "constants": variables["constants"]}, key,
                                x_cond, b["y"], b["rel_t"], teacher_sampler=teacher_sampler,

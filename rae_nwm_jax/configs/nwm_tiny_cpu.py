@@ -1,0 +1,15 @@
+"""A tiny NWM-style model (model.family "nwm", the diffusion objective) that trains in seconds on a CPU
+(tests): NWM's recipe of ``configs/nwm_cdit_xl.py`` at a toy size, on synthetic 4-channel latents."""
+
+from rae_nwm_jax.configs import load_config
+
+
+def get_config():
+    config = load_config("nwm_cdit_xl")
+    config["model"].update({"grid": 4, "hidden": 48, "depth": 1, "heads": 2})
+    config["train"].update({"lr": 1e-3, "end_lr": 1e-3, "ema_decay": 0.99, "global_batch": 8, "epochs": None,
+                            "num_steps": 20, "log_every": 1, "checkpoint_every": 10, "eval_every": 0,
+                            "eval_batches": 1})
+    config["mesh"]["fsdp_min_size"] = 256
+    config["data"] = {"source": "synthetic", "goals_per_obs": 2, "seed": 0}
+    return config
