@@ -154,8 +154,9 @@ def init(cfg: AnyConfig, key=None) -> WorldModel:
 
 def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: bool = False) -> WorldModel:
     """Load a world model from a world-model folder (``config.json`` + ``variables/``, as written
-    by ``rae-nwm convert raenwm``), a training workdir (its newest checkpoint), or an authors'
-    PyTorch checkpoint file (``.pth.tar`` / ``.pt``, converted in memory). ``path`` is a local path,
+    by ``rae-nwm convert raenwm`` or ``convert nwm``), a training workdir (its newest checkpoint), or a
+    PyTorch checkpoint file (``.pth.tar`` / ``.pt``: the RAE-NWM authors' or NWM's, told apart by their
+    keys, converted in memory). ``path`` is a local path,
     a Hugging Face repo id ``org/name`` or ``hf://org/name[@revision][/path]`` (``rae_nwm_jax.hub``).
 
     ``weights``: ``"ema"`` (default, what inference uses) or ``"model"`` / ``"params"`` for the raw
@@ -169,9 +170,14 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
     if weights not in ("ema", "model", "params"):
         raise InvalidInputError(f"weights must be 'ema', 'model' or 'params', got {weights!r}")
     if p.is_file():
+        from rae_nwm_jax.convert.torch_nwm import convert_nwm, is_nwm_checkpoint
         from rae_nwm_jax.convert.torch_raenwm import convert_raenwm
 
         kind = "ema" if weights == "ema" else "model"
+        if is_nwm_checkpoint(p):  # NWM's CDiT (the baseline): its own converter, its diffusion sampler
+            cfg, variables = convert_nwm(p, weights=kind, trust=trust_checkpoint)
+            return WorldModel(cfg, {"params": variables["params"], "constants": {}},
+                              source=f"NWM PyTorch checkpoint {p} ({kind} weights)")
         conv = convert_raenwm(p, weights=kind, trust=trust_checkpoint)
         return WorldModel(conv.cfg, conv.variables, normalized_tokens=True,  # the authors' always are
                           source=f"PyTorch checkpoint {p} ({kind} weights)")

@@ -14,6 +14,9 @@ import pytest
 
 from rae_nwm_jax.cli import main
 
+# One worker runs the module, so its fixtures (a cache, a training run, an eval) are built once.
+pytestmark = pytest.mark.xdist_group("nwm_runners")
+
 IMAGE = 32  # frames are cached at 32 px: 4 x 4 latents of the 8x-downsampling tiny VAE
 SHRINK = ["--set", "model.hidden=48", "--set", "model.depth=1", "--set", "model.heads=2", "--set", "model.context=2",
           "--set", "model.in_dim=None", "--set", "model.grid=None", "--set", "data.image_size=None",
@@ -70,15 +73,21 @@ def test_the_vae_cache_holds_latent_tokens_and_the_trained_model_is_nwm(nwm_setu
         wm.sampler_for("euler")
 
 
-def test_eval_scores_nwm_with_its_diffusion_sampler_and_the_vae_as_decoder(nwm_setup, capsys):
-    out = nwm_setup / "ev"
-    vae = str(nwm_setup / "vae")
-    rc = main(["eval", "--checkpoint", str(nwm_setup / "wd"), "--data", str(nwm_setup / "data"), "--dataset", "recon",
-               "--cache", str(nwm_setup / "cache"), "--out", str(out), "--horizons", "4", "--rollouts", "4",
-               "--sampler-steps", "3", "--stride", "5", "--window-frames", "4", "--batch", "4",
-               "--encoder", vae, "--decoder", vae])
-    assert rc == 0, capsys.readouterr().err
-    res = json.loads((out / "open_loop.json").read_text())
+EVAL = ["--horizons", "4", "--rollouts", "4", "--sampler-steps", "3", "--window-frames", "4", "--batch", "4"]
+
+
+@pytest.fixture(scope="module")
+def nwm_eval(nwm_setup):
+    """``eval`` of the NWM workdir on the latent cache, with the SD-VAE as encoder and decoder."""
+    out, vae = nwm_setup / "ev", str(nwm_setup / "vae")
+    assert main(["eval", "--checkpoint", str(nwm_setup / "wd"), "--data", str(nwm_setup / "data"), "--dataset", "recon",
+                 "--cache", str(nwm_setup / "cache"), "--out", str(out), *EVAL, "--stride", "5",
+                 "--encoder", vae, "--decoder", vae]) == 0
+    return out
+
+
+def test_eval_scores_nwm_with_its_diffusion_sampler_and_the_vae_as_decoder(nwm_setup, nwm_eval, capsys):
+    res = json.loads((nwm_eval / "open_loop.json").read_text())
     m = res["direct"]["4"]
     assert {"dino", "dino_decoded"} <= set(m) and m["dino"]["n"] > 0 and np.isfinite(m["dino_decoded"]["mean"])
     assert len(res["rollout_4fps"]["per_step_dino_mean"]) == 4
@@ -263,7 +272,7 @@ def test_serve_answers_a_session_with_the_nwm_planner(nwm_setup):
     np.testing.assert_allclose(np.asarray(r.json()["actions"]), want.actions[0], atol=1e-5)
 
 
-def test_compare_puts_two_models_side_by_side_only_on_the_same_windows(nwm_setup, tmp_path, capsys):
+def test_compare_puts_two_models_side_by_side_only_on_the_same_windows(nwm_setup, nwm_eval, tmp_path, capsys):
     """``compare``: NWM's eval beside a flow model's (a tiny CDiT-DH on the same latents) as Table 1's rows;
     an eval on other windows (another --stride) is refused, naming the mode and both window counts."""
     from rae_nwm_jax.model.store import save_world_model
@@ -274,13 +283,12 @@ def test_compare_puts_two_models_side_by_side_only_on_the_same_windows(nwm_setup
     cfg = WorldModelConfig(in_dim=4, grid=4, hidden=32, depth=1, heads=2, context=2, head_hidden=32, head_depth=1,
                            head_heads=2, fourier_dim=8)
     save_world_model(tmp_path / "flow", cfg, random_variables(cfg))
-    common = ["--data", str(nwm_setup / "data"), "--dataset", "recon", "--cache", str(nwm_setup / "cache"),
-              "--horizons", "4", "--rollouts", "4", "--sampler-steps", "3", "--window-frames", "4", "--batch", "4"]
-    ev = {}
-    for name, ckpt, stride in (("nwm", nwm_setup / "wd", "5"), ("flow", tmp_path / "flow", "5"),
-                               ("other", tmp_path / "flow", "3")):
+    common = ["--data", str(nwm_setup / "data"), "--dataset", "recon", "--cache", str(nwm_setup / "cache"), *EVAL]
+    ev = {"nwm": nwm_eval}
+    for name, stride in (("flow", "5"), ("other", "3")):
         ev[name] = tmp_path / f"ev_{name}"
-        assert main(["eval", "--checkpoint", str(ckpt), *common, "--stride", stride, "--out", str(ev[name])]) == 0
+        assert main(["eval", "--checkpoint", str(tmp_path / "flow"), *common, "--stride", stride, "--out",
+                     str(ev[name])]) == 0
     capsys.readouterr()
     assert main(["compare", str(ev["flow"]), str(ev["nwm"]), "--names", "RAE-NWM", "NWM", "--out",
                  str(tmp_path / "cmp")]) == 0
@@ -293,3 +301,21 @@ def test_compare_puts_two_models_side_by_side_only_on_the_same_windows(nwm_setup
     assert main(["compare", str(ev["flow"]), str(ev["other"]), "--out", str(tmp_path / "cmp2")]) == 2
     err = capsys.readouterr().err
     assert "the runs scored different windows" in err and "direct 4" in err
+
+
+def test_load_world_model_tells_an_nwm_checkpoint_file_by_its_keys(tmp_path):
+    """A ``.pth.tar`` of NWM's CDiT (CDiT-S/2 width, so its heads come from NWM's sizes) loads as the NWM
+    family with its diffusion sampler, straight from the file (converted in memory)."""
+    torch = pytest.importorskip("torch")
+    from rae_nwm_reference.nwm_cdit import TorchNWMCDiT, randomize_
+
+    from rae_nwm_jax.api import load_world_model
+    from rae_nwm_jax.convert.torch_nwm import is_nwm_checkpoint
+
+    ref = randomize_(TorchNWMCDiT(input_size=4, context_size=1, hidden_size=384, depth=1, num_heads=6))
+    torch.save({"model": ref.state_dict(), "ema": ref.state_dict()}, tmp_path / "nwm.pth.tar")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    assert is_nwm_checkpoint(tmp_path / "nwm.pth.tar") and not is_nwm_checkpoint(tmp_path / "other.pt")
+    wm = load_world_model(tmp_path / "nwm.pth.tar")
+    assert wm.family == "nwm" and (wm.cfg.hidden, wm.cfg.heads, wm.cfg.context) == (384, 6, 1)
+    assert wm.sampler_for().method == "ddpm" and "NWM PyTorch checkpoint" in wm.source

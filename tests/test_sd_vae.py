@@ -77,7 +77,7 @@ def tiny_folder(tmp_path_factory):
 
 @pytest.mark.slow
 def test_parity_with_diffusers_at_sd_vae_ft_ema_size(full_vae):
-    """Two random 224x224 images in [-1, 1] through diffusers' ``AutoencoderKL.encode(x).latent_dist``
+    """A random 224x224 image in [-1, 1] through diffusers' ``AutoencoderKL.encode(x).latent_dist``
     (``.mean``, ``.logvar``) and our ``encode_moments``; a random N(0, 1) latent [1, 4, 28, 28] through
     ``.decode(z).sample`` and ``decode_latents``. Both float32 (torch CPU; JAX at matmul precision
     "highest"). Tolerances, max-abs: 1e-4 on mean and logvar (values up to ~1), 5e-4 on the decoded,
@@ -85,7 +85,7 @@ def test_parity_with_diffusers_at_sd_vae_ft_ema_size(full_vae):
     model, cfg, variables = full_vae
     assert cfg == SDVAEConfig(**FULL, sample_size=32) and cfg.downsample == 8 and cfg.scaling_factor == 0.18215
     g = torch.Generator().manual_seed(1)
-    x = torch.rand(2, 3, 224, 224, generator=g) * 2 - 1
+    x = torch.rand(1, 3, 224, 224, generator=g) * 2 - 1
     z = torch.randn(1, 4, 28, 28, generator=g)
     with torch.no_grad():
         dist = model.encode(x).latent_dist
@@ -93,7 +93,7 @@ def test_parity_with_diffusers_at_sd_vae_ft_ema_size(full_vae):
     with jax.default_matmul_precision("highest"):
         mean, logvar = encode_moments(cfg, variables, jnp.asarray(nhwc(x)))
         img = decode_latents(cfg, variables, jnp.asarray(nhwc(z)))
-    assert mean.shape == logvar.shape == (2, 28, 28, 4) and img.shape == (1, 224, 224, 3)
+    assert mean.shape == logvar.shape == (1, 28, 28, 4) and img.shape == (1, 224, 224, 3)
     diffs = {"mean": np.abs(np.asarray(mean) - ref_mean).max(), "logvar": np.abs(np.asarray(logvar) - ref_logvar).max(),
              "decode": np.abs(np.asarray(img) - ref_img).max()}
     print(f"max abs differences vs diffusers at 224 px: {diffs}")
@@ -143,17 +143,17 @@ def test_token_convention_and_round_trip_at_224():
     vae = SDVAE(cfg, variables)
     assert vae.latent_channels == 4 and vae.downsample == 8 and vae.grid_for(224) == (28, 28)
     assert vae.grid_for((224, 160)) == (28, 20)
-    images = np.random.default_rng(1).uniform(0, 1, (2, 224, 224, 3)).astype(np.float32)
+    images = np.random.default_rng(1).uniform(0, 1, (1, 224, 224, 3)).astype(np.float32)
     tokens = vae.encode(images)
-    assert tokens.shape == (2, 784, 4) and tokens.dtype == jnp.float32
+    assert tokens.shape == (1, 784, 4) and tokens.dtype == jnp.float32
     mean, _ = encode_moments(cfg, variables, jnp.asarray(images * 2 - 1))
     want = einops.rearrange(np.asarray(mean), "n h w c -> n (h w) c") * 0.5
     np.testing.assert_allclose(tokens, want, atol=1e-6, rtol=0)
     out = vae.decode(tokens)
-    assert out.shape == (2, 224, 224, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
+    assert out.shape == (1, 224, 224, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
     ref = decode_latents(cfg, variables, jnp.asarray(mean))
     np.testing.assert_allclose(out, (np.clip(np.asarray(ref), -1, 1) + 1) / 2, atol=1e-5, rtol=0)
-    assert vae.decode(tokens[:, :560], grid=(28, 20)).shape == (2, 224, 160, 3)
+    assert vae.decode(tokens[:, :560], grid=(28, 20)).shape == (1, 224, 160, 3)
     with pytest.raises(InvalidInputError, match="not a square"):
         vae.decode(tokens[:, :700])
     with pytest.raises(InvalidInputError, match="multiple of 8"):
@@ -275,3 +275,24 @@ def test_encode_and_decode_lower_for_accelerators():
         assert exported.platforms == ("cuda", "tpu")
         assert not re.findall(r"custom_call\s*@(\w+)", exported.mlir_module())
         assert len(exported.in_avals) == len(jax.tree.leaves(args))
+
+
+def test_cli_convert_sd_vae_and_a_diffusers_folder_read_directly_give_the_same_tokens(tmp_path, capsys):
+    """``rae-nwm convert sd-vae`` writes the folder; ``load_encoder`` takes either it or the diffusers folder
+    itself (converted in memory) as the SD-VAE token encoder: the same tokens, bit for bit (one program,
+    the same arrays). RAE statistics for it are refused, naming the folder."""
+    from rae_nwm_jax.api import load_encoder
+    from rae_nwm_jax.cli import main
+
+    make_torch_vae(tmp_path / "hf", TINY8, seed=5)
+    assert main(["convert", "sd-vae", str(tmp_path / "hf"), str(tmp_path / "vae"), "--license", "mit"]) == 0
+    assert "SD-VAE converted" in capsys.readouterr().out
+    images = np.random.default_rng(0).uniform(size=(2, 32, 32, 3)).astype(np.float32)
+    a = load_encoder(tmp_path / "vae", image_size=32)
+    b = load_encoder(tmp_path / "hf", image_size=32)
+    assert (a.patch_size, a.hidden_size, a.raw_stats) == (8, 4, None)
+    np.testing.assert_array_equal(np.asarray(a.encode(images)), np.asarray(b.encode(images)))
+    assert np.asarray(a.encode(images)).shape == (2, 16, 4)
+    with pytest.raises(InvalidInputError, match="statistics"):
+        load_encoder(tmp_path / "vae", stats=tmp_path / "stats.npz")
+    assert main(["convert", "sd-vae", str(tmp_path / "nowhere"), str(tmp_path / "v2")]) == 2

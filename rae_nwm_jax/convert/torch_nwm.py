@@ -63,6 +63,25 @@ def _expected_torch_shapes(cfg: NWMConfig) -> dict[str, tuple[tuple[str, ...], t
 # ------------------------------------------------------------------------------ reading checkpoints
 
 
+NWM_SIGNATURE = "y_embedder.x_emb.mlp.0.weight"  # NWM's sinusoidal action embedder; RAE-NWM's has none
+
+
+def is_nwm_checkpoint(path: str | Path) -> bool:
+    """Whether the PyTorch file ``path`` holds NWM's CDiT (its action embedder's key), read memory-mapped
+    and weights-only, so no tensor is loaded; False when it cannot be read that way (the RAE-NWM
+    converter then gives its own error)."""
+    import torch
+
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception:  # noqa: BLE001 -- unreadable this way: not recognised, the caller's converter reports
+        return False
+    if not isinstance(obj, dict):
+        return False
+    sds = [obj] + [obj[k] for k in WEIGHT_CHOICES if isinstance(obj.get(k), dict)]
+    return any(re.sub(r"^(_orig_mod\.|module\.)+", "", str(k)) == NWM_SIGNATURE for sd in sds for k in sd)
+
+
 def read_nwm_state_dict(src: str | Path, weights: str = "ema",
                         trust: bool = False) -> tuple[dict[str, np.ndarray], object, list[str]]:
     """Load ``src`` -> ``(state dict as float32 numpy, the checkpoint's args or None, notes)``.
