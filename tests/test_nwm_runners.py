@@ -316,6 +316,10 @@ def test_load_world_model_tells_an_nwm_checkpoint_file_by_its_keys(tmp_path):
     torch.save({"model": ref.state_dict(), "ema": ref.state_dict()}, tmp_path / "nwm.pth.tar")
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
     assert is_nwm_checkpoint(tmp_path / "nwm.pth.tar") and not is_nwm_checkpoint(tmp_path / "other.pt")
+    # The RAE-NWM authors' CDiT-DH has the same embedder names but SwiGLU blocks: not NWM's.
+    raenwm_keys = {"y_embedder.x_emb.mlp.0.weight": torch.zeros(2, 2), "blocks.0.mlp.w12.weight": torch.zeros(2, 2)}
+    torch.save({"ema": raenwm_keys}, tmp_path / "raenwm.pth.tar")
+    assert not is_nwm_checkpoint(tmp_path / "raenwm.pth.tar")
     wm = load_world_model(tmp_path / "nwm.pth.tar")
     assert wm.family == "nwm" and (wm.cfg.hidden, wm.cfg.heads, wm.cfg.context) == (384, 6, 1)
     assert wm.sampler_for().method == "ddpm" and "NWM PyTorch checkpoint" in wm.source

@@ -63,11 +63,11 @@ def _expected_torch_shapes(cfg: NWMConfig) -> dict[str, tuple[tuple[str, ...], t
 # ------------------------------------------------------------------------------ reading checkpoints
 
 
-NWM_SIGNATURE = "y_embedder.x_emb.mlp.0.weight"  # NWM's sinusoidal action embedder; RAE-NWM's has none
+NWM_SIGNATURE = "blocks.0.mlp.fc1.weight"  # timm's GELU Mlp in NWM's blocks; RAE-NWM's CDiT-DH has SwiGLU (mlp.w12)
 
 
 def is_nwm_checkpoint(path: str | Path) -> bool:
-    """Whether the PyTorch file ``path`` holds NWM's CDiT (its action embedder's key), read memory-mapped
+    """Whether the PyTorch file ``path`` holds NWM's CDiT (its blocks' GELU MLP key), read memory-mapped
     and weights-only, so no tensor is loaded; False when it cannot be read that way (the RAE-NWM
     converter then gives its own error)."""
     import torch
