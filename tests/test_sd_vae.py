@@ -5,6 +5,7 @@ legacy and ``.bin`` folders; the errors a bad folder gives; the converted folder
 """
 
 import json
+import os
 import re
 
 import einops
@@ -32,6 +33,9 @@ from rae_nwm_jax.errors import InputFileNotFoundError, InvalidInputError, Unknow
 from rae_nwm_jax.folders import read_marker
 
 FULL = dict(block_out_channels=(128, 256, 512, 512), layers_per_block=2, norm_num_groups=32)  # sd-vae-ft-ema
+# sd-vae-ft-ema's key layout (4 levels, 2 resnets each, the width changing at the same levels, so the
+# same conv_shortcut and attention keys) at a quarter of its width: the suite's 224 px parity.
+LAYOUT = dict(block_out_channels=(32, 64, 128, 128), layers_per_block=2, norm_num_groups=32)
 TINY = dict(block_out_channels=(32, 32), layers_per_block=1, norm_num_groups=8)  # downsample 2
 TINY8 = dict(block_out_channels=(16, 16, 32, 32), layers_per_block=1, norm_num_groups=8)  # downsample 8 as released
 
@@ -56,17 +60,28 @@ def make_torch_vae(folder, arch, seed=0, safe_serialization=True):
     return model
 
 
+def make_key_set(arch) -> set[str]:
+    """The state-dict keys of a diffusers AutoencoderKL of ``arch`` (built on the meta device: free)."""
+    n = len(arch["block_out_channels"])
+    with torch.device("meta"):
+        model = TorchAutoencoderKL(down_block_types=("DownEncoderBlock2D",) * n,
+                                   up_block_types=("UpDecoderBlock2D",) * n, latent_channels=4, **arch)
+    return set(model.state_dict())
+
+
 def nhwc(t):
     return t.permute(0, 2, 3, 1).numpy()
 
 
-@pytest.fixture(scope="module")
-def full_vae(tmp_path_factory):
-    """(torch model, converted cfg, variables) at the sd-vae-ft-ema architecture, built once."""
-    folder = tmp_path_factory.mktemp("sd_vae_full")
-    model = make_torch_vae(folder, FULL)
+def _vae(tmp_path_factory, arch):
+    """(torch model, converted cfg, variables) of ``arch``."""
+    folder = tmp_path_factory.mktemp("sd_vae")
+    model = make_torch_vae(folder, arch)
     cfg, variables = load_diffusers_vae(folder)
     return model, cfg, variables
+
+
+FULL_VAE = os.environ.get("RAE_NWM_FULL_VAE") == "1"
 
 
 @pytest.fixture(scope="module")
@@ -76,14 +91,22 @@ def tiny_folder(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_parity_with_diffusers_at_sd_vae_ft_ema_size(full_vae):
+@pytest.mark.parametrize("arch", [
+    pytest.param(LAYOUT, id="layout"),
+    pytest.param(FULL, id="sd-vae-ft-ema", marks=pytest.mark.skipif(
+        not FULL_VAE, reason="opt-in: RAE_NWM_FULL_VAE=1 (the released width: ~15 s; measured mean 1.5e-6, logvar 1.8e-6, decode 7.0e-6)")),
+])
+def test_parity_with_diffusers_at_224_px(tmp_path_factory, arch):
     """A random 224x224 image in [-1, 1] through diffusers' ``AutoencoderKL.encode(x).latent_dist``
     (``.mean``, ``.logvar``) and our ``encode_moments``; a random N(0, 1) latent [1, 4, 28, 28] through
-    ``.decode(z).sample`` and ``decode_latents``. Both float32 (torch CPU; JAX at matmul precision
-    "highest"). Tolerances, max-abs: 1e-4 on mean and logvar (values up to ~1), 5e-4 on the decoded,
-    unclamped pixels (values up to ~2.5)."""
-    model, cfg, variables = full_vae
-    assert cfg == SDVAEConfig(**FULL, sample_size=32) and cfg.downsample == 8 and cfg.scaling_factor == 0.18215
+    ``.decode(z).sample`` and ``decode_latents``, in sd-vae-ft-ema's key layout (``layout``: a quarter of
+    its width, in the suite; ``sd-vae-ft-ema``: the released size, opt-in with RAE_NWM_FULL_VAE=1). Both
+    float32 (torch CPU; JAX at matmul precision "highest"). Tolerances, max-abs: 1e-4 on mean and logvar
+    (values up to ~1), 5e-4 on the decoded, unclamped pixels (values up to ~2.5)."""
+    model, cfg, variables = _vae(tmp_path_factory, arch)
+    assert cfg == SDVAEConfig(**arch, sample_size=32) and cfg.downsample == 8 and cfg.scaling_factor == 0.18215
+    full = make_key_set(FULL)
+    assert set(model.state_dict()) == full  # the released key layout, whatever the width
     g = torch.Generator().manual_seed(1)
     x = torch.rand(1, 3, 224, 224, generator=g) * 2 - 1
     z = torch.randn(1, 4, 28, 28, generator=g)
