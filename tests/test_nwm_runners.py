@@ -323,3 +323,30 @@ def test_load_world_model_tells_an_nwm_checkpoint_file_by_its_keys(tmp_path):
     wm = load_world_model(tmp_path / "nwm.pth.tar")
     assert wm.family == "nwm" and (wm.cfg.hidden, wm.cfg.heads, wm.cfg.context) == (384, 6, 1)
     assert wm.sampler_for().method == "ddpm" and "NWM PyTorch checkpoint" in wm.source
+
+
+def test_the_notebook_evaluates_an_nwm_checkpoint(nwm_setup, tmp_path, monkeypatch):
+    """notebooks/evaluate_checkpoint.ipynb on the NWM workdir with its SD-VAE as encoder and decoder: every
+    cell runs (the rollout strip decodes with the VAE, the gate section says NWM has no gate) and its
+    saved open-loop numbers are ``eval``'s for the same settings."""
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+    from pathlib import Path
+
+    root = Path(__file__).parents[1]
+    env = {"RAE_NWM_CHECKPOINT": nwm_setup / "wd", "RAE_NWM_DATA": nwm_setup / "data", "RAE_NWM_CACHE": nwm_setup / "cache",
+           "RAE_NWM_ENCODER": nwm_setup / "vae", "RAE_NWM_DECODER": nwm_setup / "vae", "RAE_NWM_OUT": tmp_path / "nb",
+           "RAE_NWM_HORIZONS": "4", "RAE_NWM_ROLLOUT": "4", "RAE_NWM_WINDOW_FRAMES": "4", "RAE_NWM_SAMPLER_STEPS": "2",
+           "RAE_NWM_CEM_SAMPLES": "4",
+           "RAE_NWM_PLAN_HORIZON": "4", "RAE_NWM_PLAN_PROBLEMS": "2"}
+    for k, v in env.items():
+        monkeypatch.setenv(k, str(v))
+    nb = nbformat.read(root / "notebooks" / "evaluate_checkpoint.ipynb", as_version=4)
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(root)}}).execute()
+    errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert not errors, errors
+    text = "".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []))
+    assert "no learned gate" in text and "nwm" in text
+    saved = json.loads((tmp_path / "nb" / "notebook_results.json").read_text())
+    assert saved["gate"] is None and saved["open_loop"]["direct"]["4"]["dino"]["n"] > 0

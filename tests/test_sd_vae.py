@@ -319,3 +319,20 @@ def test_cli_convert_sd_vae_and_a_diffusers_folder_read_directly_give_the_same_t
     with pytest.raises(InvalidInputError, match="statistics"):
         load_encoder(tmp_path / "vae", stats=tmp_path / "stats.npz")
     assert main(["convert", "sd-vae", str(tmp_path / "nowhere"), str(tmp_path / "v2")]) == 2
+
+
+def test_convert_sd_vae_reads_a_hub_repo_from_the_local_cache(tmp_path, monkeypatch):
+    """A repo id (``org/sd-vae``, as ``stabilityai/sd-vae-ft-ema``) and a pipeline's ``hf://org/pipe/vae``
+    resolve through huggingface_hub's cache with no network (HF_HUB_OFFLINE=1), to the arrays of the
+    local folder."""
+    from helpers import cache_hub_repo
+
+    make_torch_vae(tmp_path / "hf", TINY, seed=7)
+    cache_hub_repo(tmp_path / "cache", "org/sd-vae", {"": tmp_path / "hf"})
+    cache_hub_repo(tmp_path / "cache", "org/pipe", {"vae": tmp_path / "hf", "model_index.json": tmp_path / "hf" / "config.json"})
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    _, want = load_diffusers_vae(tmp_path / "hf")
+    for src in ("org/sd-vae", "hf://org/pipe/vae"):
+        out = convert_sd_vae(src, tmp_path / src.replace("/", "_").replace(":", ""))
+        jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, SDVAE.load(out).variables), want)

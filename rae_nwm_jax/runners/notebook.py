@@ -40,6 +40,8 @@ VARIABLES = {
     "RAE_NWM_SAMPLER_SHIFT": "time-grid shift of the sampler [the model's recorded one, else from the token shape]",
     "RAE_NWM_HORIZONS": "direct-prediction horizons, frames at 4 fps [4 8 16 32 64]",
     "RAE_NWM_ROLLOUT": "rollout length, frames [64]",
+    "RAE_NWM_WINDOW_FRAMES": "future frames every evaluation window needs, the same windows for every horizon "
+                             "(eval's --window-frames; lower it for short logs) [64, or the longest horizon]",
     "RAE_NWM_MAX_WINDOWS": "at most this many evaluation windows [all]",
     "RAE_NWM_CEM_SAMPLES": "CEM candidates per iteration [120]",
     "RAE_NWM_CEM_ITERATIONS": "CEM iterations [1]",
@@ -186,8 +188,10 @@ def notebook_settings(env=None) -> NotebookSettings:
     pred = ev.prediction
     horizons = pick("RAE_NWM_HORIZONS", _ints, pred.horizons)
     rollout = pick("RAE_NWM_ROLLOUT", int, pred.rollout_lengths[0] if pred.rollout_lengths else 64)
-    pred = dataclasses.replace(pred, horizons=horizons, rollout_lengths=(rollout,),
-                               window_frames=max(pred.window_frames or 0, *horizons, rollout),
+    # The same windows serve every horizon: by default as many future frames as the authors' 64 (or the
+    # longest horizon); RAE_NWM_WINDOW_FRAMES lowers it for short logs (eval's --window-frames).
+    window = pick("RAE_NWM_WINDOW_FRAMES", int, max(pred.window_frames or 0, *horizons, rollout))
+    pred = dataclasses.replace(pred, horizons=horizons, rollout_lengths=(rollout,), window_frames=window,
                                max_windows=pick("RAE_NWM_MAX_WINDOWS", int, pred.max_windows))
     seed = pick("RAE_NWM_SEED", int, ev.seed)
     split = pick("RAE_NWM_SPLIT", str, ev.split)
