@@ -31,8 +31,8 @@ from rae_nwm_jax.model.nwm_cdit import (
     count_nwm_parameters,
     init_nwm,
     nwm_config_from_dict,
-    nwm_dummy_inputs,
 )
+from rae_nwm_jax.model.world_model import dummy_inputs
 from rae_nwm_jax.torch_io import UntrustedCheckpointError
 from rae_nwm_reference.nwm_cdit import CDIT_SIZES, TorchNWMCDiT, randomize_
 
@@ -226,7 +226,7 @@ def test_bf16_compute_autocast_and_remat_run_on_the_converted_weights():
     sd = {k: v.numpy() for k, v in model.state_dict().items()}
     cfg, _ = infer_nwm_config(sd, heads=SMALL["num_heads"])
     variables = convert_nwm_state_dict(sd, cfg)
-    inputs = [jax.random.normal(jax.random.key(i), a.shape) for i, a in enumerate(nwm_dummy_inputs(cfg, 2))]
+    inputs = [jax.random.normal(jax.random.key(i), a.shape) for i, a in enumerate(dummy_inputs(cfg, 2))]
     inputs[1] = jnp.array([3.0, 871.0])  # diffusion steps
     ref = jax.jit(NWMCDiT(cfg).apply)(variables, *inputs)
     scale = float(jnp.abs(ref).max())
@@ -246,7 +246,7 @@ def test_init_is_nwms_and_outputs_zero():
     assert set(variables) == {"params"}
     p = variables["params"]
     n = 2
-    inputs = [jax.random.normal(jax.random.key(i), a.shape) for i, a in enumerate(nwm_dummy_inputs(cfg, n))]
+    inputs = [jax.random.normal(jax.random.key(i), a.shape) for i, a in enumerate(dummy_inputs(cfg, n))]
     out = jax.jit(NWMCDiT(cfg).apply)(variables, *inputs)
     assert out.shape == (n, cfg.tokens, 2 * cfg.in_dim)
     assert not np.asarray(out).any()  # the final linear starts at zero
@@ -331,7 +331,7 @@ def test_export_lowers_for_cuda_and_tpu():
     spec = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype)  # noqa: E731
     variables = jax.tree.map(spec, jax.eval_shape(lambda k: init_nwm(cfg, k), jax.random.key(0)))
     exported = jax.export.export(jax.jit(NWMCDiT(cfg).apply), platforms=["cuda", "tpu"])(
-        variables, *map(spec, nwm_dummy_inputs(cfg, 2)))  # fmt: skip
+        variables, *map(spec, dummy_inputs(cfg, 2)))  # fmt: skip
     assert exported.platforms == ("cuda", "tpu")
     assert exported.out_avals[0].shape == (2, cfg.tokens, cfg.out_dim)
     assert not re.findall(r"custom_call\s*@(\w+)", exported.mlir_module())

@@ -35,6 +35,7 @@ from rae_nwm_jax import kernels as kernel_choice
 from rae_nwm_jax.errors import InvalidInputError, UnknownKeyError
 from rae_nwm_jax.model.cdit import BLOCK_CHUNKS
 from rae_nwm_jax.model.ddt_head import FinalLayer
+from rae_nwm_jax.model.world_model import check_inputs, dummy_inputs
 from rae_nwm_jax.nn.adaln import modulate
 from rae_nwm_jax.nn.attention import CrossAttention, scaled_dot_product
 from rae_nwm_jax.nn.dense import Dense, PatchConv
@@ -283,7 +284,7 @@ class NWMCDiT(nn.Module):
         """``[N, L, out_dim]`` float32 for noisy latent tokens ``x_t [N, L, C]`` at diffusion step ``t [N]``
         (0..999), action ``y [N, 3]``, context latents ``x_cond [N, context, L, C]``, horizon ``rel_t [N]``."""
         cfg = self.cfg
-        check_nwm_inputs(cfg, x_t, t, y, x_cond, rel_t)
+        check_inputs(cfg, x_t, t, y, x_cond, rel_t, model="NWMCDiT")
         n = x_t.shape[0]
         image = lambda a: einops.rearrange(a, "n (h w) c -> n h w c", h=cfg.grid)  # noqa: E731
         # The residual stream is float32 under every policy: the embedded tokens meet the float32
@@ -300,41 +301,11 @@ class NWMCDiT(nn.Module):
         return unpatchify(out, cfg.grid, cfg.patch)
 
 
-def check_nwm_inputs(cfg: NWMConfig, x_t, t, y, x_cond, rel_t) -> None:
-    """Raise an ``InvalidInputError`` naming the input whose shape does not fit ``cfg``."""
-    n = x_t.shape[0] if x_t.ndim else None
-    expected = {
-        "x_t": (x_t, (n, cfg.tokens, cfg.in_dim)),
-        "t": (t, (n,)),
-        "y": (y, (n, 3)),
-        "x_cond": (x_cond, (n, cfg.context, cfg.tokens, cfg.in_dim)),
-        "rel_t": (rel_t, (n,)),
-    }
-    for name, (arr, shape) in expected.items():
-        if tuple(arr.shape) != shape:
-            raise InvalidInputError(
-                f"NWMCDiT input {name} has shape {tuple(arr.shape)}, expected {shape} "
-                f"(N={n}, L=grid*grid={cfg.tokens}, "
-                f"C=in_dim={cfg.in_dim}, context={cfg.context}; latent tokens channels-last, row-major)"
-            )
-
-
-def nwm_dummy_inputs(cfg: NWMConfig, n: int = 1) -> tuple[jax.Array, ...]:
-    """Zero inputs ``(x_t, t, y, x_cond, rel_t)`` of batch ``n`` for init and compilation."""
-    return (
-        jnp.zeros((n, cfg.tokens, cfg.in_dim), jnp.float32),
-        jnp.zeros((n,), jnp.float32),
-        jnp.zeros((n, 3), jnp.float32),
-        jnp.zeros((n, cfg.context, cfg.tokens, cfg.in_dim), jnp.float32),
-        jnp.zeros((n,), jnp.float32),
-    )
-
-
 def init_nwm(cfg: NWMConfig, key: jax.Array) -> dict:
     """NWM's ``CDiT.initialize_weights`` -> ``{"params": ...}``: xavier-uniform linears (the patch conv as a
     matrix) with zero biases, MHA's own init for ``in_proj`` and ``bias_k/v``, ``pos_embed`` and the
     embedder MLPs N(0, 0.02), zero adaLN and final layers (so the untrained model outputs zeros)."""
-    variables = jax.jit(NWMCDiT(cfg, "xla", "float32").init)(key, *nwm_dummy_inputs(cfg))
+    variables = jax.jit(NWMCDiT(cfg, "xla", "float32").init)(key, *dummy_inputs(cfg))
     return {"params": variables["params"]}
 
 

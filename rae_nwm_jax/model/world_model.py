@@ -181,8 +181,9 @@ def condition_outputs(cfg: WorldModelConfig, variables: dict, t, y, rel_t) -> co
     return CDiTDH(cfg, "xla").apply(variables, t, y, rel_t, method="condition")
 
 
-def check_inputs(cfg: WorldModelConfig, x_t, t, y, x_cond, rel_t) -> None:
-    """Raise a ValueError naming the input whose shape does not fit ``cfg``."""
+def check_inputs(cfg, x_t, t, y, x_cond, rel_t, model: str = "CDiTDH") -> None:
+    """Raise an ``InvalidInputError`` naming the input of ``model`` whose shape does not fit ``cfg`` (either
+    family's config: both read ``tokens``, ``in_dim`` and ``context``)."""
     n = x_t.shape[0] if x_t.ndim else None
     expected = {
         "x_t": (x_t, (n, cfg.tokens, cfg.in_dim)),
@@ -194,13 +195,14 @@ def check_inputs(cfg: WorldModelConfig, x_t, t, y, x_cond, rel_t) -> None:
     for name, (arr, shape) in expected.items():
         if tuple(arr.shape) != shape:
             raise InvalidInputError(
-                f"CDiTDH input {name} has shape {tuple(arr.shape)}, expected {shape} "
+                f"{model} input {name} has shape {tuple(arr.shape)}, expected {shape} "
                 f"(N={n}, L=grid*grid={cfg.tokens}, D=in_dim={cfg.in_dim}, C=context={cfg.context}; tokens channels-last)"
             )
 
 
-def dummy_inputs(cfg: WorldModelConfig, n: int = 1) -> tuple[jax.Array, ...]:
-    """Zero inputs ``(x_t, t, y, x_cond, rel_t)`` of batch ``n`` for init and compilation."""
+def dummy_inputs(cfg, n: int = 1) -> tuple[jax.Array, ...]:
+    """Zero inputs ``(x_t, t, y, x_cond, rel_t)`` of batch ``n`` for init and compilation (either family's
+    config)."""
     return (
         jnp.zeros((n, cfg.tokens, cfg.in_dim), jnp.float32),
         jnp.zeros((n,), jnp.float32),
