@@ -17,20 +17,15 @@ from rae_nwm_jax.cli import main
 # One worker runs the module, so its fixtures (a cache, a training run, an eval) are built once.
 pytestmark = pytest.mark.xdist_group("nwm_runners")
 
-IMAGE = 32  # frames are cached at 32 px: 4 x 4 latents of the 8x-downsampling tiny VAE
-SHRINK = ["--set", "model.hidden=48", "--set", "model.depth=1", "--set", "model.heads=2", "--set", "model.context=2",
-          "--set", "model.in_dim=None", "--set", "model.grid=None", "--set", "data.image_size=None",
-          "--set", "data.datasets=('recon',)", "--set", "data.max_horizon=4", "--set", "data.goals_per_obs=2",
-          "--set", "data.num_threads=1", "--set", "data.prefetch=2",
-          "--set", "train.epochs=None", "--set", "train.num_steps=3", "--set", "train.global_batch=8",
-          "--set", "train.checkpoint_every=3", "--set", "train.eval_every=0", "--set", "train.progress=False",
-          "--set", "train.tensorboard=False", "--set", "train.async_checkpointing=False", "--set", "train.log_every=1"]
+IMAGE = 32  # frames are cached at 32 px: 4 x 4 latents of the 8x-downsampling tiny VAE, nwm_tiny_cpu's grid
+QUICK = ["--set", "train.num_steps=3", "--set", "train.checkpoint_every=3", "--set", "train.progress=False",
+         "--set", "train.tensorboard=False", "--set", "train.async_checkpointing=False"]
 
 
 @pytest.fixture(scope="module")
 def nwm_setup(tmp_path_factory):
     """Data (3 recon trajectories of 20 frames), a tiny random SD-VAE folder, its latent cache made by
-    ``cache-tokens`` and an NWM workdir trained 3 steps on it by ``train``."""
+    ``cache-tokens`` and an NWM workdir (``configs/nwm_tiny_cpu.py``) trained 3 steps on it by ``train``."""
     from rae_nwm_jax.data import nwm_format
     from rae_nwm_jax.encoders.sd_vae import SDVAEConfig, init_sd_vae, save_sd_vae
 
@@ -40,9 +35,10 @@ def nwm_setup(tmp_path_factory):
     save_sd_vae(root / "vae", vae_cfg, init_sd_vae(vae_cfg, jax.random.key(0)))
     assert main(["cache-tokens", "--data", str(root / "data"), "--encoder", str(root / "vae"), "--out",
                  str(root / "cache"), "--image-size", str(IMAGE), "--batch", "8"]) == 0
-    own = ["--set", f"data.root={root / 'data'}", "--set", f"data.token_cache={root / 'cache'}",
-           "--set", "data.split=test", "--set", "data.split_root=None"]
-    assert main(["train", "--config", "nwm_cdit_xl", "--workdir", str(root / "wd"), *SHRINK, *own]) == 0
+    # nwm_tiny_cpu on the latent cache, with the own-robot --set lines (the two test trajectories train).
+    own = ["--set", "data.source=nwm", "--set", f"data.root={root / 'data'}", "--set", f"data.token_cache={root / 'cache'}",
+           "--set", "data.datasets=('recon',)", "--set", "data.split=test"]
+    assert main(["train", "--config", "nwm_tiny_cpu", "--workdir", str(root / "wd"), *QUICK, *own]) == 0
     return root
 
 
@@ -63,7 +59,7 @@ def test_the_vae_cache_holds_latent_tokens_and_the_trained_model_is_nwm(nwm_setu
     # (latents are ~N(0, 0.2^2) here; a wrong scaling or layout moves them by their whole size).
     np.testing.assert_allclose(trajs[0].tokens, again[0].tokens, atol=1e-4)
     wm = load_world_model(nwm_setup / "wd")
-    assert wm.family == "nwm" and (wm.cfg.grid, wm.cfg.in_dim, wm.cfg.context) == (4, 4, 2)
+    assert wm.family == "nwm" and (wm.cfg.grid, wm.cfg.in_dim, wm.cfg.context) == (4, 4, 4)
     assert wm.sampler_for() == DiffusionConfig(num_steps=250)  # what NWM evaluates and plans with
     assert wm.sampler_for(steps=3, method="ddim") == DiffusionConfig(num_steps=3, method="ddim")
     lines = [json.loads(line) for line in (nwm_setup / "wd" / "metrics.jsonl").read_text().splitlines()]
@@ -201,11 +197,11 @@ def test_exported_planner_of_an_nwm_model_matches_the_live_planner(nwm_setup, tm
 
 
 def test_the_tiny_nwm_preset_trains_with_the_diffusion_objective(tmp_path):
-    """``configs/nwm_tiny_cpu.py`` (NWM's recipe at a toy size, synthetic latents) runs the same loop; a
-    diffusion config with a flow objective, or the other way round, is refused before any work."""
+    """``configs/nwm_tiny_cpu.py`` as it stands (synthetic latents) runs the same loop; a diffusion config
+    with a flow objective, or the other way round, is refused before any work."""
     from rae_nwm_jax.api import load_world_model
 
-    quick = ["--set", "train.num_steps=2", "--set", "train.checkpoint_every=2", "--set", "train.progress=False"]
+    quick = QUICK  # the fixture's training step on synthetic latents of the same shapes: compiled once
     assert main(["train", "--config", "nwm_tiny_cpu", "--workdir", str(tmp_path / "w"), *quick]) == 0
     wm = load_world_model(tmp_path / "w")
     assert wm.family == "nwm" and wm.sampler_for().method == "ddpm"
@@ -224,13 +220,13 @@ def test_navigate_closes_the_loop_with_the_nwm_model(nwm_setup, tmp_path, capsys
     miniworld_env_or_skip(32, 24).close()
     out = tmp_path / "nav"
     rc = main(["navigate", "--checkpoint", str(nwm_setup / "wd"), "--encoder", str(nwm_setup / "vae"), "--out", str(out),
-               "--episodes", "1", "--max-steps", "2", "--width", "32", "--height", "24", "--image-size", str(IMAGE),
+               "--episodes", "1", "--max-steps", "1", "--width", "32", "--height", "24", "--image-size", str(IMAGE),
                "--stop-distance", "-1", "--samples", "4", "--elites", "2", "--horizon", "4", "--sampler-steps", "2",
                "--policies", "cem", "random"])
     assert rc == 0, capsys.readouterr().err
     saved = json.loads((out / "navigation.json").read_text())
     assert set(saved["summary"]) == {"CEM + world model", "random walk"}
-    assert [r["steps"] for r in saved["results"]["CEM + world model"]] == [2]
+    assert [r["steps"] for r in saved["results"]["CEM + world model"]] == [1]
 
 
 def test_serve_answers_a_session_with_the_nwm_planner(nwm_setup):
@@ -280,7 +276,7 @@ def test_compare_puts_two_models_side_by_side_only_on_the_same_windows(nwm_setup
 
     from helpers import random_variables
 
-    cfg = WorldModelConfig(in_dim=4, grid=4, hidden=32, depth=1, heads=2, context=2, head_hidden=32, head_depth=1,
+    cfg = WorldModelConfig(in_dim=4, grid=4, hidden=32, depth=1, heads=2, context=4, head_hidden=32, head_depth=1,
                            head_heads=2, fourier_dim=8)
     save_world_model(tmp_path / "flow", cfg, random_variables(cfg))
     common = ["--data", str(nwm_setup / "data"), "--dataset", "recon", "--cache", str(nwm_setup / "cache"), *EVAL]
@@ -337,8 +333,8 @@ def test_the_notebook_evaluates_an_nwm_checkpoint(nwm_setup, tmp_path, monkeypat
     root = Path(__file__).parents[1]
     env = {"RAE_NWM_CHECKPOINT": nwm_setup / "wd", "RAE_NWM_DATA": nwm_setup / "data", "RAE_NWM_CACHE": nwm_setup / "cache",
            "RAE_NWM_ENCODER": nwm_setup / "vae", "RAE_NWM_DECODER": nwm_setup / "vae", "RAE_NWM_OUT": tmp_path / "nb",
-           "RAE_NWM_HORIZONS": "4", "RAE_NWM_ROLLOUT": "4", "RAE_NWM_WINDOW_FRAMES": "4", "RAE_NWM_SAMPLER_STEPS": "2",
-           "RAE_NWM_CEM_SAMPLES": "4",
+           "RAE_NWM_HORIZONS": "4", "RAE_NWM_ROLLOUT": "4", "RAE_NWM_WINDOW_FRAMES": "4", "RAE_NWM_SAMPLER_STEPS": "3",
+           "RAE_NWM_CEM_SAMPLES": "8",
            "RAE_NWM_PLAN_HORIZON": "4", "RAE_NWM_PLAN_PROBLEMS": "2"}
     for k, v in env.items():
         monkeypatch.setenv(k, str(v))

@@ -1,5 +1,7 @@
 """A tiny NWM-style model (model.family "nwm", the diffusion objective) that trains in seconds on a CPU
-(tests): NWM's recipe of ``configs/nwm_cdit_xl.py`` at a toy size, on synthetic 4-channel latents."""
+(tests): NWM's recipe of ``configs/nwm_cdit_xl.py`` at a toy size, on synthetic 4-channel latents; the
+data section is NWM's, so ``--set data.source=nwm`` with ``data.root``, ``data.token_cache`` and
+``data.datasets`` trains it on a latent cache (4 x 4 latents: 32 px frames) instead."""
 
 from rae_nwm_jax.configs import load_config
 
@@ -11,5 +13,6 @@ def get_config():
                             "num_steps": 20, "log_every": 1, "checkpoint_every": 10, "eval_every": 0,
                             "eval_batches": 1})
     config["mesh"]["fsdp_min_size"] = 256
-    config["data"] = {"source": "synthetic", "goals_per_obs": 2, "seed": 0}
+    config["data"].update({"source": "synthetic", "goals_per_obs": 2, "max_horizon": 4, "image_size": 32,
+                           "num_threads": 1, "prefetch": 2})
     return config
