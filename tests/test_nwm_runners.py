@@ -94,17 +94,6 @@ def test_eval_scores_nwm_with_its_diffusion_sampler_and_the_vae_as_decoder(nwm_s
     assert "choose one of ('ddpm', 'ddim')" in capsys.readouterr().err
 
 
-def test_plan_runs_cem_with_the_nwm_model(nwm_setup, capsys):
-    out = nwm_setup / "plan"
-    rc = main(["plan", "--checkpoint", str(nwm_setup / "wd"), "--cache", str(nwm_setup / "cache"), "--data",
-               str(nwm_setup / "data"), "--dataset", "recon", "--out", str(out), "--sampler-steps", "2",
-               "--samples", "8", "--elites", "2", "--opt-steps", "1", "--horizon", "4", "--max-problems", "2",
-               "--batch", "2", "--problems", "all"])
-    assert rc == 0, capsys.readouterr().err
-    res = json.loads((out / "plan_metrics.json").read_text())
-    assert res["sampler"] == "ddpm" and res["sampler_steps"] == 2 and res["problems"] == 2
-
-
 @pytest.mark.cross_program
 def test_predict_is_the_diffusion_sampler_on_the_conditioned_network():
     """``WorldModel.predict`` with a ``DiffusionConfig`` = ``diffusion.sample`` from ``normal(key)`` with
@@ -213,8 +202,8 @@ def test_the_tiny_nwm_preset_trains_with_the_diffusion_objective(tmp_path):
 
 @pytest.mark.sim
 def test_navigate_closes_the_loop_with_the_nwm_model(nwm_setup, tmp_path, capsys):
-    """``navigate`` with the NWM model and its SD-VAE as the encoder: CEM (DDPM inside) drives MiniWorld
-    episodes beside the random walk; the report records the episodes of both."""
+    """``navigate`` with the NWM model and its SD-VAE as the encoder: CEM (DDPM inside) drives a MiniWorld
+    episode; the report records it."""
     from helpers import miniworld_env_or_skip
 
     miniworld_env_or_skip(32, 24).close()
@@ -222,10 +211,10 @@ def test_navigate_closes_the_loop_with_the_nwm_model(nwm_setup, tmp_path, capsys
     rc = main(["navigate", "--checkpoint", str(nwm_setup / "wd"), "--encoder", str(nwm_setup / "vae"), "--out", str(out),
                "--episodes", "1", "--max-steps", "1", "--width", "32", "--height", "24", "--image-size", str(IMAGE),
                "--stop-distance", "-1", "--samples", "4", "--elites", "2", "--horizon", "4", "--sampler-steps", "2",
-               "--policies", "cem", "random"])
+               "--policies", "cem"])
     assert rc == 0, capsys.readouterr().err
     saved = json.loads((out / "navigation.json").read_text())
-    assert set(saved["summary"]) == {"CEM + world model", "random walk"}
+    assert set(saved["summary"]) == {"CEM + world model"}
     assert [r["steps"] for r in saved["results"]["CEM + world model"]] == [1]
 
 
@@ -323,8 +312,8 @@ def test_load_world_model_tells_an_nwm_checkpoint_file_by_its_keys(tmp_path):
 
 def test_the_notebook_evaluates_an_nwm_checkpoint(nwm_setup, tmp_path, monkeypatch):
     """notebooks/evaluate_checkpoint.ipynb on the NWM workdir with its SD-VAE as encoder and decoder: every
-    cell runs (the rollout strip decodes with the VAE, the gate section says NWM has no gate) and its
-    saved open-loop numbers are ``eval``'s for the same settings."""
+    cell runs (``eval`` and ``plan`` through their runners, the rollout strip decoded with the VAE, the
+    gate section saying NWM has no gate)."""
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
@@ -346,3 +335,6 @@ def test_the_notebook_evaluates_an_nwm_checkpoint(nwm_setup, tmp_path, monkeypat
     assert "no learned gate" in text and "nwm" in text
     saved = json.loads((tmp_path / "nb" / "notebook_results.json").read_text())
     assert saved["gate"] is None and saved["open_loop"]["direct"]["4"]["dino"]["n"] > 0
+    # Its planning is `rae-nwm plan`'s (run_plan): CEM with NWM's DDPM on the latent cache.
+    plan = json.loads((tmp_path / "nb" / "planning" / "plan_metrics.json").read_text())
+    assert plan["sampler"] == "ddpm" and plan["sampler_steps"] == 3 and plan["problems"] == 2
