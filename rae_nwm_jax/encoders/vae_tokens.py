@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from rae_nwm_jax.encoders.resize import resize_bicubic
-from rae_nwm_jax.encoders.sd_vae import SDVAE
+from rae_nwm_jax.encoders.sd_vae import SDVAE, encode_tokens
 from rae_nwm_jax.errors import InvalidInputError
 
 NWM_IMAGE_SIZE = 224  # NWM's config image_size: 28 x 28 latents
@@ -63,12 +63,21 @@ class VAETokenEncoder:
         shape = tuple(np.shape(images))
         if len(shape) != 4 or shape[-1] != 3:
             raise InvalidInputError(f"images must be RGB [B, H, W, 3], got shape {shape}")
-        if self.image_size is not None and shape[1:3] != (self.image_size, self.image_size):
-            images = resize_bicubic(np.asarray(images, np.float32), (self.image_size, self.image_size))
+        images = self._sized(np.asarray(images, np.float32))
         if self.mode == "mean":
             return self.vae.encode(images)
         self._calls += 1
         return self.vae.encode(images, mode="sample", key=jax.random.fold_in(self._key, self._calls))
+
+    def encode_traced(self, variables: dict, images):
+        """:meth:`encode`'s posterior-mean path as a traceable function of the VAE ``variables`` (the
+        exported planner passes its own copy): resized to ``image_size``, then ``encode_tokens``."""
+        with jax.default_matmul_precision(self.vae.matmul_precision):
+            return encode_tokens(variables, self._sized(images), None, cfg=self.vae.cfg, mode="mean")
+
+    def _sized(self, images):
+        size = (self.image_size, self.image_size)
+        return images if self.image_size is None or images.shape[1:3] == size else resize_bicubic(images, size)
 
     def decode(self, tokens):
         """Tokens ``[B, L, C]`` -> images ``[B, 8h, 8w, 3]`` in [0, 1] (``SDVAE.decode``)."""

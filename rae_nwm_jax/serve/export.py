@@ -36,8 +36,6 @@ from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data.actions import action_to_metric
 from rae_nwm_jax.data.frames import prepare_frames
 from rae_nwm_jax.encoders.encoder import encode_images
-from rae_nwm_jax.encoders.resize import resize_bicubic
-from rae_nwm_jax.encoders.sd_vae import encode_tokens
 from rae_nwm_jax.encoders.vae_tokens import VAETokenEncoder
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.planning.cem import cem_plan
@@ -128,13 +126,8 @@ def planner_function(planner: Planner, settings: PlanSettings, view_hw: tuple[in
     :meth:`Planner.encode_frames` does, then one CEM call."""
     enc, wm = planner.encoder, planner.world_model
     vae = isinstance(enc, VAETokenEncoder)  # NWM's SD-VAE latents instead of DINOv2 tokens
-    if vae:
-        tree = {"encoder": enc.vae.variables, "stats": None, "world_model": wm.variables, "mu": planner.mu,
-                "sigma": planner.sigma}
-    else:
-        stats = enc._stats_for((planner.world_model.cfg.grid,) * 2)
-        tree = {"encoder": enc.params, "stats": stats, "world_model": wm.variables, "mu": planner.mu,
-                "sigma": planner.sigma}
+    encoder, stats = (enc.vae.variables, None) if vae else (enc.params, enc._stats_for((wm.cfg.grid,) * 2))
+    tree = {"encoder": encoder, "stats": stats, "world_model": wm.variables, "mu": planner.mu, "sigma": planner.sigma}
     leaves, treedef = jax.tree.flatten(tree)
     cem, rollout_fn = planner.cem_config(settings), planner.rollout_fn(settings.sampler_steps)
     prepare = functools.partial(prepare_frames, size=planner.frame_size, xp=jnp)
@@ -145,12 +138,8 @@ def planner_function(planner: Planner, settings: PlanSettings, view_hw: tuple[in
 
         def encode(frames):
             images = nwm_format.to_encoder_range(nwm_format.to_model_range(prepare(frames)))
-            if vae:  # VAETokenEncoder.encode's path: resized to its input size, the posterior mean
-                size = (enc.image_size, enc.image_size)
-                if images.shape[1:3] != size:
-                    images = resize_bicubic(images, size)
-                with jax.default_matmul_precision(enc.vae.matmul_precision):
-                    return encode_tokens(w["encoder"], images, None, cfg=enc.vae.cfg, mode="mean")
+            if vae:
+                return enc.encode_traced(w["encoder"], images)
             with jax.default_matmul_precision(enc.matmul_precision):
                 return encode_images(w["encoder"], w["stats"], images, cfg=enc.cfg, mode="rae",
                                      image_size=enc.image_size)  # fmt: skip

@@ -38,7 +38,6 @@ from rae_nwm_jax.data import frames as frames_lib
 from rae_nwm_jax.data import nwm_format
 from rae_nwm_jax.data.actions import action_to_metric
 from rae_nwm_jax.errors import InvalidInputError
-from rae_nwm_jax.flow.samplers import SamplerConfig
 from rae_nwm_jax.planning.cem import CEMConfig, WorldModelRollout, cem_plan
 from rae_nwm_jax.planning.trajectory_samplers import ControlPointPrior
 
@@ -138,10 +137,9 @@ class Planner:
 
     def rollout_fn(self, sampler_steps: int) -> WorldModelRollout:
         """Equal for equal steps, so each setting compiles once."""
-        if hasattr(self.world_model, "sampler_for"):  # an api.WorldModel: its family's sampler (NWM: diffusion)
-            return WorldModelRollout(self.world_model.apply_fn,
-                                     self.world_model.sampler_for(self.sampler, sampler_steps, self.shift))
-        return WorldModelRollout(self.world_model.apply_fn, SamplerConfig(self.sampler, sampler_steps, self.shift))
+        # The model's family's sampler (NWM's: diffusion), with this server's method and shift.
+        return WorldModelRollout(self.world_model.apply_fn,
+                                 self.world_model.sampler_for(self.sampler, sampler_steps, self.shift))
 
     def _pad(self, a: np.ndarray) -> np.ndarray:
         """``a [b, ...]`` (``1 <= b <= max_batch``) padded to the next bucket by repeating its last row."""
