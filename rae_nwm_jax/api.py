@@ -249,7 +249,7 @@ def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: 
 
     if folder_kind(p) == "encoder":
         return Encoder.load(p, stats, image_size, matmul_precision)
-    if folder_kind(p) == "sd_vae" or is_diffusers_vae_dir(p):
+    if is_sd_vae_dir(p):
         if stats is not None:
             raise InvalidInputError(f"{p} is an SD-VAE (NWM's latents): RAE latent statistics (--stats) do not apply")
         return vae_encoder(p, image_size, matmul_precision)
@@ -259,10 +259,15 @@ def load_encoder(path: str | Path, stats: str | Path | None = None, image_size: 
     return Encoder.from_params(cfg, params, p, stats, image_size, matmul_precision)
 
 
-def is_diffusers_vae_dir(path) -> bool:
-    """Whether ``path`` is a diffusers ``AutoencoderKL`` folder (its ``config.json`` names the class)."""
+def is_sd_vae_dir(path) -> bool:
+    """Whether ``path`` holds an SD-VAE: a ``rae-nwm convert sd-vae`` folder, or a diffusers
+    ``AutoencoderKL`` folder (its ``config.json`` names the class)."""
     import json
 
+    from rae_nwm_jax.folders import folder_kind
+
+    if folder_kind(path) == "sd_vae":
+        return True
     cfg = Path(path) / "config.json"
     try:
         return cfg.is_file() and json.loads(cfg.read_text()).get("_class_name") == "AutoencoderKL"
@@ -293,27 +298,25 @@ def vae_encoder(path: str | Path, image_size: int | None = 224, matmul_precision
 
 
 class Decoder(NamedTuple):
-    """A pixel decoder: ``decode(tokens [N, L, D]) -> images [N, H, W, 3]`` in [0, 1], its ``kind``
-    (``"rae_decoder"`` or ``"sd_vae"``) and, for the RAE decoder, its ``variables`` (whose statistics
-    say which tokens it reads, ``encoders.rae_decoder.check_decoder_normalization``)."""
+    """A pixel decoder: ``decode(tokens [N, L, D]) -> images [N, H, W, 3]`` in [0, 1], and its
+    ``variables``, whose latent statistics (an SD-VAE has none) say which tokens it reads
+    (``encoders.rae_decoder.check_decoder_normalization``)."""
 
     decode: Callable
-    kind: str
-    variables: dict | None = None
+    variables: dict
 
 
 def load_decoder(path: str | Path) -> Decoder:
     """The decoder of a ``rae-nwm convert rae-decoder`` folder, or, for NWM's latents, of an SD-VAE
     folder (``convert sd-vae`` or diffusers'); a local path, repo id or ``hf://`` path."""
-    from rae_nwm_jax.folders import folder_kind
-
     p = resolve(path, "decoder")
-    if folder_kind(p) == "sd_vae" or is_diffusers_vae_dir(p):
-        return Decoder(load_sd_vae(p).decode, "sd_vae")
+    if is_sd_vae_dir(p):
+        vae = load_sd_vae(p)
+        return Decoder(vae.decode, vae.variables)
     from rae_nwm_jax.encoders.rae_decoder import decode, load_rae_decoder
 
     cfg, variables = load_rae_decoder(p)
-    return Decoder(functools.partial(decode, cfg, variables), "rae_decoder", variables)
+    return Decoder(functools.partial(decode, cfg, variables), variables)
 
 
 def encoder_for(world_model: WorldModel, path: str | Path, stats: str | Path | None = None,

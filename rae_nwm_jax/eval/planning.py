@@ -153,7 +153,9 @@ def lpips_planning_score(decoder_dir, pixel_weights, size: int = 224) -> Plannin
     ``--pixel-weights`` folder holding the LPIPS (AlexNet) files."""
     from rae_nwm_jax.eval.pixel_metrics import lpips_params
     from rae_nwm_jax.folders import folder_kind
+    from rae_nwm_jax.hub import resolve
 
+    decoder_dir = resolve(decoder_dir, "decoder")  # a repo id or hf:// path: its kind is the snapshot's
     if folder_kind(decoder_dir) == "sd_vae":
         from rae_nwm_jax.encoders.sd_vae import load_sd_vae
 

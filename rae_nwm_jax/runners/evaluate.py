@@ -97,7 +97,6 @@ def run_plan(job: PlanJob) -> RunResult:
     from rae_nwm_jax.data.token_cache import TokenCache
     from rae_nwm_jax.encoders.rae_decoder import check_decoder_normalization
     from rae_nwm_jax.eval.journal import Journal, variables_digest
-    from rae_nwm_jax.folders import folder_kind
     from rae_nwm_jax.eval.planning import (compare_planners, load_problem_trajectories, lpips_planning_score,
                                           per_problem, write_planning_report)
     from rae_nwm_jax.eval.trajectories import load_trajectories
@@ -126,7 +125,8 @@ def run_plan(job: PlanJob) -> RunResult:
         check_token_normalization(wm, cache.normalized, f"token cache {job.cache}")
     if not job.ignore_encoder:
         check_encoder(wm, cache.encoder, f"token cache {job.cache}")
-    if score is not None and not job.ignore_decoder_normalization and folder_kind(job.decoder) != "sd_vae":
+    # An SD-VAE (NWM's decoder) carries no latent statistics, so it passes for NWM's raw latent tokens.
+    if score is not None and not job.ignore_decoder_normalization:
         check_decoder_normalization(score.variables["decoder"], *tokens_normalization(wm, cache.normalized,
                                     f"token cache {job.cache}", job.checkpoint), job.decoder)
     if problems is None:
@@ -246,8 +246,7 @@ def run_eval(job: EvalJob) -> RunResult:
     if job.decoder:
         from rae_nwm_jax.api import load_decoder
 
-        decoder = load_decoder(job.decoder)  # the RAE decoder, or the SD-VAE for NWM's latents (no statistics)
-        decode_fn, dec_vars = decoder.decode, decoder.variables
+        decode_fn, dec_vars = load_decoder(job.decoder)  # the RAE decoder, or the SD-VAE for NWM's latents
     from rae_nwm_jax.api import check_encoder, check_token_normalization
     from rae_nwm_jax.data.token_cache import TokenCache, encoder_identity
     from rae_nwm_jax.hub import resolve
