@@ -211,20 +211,17 @@ def build_world_model(config: dict, teacher: tuple | None = None) -> tuple[Calla
     ``teacher``: ``(WorldModelConfig, {"params", "constants"})`` of ``train.distill.teacher``, needed
     by the ``reflow`` objective (the student starts as the teacher); the caller loads it
     (``runners.train.distillation_teacher``), so training never reads model folders itself."""
+    from rae_nwm_jax.errors import ConfigError
     from rae_nwm_jax.model import family
     from rae_nwm_jax.model.world_model import CDiTDH, init_world_model
 
     cfg = family.config_from_dict(config)
     if family.family_of(cfg) == "nwm":  # NWM's CDiT (model.family "nwm"): no dynamics gate to report
-        from rae_nwm_jax.errors import ConfigError
-
         if config["train"].get("objective") != "diffusion":
             raise ConfigError(f"model.family 'nwm' is NWM's diffusion network: train.objective must be 'diffusion', "
                               f"got {config['train'].get('objective')!r}")  # fmt: skip
         return (lambda key: family.init_variables(cfg, key)), family.module_for(cfg).apply, None
     if config["train"].get("objective") == "diffusion":
-        from rae_nwm_jax.errors import ConfigError
-
         raise ConfigError("train.objective 'diffusion' trains NWM's network: set model.family 'nwm' (configs/nwm_cdit_xl.py)")
     module = CDiTDH(cfg)
 
@@ -235,8 +232,6 @@ def build_world_model(config: dict, teacher: tuple | None = None) -> tuple[Calla
         return init_world_model(cfg, key)
 
     if config["train"].get("objective") == "reflow":  # distillation: the student starts as the teacher
-        from rae_nwm_jax.errors import ConfigError
-
         where = config["train"]["distill"]["teacher"]
         if teacher is None:
             raise ConfigError(f"train.objective 'reflow' starts from the teacher's weights ({where}): run it with "

@@ -211,6 +211,7 @@ def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossF
         raise ValueError(f"train.objective must be one of {OBJECTIVES}, got {objective!r}")
     if objective == "diffusion":
         from rae_nwm_jax import diffusion
+        from rae_nwm_jax.flow.rollout import conditional_velocity
 
         dcfg = diffusion_training_config(train_cfg)
     if objective == "reflow":
@@ -233,10 +234,7 @@ def make_world_model_loss(apply_fn, train_cfg: dict, condition_fn=None) -> LossF
         if objective == "diffusion":  # NWM's: train.py's diffusion.training_losses on uniform steps
             k_t, k_noise = jax.random.split(key)
             t = diffusion.sample_timesteps(k_t, x.shape[0], dcfg)
-
-            def model(x_t, steps):
-                return apply_f32(variables, x_t, steps, b["y"], x_cond, b["rel_t"])
-
+            model = conditional_velocity(apply_f32, variables, x_cond, b["y"], b["rel_t"])  # NWM's eps and variance
             noise = jax.random.normal(k_noise, x.shape, jnp.float32)
             return jnp.mean(diffusion.training_losses(model, x, t, noise, dcfg)["loss"])
         if objective == "reflow":
