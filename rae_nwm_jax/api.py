@@ -176,8 +176,7 @@ def load_world_model(path: str | Path, weights: str = "ema", trust_checkpoint: b
         kind = "ema" if weights == "ema" else "model"
         if is_nwm_checkpoint(p):  # NWM's CDiT (the baseline): its own converter, its diffusion sampler
             cfg, variables = convert_nwm(p, weights=kind, trust=trust_checkpoint)
-            return WorldModel(cfg, {"params": variables["params"], "constants": {}},
-                              source=f"NWM PyTorch checkpoint {p} ({kind} weights)")
+            return WorldModel(cfg, variables, source=f"NWM PyTorch checkpoint {p} ({kind} weights)")
         conv = convert_raenwm(p, weights=kind, trust=trust_checkpoint)
         return WorldModel(conv.cfg, conv.variables, normalized_tokens=True,  # the authors' always are
                           source=f"PyTorch checkpoint {p} ({kind} weights)")

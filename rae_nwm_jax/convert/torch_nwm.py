@@ -21,7 +21,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rae_nwm_jax.convert.torch_raenwm import torch_key
+from rae_nwm_jax.convert.torch_raenwm import check_keys, torch_key
 from rae_nwm_jax.errors import InvalidInputError
 from rae_nwm_jax.model.nwm_cdit import NWM_SIZES, NWMConfig, abstract_nwm_variables
 from rae_nwm_jax.torch_io import load_torch_file, to_numpy
@@ -190,13 +190,8 @@ def convert_nwm_state_dict(sd: dict[str, np.ndarray], cfg: NWMConfig, src: str =
     misshaped = [f"{k}: {tuple(sd[k].shape)}, expected {expected[k][1]}" for k in expected
                  if k in sd and tuple(sd[k].shape) != expected[k][1]]  # fmt: skip
     unknown = sorted(set(sd) - set(expected))
-    if missing or misshaped or unknown:
-        raise InvalidInputError(
-            f"{src} does not match the NWM CDiT inferred from its shapes ({describe(cfg)}):"
-            + (f"\n  missing keys ({len(missing)}): {missing}" if missing else "")
-            + (f"\n  mis-shaped keys ({len(misshaped)}): {misshaped}" if misshaped else "")
-            + (f"\n  unknown keys ({len(unknown)}): {unknown}" if unknown else "")
-        )
+    check_keys(f"{src} does not match the NWM CDiT inferred from its shapes ({describe(cfg)})", missing, misshaped,
+               unknown)
     params: dict = {}
     for key, (path, _) in expected.items():
         node = params
@@ -213,8 +208,8 @@ def describe(cfg: NWMConfig) -> str:
 
 def convert_nwm(path: str | Path, weights: str = "ema", trust: bool = False,
                 heads: int | None = None) -> tuple[NWMConfig, dict]:
-    """Read NWM's checkpoint ``path`` (its training dict or a bare state dict) -> ``(NWMConfig, {"params": ...})``
-    with float32 numpy leaves.
+    """Read NWM's checkpoint ``path`` (its training dict or a bare state dict) -> ``(NWMConfig, {"params": ...,
+    "constants": {}})``, the world-model variables of every loader (float32 numpy leaves; NWM has no constants).
 
     ``weights``: ``"ema"`` (what NWM's inference loads) or ``"model"``; ``trust``: open the file with the
     full unpickler (``rae_nwm_jax.torch_io``); ``heads``: the attention heads, needed only when neither
@@ -222,7 +217,7 @@ def convert_nwm(path: str | Path, weights: str = "ema", trust: bool = False,
     """
     sd, args, _ = read_nwm_state_dict(path, weights, trust)
     cfg, _ = infer_nwm_config(sd, args, heads, str(path))
-    return cfg, convert_nwm_state_dict(sd, cfg, str(path))
+    return cfg, {**convert_nwm_state_dict(sd, cfg, str(path)), "constants": {}}
 
 
 def convert_nwm_to_dir(src, out_dir, weights: str = "ema", trust: bool = False, heads: int | None = None,
@@ -241,6 +236,5 @@ def convert_nwm_to_dir(src, out_dir, weights: str = "ema", trust: bool = False, 
                       UNMEASURED.format(what="NWM CDiT re-statement", tol="1e-4 of the output scale"),
                       tags=("world-model", "navigation", "nwm", "cdit"))
     source = str(located.ref) if located.ref else str(Path(src).absolute())
-    save_world_model(out_dir, cfg, {"params": variables["params"], "constants": {}}, provenance=prov, source=source,
-                     weights=weights)
+    save_world_model(out_dir, cfg, variables, provenance=prov, source=source, weights=weights)
     return cfg

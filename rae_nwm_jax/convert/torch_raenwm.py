@@ -224,6 +224,18 @@ def infer_config(sd: dict[str, np.ndarray], args=None, heads: int | None = None,
     return WorldModelConfig(**kw), notes
 
 
+def check_keys(what: str, missing, misshaped, unknown) -> None:
+    """One ``InvalidInputError`` headed ``what`` listing every missing, mis-shaped and unknown checkpoint
+    key (each list sorted by the caller), or nothing when all three are empty."""
+    if missing or misshaped or unknown:
+        raise InvalidInputError(
+            f"{what}:"
+            + (f"\n  missing keys ({len(missing)}): {missing}" if missing else "")
+            + (f"\n  mis-shaped keys ({len(misshaped)}): {misshaped}" if misshaped else "")
+            + (f"\n  unknown keys ({len(unknown)}): {unknown}" if unknown else "")
+        )
+
+
 def convert_state_dict(sd: dict[str, np.ndarray], cfg: WorldModelConfig, src: str = "state_dict") -> tuple[dict, list[str]]:
     """Map every tensor of ``sd`` onto ``cfg``'s variables; one ValueError lists all bad keys."""
     expected = expected_torch_shapes(cfg)
@@ -233,13 +245,8 @@ def convert_state_dict(sd: dict[str, np.ndarray], cfg: WorldModelConfig, src: st
     unused = sorted(k for k in extra if k.startswith(UNUSED_PREFIXES))
     rope = sorted(k for k in extra if k in ROPE_BUFFERS)
     unknown = sorted(extra - set(unused) - set(rope))
-    if missing or misshaped or unknown:
-        raise InvalidInputError(
-            f"{src} does not match the CDiT-DH inferred from its shapes ({_describe(cfg)}):"
-            + (f"\n  missing keys ({len(missing)}): {missing}" if missing else "")
-            + (f"\n  mis-shaped keys ({len(misshaped)}): {misshaped}" if misshaped else "")
-            + (f"\n  unknown keys ({len(unknown)}): {unknown}" if unknown else "")
-        )
+    check_keys(f"{src} does not match the CDiT-DH inferred from its shapes ({_describe(cfg)})", missing, misshaped,
+               unknown)
     notes = []
     if unused:
         notes.append(f"not converted (present in the reference but unused in its forward pass): {unused}")
